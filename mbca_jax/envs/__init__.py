@@ -1,0 +1,138 @@
+"""Multi-agent MJX robots: `make(name, partition=None, **options)`.
+
+>>> env = make("halfcheetah")                 # 6 agents, one per actuated joint
+>>> env = make("ant", partition="4x2")        # one agent per leg
+>>> env = make("halfcheetah", partition=[["bthigh", "bshin", "bfoot"], ["fthigh", "fshin"]])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from importlib import resources
+from typing import Any
+
+import mujoco
+
+from mbca_jax.envs.locomotion import EnvState, MultiAgentEnv, TaskSpec
+from mbca_jax.envs.partition import Layout, derive_layout, preset_partition
+
+__all__ = ["make", "ENVS", "PARTITIONS", "EnvState", "MultiAgentEnv", "Layout", "SOLVER_DEFAULTS"]
+
+# Brax's MuJoCo models and rewards (brax/envs/half_cheetah.py, ant.py).
+_SPECS: dict[str, tuple[str, TaskSpec]] = {
+    "halfcheetah": ("half_cheetah.xml", TaskSpec(ctrl_cost_weight=0.1)),
+    "ant": (
+        "ant.xml",
+        TaskSpec(
+            ctrl_cost_weight=0.5,
+            healthy_reward=1.0,
+            terminate_when_unhealthy=True,
+            healthy_z_range=(0.2, 1.0),
+        ),
+    ),
+}
+ENVS = tuple(_SPECS)
+_ALIASES = {"half_cheetah": "halfcheetah", "cheetah": "halfcheetah"}
+PARTITIONS = {"halfcheetah": ("6x1", "2x3"), "ant": ("8x1", "4x2", "2x4")}
+DEFAULT_PARTITION = {"halfcheetah": "6x1", "ant": "8x1"}
+
+# Solver settings used unless overridden: Newton with 2 iterations and 4 line-search steps.
+# Measured against MuJoCo C with the models' own settings (4 iterations, 50 line-search
+# steps): see README "Physics settings" and tests/test_envs.py::test_matches_mujoco_c.
+SOLVER_DEFAULTS = {"solver_iterations": 2, "ls_iterations": 4}
+
+_OPTIONS = (
+    "obs_depth",
+    "root_obs",
+    "contact_forces",
+    "episode_length",
+    "n_frames",
+    "solver_iterations",
+    "ls_iterations",
+    "reset_noise_scale",
+    "ctrl_cost_weight",
+    "healthy_reward",
+    "terminate_when_unhealthy",
+    "healthy_z_range",
+    "forward_reward_weight",
+)
+
+
+def load_model(name: str) -> mujoco.MjModel:
+    """Brax's MuJoCo model of `name` with its own (MuJoCo C) solver settings."""
+    xml = resources.files("brax") / "envs" / "assets" / _SPECS[name][0]
+    return mujoco.MjModel.from_xml_path(str(xml))
+
+
+def canonical_name(name: str) -> str:
+    key = _ALIASES.get(str(name).lower(), str(name).lower())
+    if key not in _SPECS:
+        raise ValueError(f"unknown env {name!r}; allowed: {', '.join(ENVS)}")
+    return key
+
+
+def make(
+    name: str, partition: str | Sequence[Sequence[str]] | None = None, **options: Any
+) -> MultiAgentEnv:
+    """A multi-agent robot.
+
+    Args:
+      name: "halfcheetah" or "ant".
+      partition: a preset ("6x1", "2x3" for halfcheetah; "8x1", "4x2", "2x4" for ant), or a
+        list of lists of joint names (one list per agent). Default: one agent per joint.
+      **options: obs_depth (1), root_obs (True), contact_forces (False), episode_length
+        (1000), n_frames (5), solver_iterations (2), ls_iterations (4), reset_noise_scale
+        (0.1), ctrl_cost_weight, healthy_reward, terminate_when_unhealthy, healthy_z_range,
+        forward_reward_weight (the task's defaults).
+    """
+    name = canonical_name(name)
+    unknown = sorted(set(options) - set(_OPTIONS))
+    if unknown:
+        raise ValueError(f"unknown env option(s) {unknown}; allowed: {', '.join(_OPTIONS)}")
+    opts = {**SOLVER_DEFAULTS, **options}
+    for k in ("episode_length", "n_frames", "solver_iterations", "ls_iterations"):
+        if k in opts and int(opts[k]) < 1:
+            raise ValueError(f"{k} must be a positive integer, got {opts[k]!r}")
+    m = load_model(name)
+    m.opt.iterations = int(opts["solver_iterations"])
+    m.opt.ls_iterations = int(opts["ls_iterations"])
+
+    if partition is None:
+        partition = DEFAULT_PARTITION[name]
+    if isinstance(partition, str):
+        groups = preset_partition(m, partition, name)
+    else:
+        groups = [list(g) if not isinstance(g, str) else [g] for g in partition]
+    layout = derive_layout(
+        m,
+        groups,
+        obs_depth=int(opts.get("obs_depth", 1)),
+        root_obs=bool(opts.get("root_obs", True)),
+        contact_forces=bool(opts.get("contact_forces", False)),
+    )
+    task = _SPECS[name][1]
+    task_fields = {
+        k: opts[k]
+        for k in (
+            "reset_noise_scale",
+            "ctrl_cost_weight",
+            "healthy_reward",
+            "terminate_when_unhealthy",
+            "healthy_z_range",
+            "forward_reward_weight",
+        )
+        if k in opts
+    }
+    if task_fields:
+        import dataclasses
+
+        task = dataclasses.replace(task, **task_fields)
+    return MultiAgentEnv(
+        name,
+        m,
+        layout,
+        task,
+        n_frames=int(opts.get("n_frames", 5)),
+        episode_length=int(opts.get("episode_length", 1000)),
+        contact_forces=bool(opts.get("contact_forces", False)),
+    )

@@ -1,0 +1,246 @@
+"""Multi-agent MJX locomotion: Brax's HalfCheetah and Ant models and rewards, one agent per
+set of actuated joints.
+
+`MultiAgentEnv.reset(key) -> EnvState` and `MultiAgentEnv.step(state, actions) -> EnvState`
+are pure, jit- and vmap-able functions of a single environment (vmap them for a batch).
+Episodes auto-reset: on a step that ends an episode (`done`), the returned state already holds
+the first observation of a fresh episode, while `next_global_obs`, `reward` and
+`episode_return` still describe the step that ended it (what a trainer needs to bootstrap on
+truncation and to fit a dynamics model on true transitions).
+
+Every leaf of the state has a fixed dtype and no weak type from `reset` on, so a jitted rollout
+fed its own output never compiles again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from mbca_jax.envs.partition import Layout
+
+__all__ = ["EnvState", "MultiAgentEnv", "TaskSpec"]
+
+
+@struct.dataclass
+class EnvState:
+    """State of one environment (add leading axes with vmap).
+
+    Shapes: obs (N, O) local, zero-padded; global_obs / next_global_obs (S,); scalars otherwise.
+    """
+
+    data: mjx.Data  # MJX physics data (qpos, qvel, ...)
+    obs: jax.Array  # (N, O) local observations of the current (possibly reset) state
+    global_obs: jax.Array  # (S,) global state of the current (possibly reset) state
+    next_global_obs: jax.Array  # (S,) global state reached by the last step, before any reset
+    reward: jax.Array  # () float32 reward of the last step
+    done: jax.Array  # () bool: the last step ended the episode (terminated or truncated)
+    terminated: jax.Array  # () bool: ended by failure (no bootstrap)
+    truncated: jax.Array  # () bool: ended by the time limit (bootstrap from next_global_obs)
+    step_count: jax.Array  # () int32 steps taken in the current episode
+    episode_return: jax.Array  # () float32 return of the episode so far (finished one if done)
+    episode_length: jax.Array  # () int32 length of the episode so far (finished one if done)
+    key: jax.Array  # (2,) uint32 PRNG key for auto-resets
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    """Reward and termination of a locomotion task (Brax's definitions)."""
+
+    forward_reward_weight: float = 1.0
+    ctrl_cost_weight: float = 0.1
+    healthy_reward: float = 0.0
+    terminate_when_unhealthy: bool = False
+    healthy_z_range: tuple[float, float] | None = None
+    reset_noise_scale: float = 0.1
+
+
+def _strong(tree: Any) -> Any:
+    """Drop weak types, keeping dtypes: the state's avals are then fixed."""
+    return jax.tree.map(lambda x: jax.lax.convert_element_type(x, jnp.asarray(x).dtype), tree)
+
+
+class MultiAgentEnv:
+    """A multi-agent MJX robot. Build with `mbca_jax.envs.make`.
+
+    Attributes: n_agents, obs_dim, act_dim, state_dim, agent_joints, agent_actuators,
+    mj_model (the `mujoco.MjModel`, with the solver settings used), mjx_model, layout, dt.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        mj_model: mujoco.MjModel,
+        layout: Layout,
+        task: TaskSpec,
+        *,
+        n_frames: int = 5,
+        episode_length: int = 1000,
+        contact_forces: bool = False,
+    ):
+        self.name = name
+        self.mj_model = mj_model
+        self.mjx_model = mjx.put_model(mj_model)
+        self.layout = layout
+        self.task = task
+        self.n_frames = int(n_frames)
+        self.episode_length = int(episode_length)
+        self.contact_forces = bool(contact_forces)
+        self.dt = float(mj_model.opt.timestep) * self.n_frames
+        self._init_qpos = np.asarray(mj_model.qpos0, dtype=np.float32)
+        lo, hi = np.asarray(mj_model.actuator_ctrlrange, dtype=np.float32).T
+        limited = np.asarray(mj_model.actuator_ctrllimited, dtype=bool)
+        self._ctrl_lo = np.where(limited, lo, -1.0).astype(np.float32)
+        self._ctrl_hi = np.where(limited, hi, 1.0).astype(np.float32)
+        self._obs_index = np.maximum(layout.obs_index, 0)
+        self._obs_mask = layout.obs_index >= 0
+        self._act_mask = layout.action_mask.astype(np.float32)
+
+    # -- shapes -----------------------------------------------------------------------------
+    n_agents = property(lambda self: self.layout.n_agents)
+    obs_dim = property(lambda self: self.layout.obs_dim)
+    act_dim = property(lambda self: self.layout.act_dim)
+    state_dim = property(lambda self: self.layout.state_dim)
+    agent_joints = property(lambda self: self.layout.agent_joints)
+    agent_actuators = property(lambda self: self.layout.agent_actuators)
+    action_mask = property(lambda self: self.layout.action_mask)
+
+    def __repr__(self) -> str:
+        return (
+            f"MultiAgentEnv({self.name!r}, n_agents={self.n_agents}, obs_dim={self.obs_dim}, "
+            f"act_dim={self.act_dim}, state_dim={self.state_dim}, agents={self.agent_joints})"
+        )
+
+    # -- observations -----------------------------------------------------------------------
+    def _source(self, qpos: jax.Array, qvel: jax.Array, cfrc: jax.Array) -> jax.Array:
+        return jnp.concatenate([qpos, qvel, cfrc.reshape(-1)])
+
+    def _observe(self, src: jax.Array) -> tuple[jax.Array, jax.Array]:
+        obs = jnp.where(self._obs_mask, src[self._obs_index], 0.0)
+        return obs, src[self.layout.state_index]
+
+    def _contact(self, data: mjx.Data) -> jax.Array:
+        if not self.contact_forces:
+            return jnp.zeros((self.mj_model.nbody, 6), jnp.float32)
+        data = mjx.rne_postconstraint(self.mjx_model, data)
+        return jnp.clip(data.cfrc_ext, -1.0, 1.0)
+
+    def _initial_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        k1, k2 = jax.random.split(key)
+        s = self.task.reset_noise_scale
+        qpos = self._init_qpos + jax.random.uniform(k1, (self.mj_model.nq,), minval=-s, maxval=s)
+        qvel = s * jax.random.normal(k2, (self.mj_model.nv,))
+        return qpos, qvel
+
+    # -- API --------------------------------------------------------------------------------
+    def reset(self, key: jax.Array) -> EnvState:
+        """A fresh episode: qpos = qpos0 + U(-0.1, 0.1), qvel = 0.1 N(0, 1) (Brax's reset)."""
+        key, init_key = jax.random.split(key)
+        qpos, qvel = self._initial_qpos_qvel(init_key)
+        data = mjx.make_data(self.mjx_model).replace(qpos=qpos, qvel=qvel)
+        data = mjx.forward(self.mjx_model, data)
+        src = self._source(data.qpos, data.qvel, jnp.zeros((self.mj_model.nbody, 6)))
+        obs, gobs = self._observe(src)
+        f32 = jnp.zeros((), jnp.float32)
+        state = EnvState(
+            data=data,
+            obs=obs,
+            global_obs=gobs,
+            next_global_obs=gobs,
+            reward=f32,
+            done=jnp.zeros((), bool),
+            terminated=jnp.zeros((), bool),
+            truncated=jnp.zeros((), bool),
+            step_count=jnp.zeros((), jnp.int32),
+            episode_return=f32,
+            episode_length=jnp.zeros((), jnp.int32),
+            key=key,
+        )
+        return _strong(state)
+
+    def check_actions(self, actions: jax.Array) -> None:
+        want = (self.n_agents, self.act_dim)
+        if tuple(actions.shape) != want:
+            raise ValueError(
+                f"actions of one {self.name} env must have shape (n_agents, act_dim) = {want}, "
+                f"got {tuple(actions.shape)} (vmap over env batches)"
+            )
+
+    def actions_to_ctrl(self, actions: jax.Array) -> jax.Array:
+        """(N, A) actions in [-1, 1] (clipped) -> (nu,) ctrl in each actuator's ctrlrange."""
+        a = jnp.clip(actions, -1.0, 1.0).reshape(-1)[self.layout.ctrl_source]
+        return self._ctrl_lo + 0.5 * (a + 1.0) * (self._ctrl_hi - self._ctrl_lo)
+
+    def step(self, state: EnvState, actions: jax.Array) -> EnvState:
+        """One control step (`n_frames` physics steps) with actions (N, A); auto-resets."""
+        self.check_actions(actions)
+        actions = actions.astype(jnp.float32)
+        t = self.task
+        lay = self.layout
+        ctrl = self.actions_to_ctrl(actions)
+        data0 = state.data.replace(ctrl=ctrl)
+
+        def physics(d, _):
+            return mjx.step(self.mjx_model, d), None
+
+        data, _ = jax.lax.scan(physics, data0, None, length=self.n_frames)
+        x_velocity = (data.qpos[lay.x_qpos] - data0.qpos[lay.x_qpos]) / self.dt
+        a_real = jnp.clip(actions, -1.0, 1.0) * self._act_mask
+        ctrl_cost = t.ctrl_cost_weight * jnp.sum(jnp.square(a_real))
+        finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+        healthy = finite
+        if t.healthy_z_range is not None and lay.z_qpos >= 0:
+            z = data.qpos[lay.z_qpos]
+            healthy = healthy & (z >= t.healthy_z_range[0]) & (z <= t.healthy_z_range[1])
+        healthy_reward = (
+            t.healthy_reward if t.terminate_when_unhealthy else t.healthy_reward * healthy
+        )
+        reward = t.forward_reward_weight * x_velocity + healthy_reward - ctrl_cost
+        reward = jnp.where(finite, reward, 0.0)
+        terminated = ~finite | (~healthy if t.terminate_when_unhealthy else jnp.zeros((), bool))
+        step_count = state.step_count + 1
+        truncated = (step_count >= self.episode_length) & ~terminated
+        done = terminated | truncated
+
+        cfrc = self._contact(data)
+        _, next_gobs = self._observe(self._source(data.qpos, data.qvel, cfrc))
+        next_gobs = jnp.where(finite, next_gobs, 0.0)
+
+        # Auto-reset the physics of finished episodes (cheap: qpos/qvel only; mjx.step
+        # recomputes every derived quantity from them).
+        key, init_key = jax.random.split(state.key)
+        qpos0, qvel0 = self._initial_qpos_qvel(init_key)
+        qpos = jnp.where(done, qpos0, data.qpos)
+        qvel = jnp.where(done, qvel0, data.qvel)
+        data = data.replace(
+            qpos=qpos,
+            qvel=qvel,
+            qacc_warmstart=jnp.where(done, 0.0, data.qacc_warmstart),
+            time=jnp.where(done, 0.0, data.time),
+        )
+        obs, gobs = self._observe(self._source(qpos, qvel, jnp.where(done, 0.0, cfrc)))
+
+        prev_return = jnp.where(state.done, 0.0, state.episode_return)
+        prev_length = jnp.where(state.done, 0, state.episode_length)
+        new = EnvState(
+            data=data,
+            obs=obs,
+            global_obs=gobs,
+            next_global_obs=next_gobs,
+            reward=reward,
+            done=done,
+            terminated=terminated,
+            truncated=truncated,
+            step_count=jnp.where(done, 0, step_count),
+            episode_return=prev_return + reward,
+            episode_length=prev_length + 1,
+            key=key,
+        )
+        return jax.tree.map(lambda n, o: jax.lax.convert_element_type(n, o.dtype), new, state)

@@ -1,0 +1,327 @@
+"""The multi-agent view of a MuJoCo robot, derived from its `MjModel`.
+
+Nothing here is a hand-typed index list: every agent, address and neighbourhood is read off
+the model (``actuator_trnid``, ``jnt_qposadr``, ``jnt_dofadr``, ``jnt_bodyid``,
+``body_parentid``), so an agent always observes the joints it drives.
+
+Vocabulary
+- *actuated joint*: a joint driven by an actuator (``actuator_trnid[u, 0]``).
+- *root joints*: the joints of the root body (the torso): a free joint (Ant) or slides and a
+  hinge (HalfCheetah). They are nobody's to drive; their state is the paper's "root agent"
+  observation, given to every agent when ``root_obs`` is on.
+- *limb*: the actuated joints in the subtree of one child body of the root body.
+- *joint tree*: actuated joints plus a root node; a joint's parent is the nearest actuated
+  joint on an ancestor body (or the root). ``obs_depth`` counts hops in this tree.
+
+Sources of observation entries are indices into the flat vector
+``concat(qpos, qvel, cfrc_ext.ravel())`` (see `Layout.source_size`).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import re
+from collections.abc import Sequence
+
+import mujoco
+import numpy as np
+
+__all__ = ["Layout", "derive_layout", "preset_partition", "joint_name"]
+
+
+def joint_name(m: mujoco.MjModel, j: int) -> str:
+    return mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) or f"joint{j}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Static index tables of a partitioned robot (numpy, host side).
+
+    Shapes: N agents, A = max actuators per agent (act_dim), O = obs_dim, S = state_dim.
+    """
+
+    agent_joints: tuple[tuple[str, ...], ...]  # joint names per agent
+    agent_actuators: tuple[tuple[int, ...], ...]  # actuator ids per agent
+    action_index: np.ndarray  # (N, A) int: actuator id of each action slot, -1 = padding
+    ctrl_source: np.ndarray  # (nu,) int: flat index (agent * A + slot) feeding each actuator
+    obs_index: np.ndarray  # (N, O) int: source index of each obs entry, -1 = padding
+    state_index: np.ndarray  # (S,) int: source indices of the global state
+    root_state_index: np.ndarray  # (R,) int: source indices of the root's state
+    neighbours: tuple[tuple[str, ...], ...]  # joints (not own) each agent observes the qpos of
+    x_qpos: int  # qpos address of the root's forward (x) position
+    z_qpos: int  # qpos address of the root's height, -1 when the root has none
+    source_size: int  # len(concat(qpos, qvel, cfrc_ext.ravel()))
+
+    @property
+    def n_agents(self) -> int:
+        return self.action_index.shape[0]
+
+    @property
+    def act_dim(self) -> int:
+        return self.action_index.shape[1]
+
+    @property
+    def obs_dim(self) -> int:
+        return self.obs_index.shape[1]
+
+    @property
+    def state_dim(self) -> int:
+        return self.state_index.shape[0]
+
+    @property
+    def action_mask(self) -> np.ndarray:
+        """(N, A) bool: True where an action slot drives an actuator."""
+        return self.action_index >= 0
+
+
+def _root_body(m: mujoco.MjModel) -> int:
+    children = [b for b in range(1, m.nbody) if m.body_parentid[b] == 0 and m.body_jntnum[b] > 0]
+    if len(children) != 1:
+        raise ValueError("expected exactly one jointed child of the world body (the robot's root)")
+    return children[0]
+
+
+def _ancestors(m: mujoco.MjModel, b: int) -> list[int]:
+    out = []
+    while b != 0:
+        b = int(m.body_parentid[b])
+        out.append(b)
+    return out
+
+
+def _actuated_joints(m: mujoco.MjModel) -> dict[int, list[int]]:
+    """joint id -> actuator ids driving it (joint transmissions only)."""
+    out: dict[int, list[int]] = collections.defaultdict(list)
+    for u in range(m.nu):
+        if int(m.actuator_trntype[u]) != int(mujoco.mjtTrn.mjTRN_JOINT):
+            raise ValueError(
+                f"actuator {u} does not drive a joint; only joint actuators are supported"
+            )
+        out[int(m.actuator_trnid[u, 0])].append(u)
+    return dict(out)
+
+
+def _limb_of(m: mujoco.MjModel, root: int, j: int) -> int:
+    """The child body of the root whose subtree holds joint j."""
+    b = int(m.jnt_bodyid[j])
+    while int(m.body_parentid[b]) != root:
+        b = int(m.body_parentid[b])
+        if b == 0:
+            raise ValueError(f"joint {joint_name(m, j)} is not below the root body")
+    return b
+
+
+def preset_partition(m: mujoco.MjModel, preset: str, env_name: str = "") -> list[list[str]]:
+    """Partition named ``"{agents}x{joints}"`` derived from the kinematic tree.
+
+    - ``Kx1``: one agent per actuated joint (tree order).
+    - ``Lxk`` with L = number of limbs: one agent per limb (subtree of a root child).
+    - ``2xk`` when the robot has more than two limbs: the limbs grouped by the side of the
+      body they lie on (sign of their lateral offset from the root, y), e.g. Ant's 2x4.
+    """
+    actuated = sorted(_actuated_joints(m))
+    root = _root_body(m)
+    limbs: dict[int, list[int]] = collections.defaultdict(list)
+    for j in actuated:
+        limbs[_limb_of(m, root, j)].append(j)
+    names = {j: joint_name(m, j) for j in actuated}
+
+    candidates: dict[str, list[list[int]]] = {f"{len(actuated)}x1": [[j] for j in actuated]}
+    sizes = {len(v) for v in limbs.values()}
+    if len(limbs) > 1 and len(sizes) == 1:
+        candidates[f"{len(limbs)}x{sizes.pop()}"] = [limbs[b] for b in sorted(limbs)]
+    if len(limbs) > 2 and len(limbs) % 2 == 0:
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        sides: dict[bool, list[int]] = collections.defaultdict(list)
+        for b in sorted(limbs):
+            first = min(limbs[b])
+            offset = d.xpos[m.jnt_bodyid[first]] - d.xpos[root]
+            sides[bool(offset[1] > 0)].extend(limbs[b])
+        if len(sides) == 2 and len(sides[True]) == len(sides[False]):
+            candidates[f"2x{len(sides[True])}"] = [sorted(sides[True]), sorted(sides[False])]
+    if preset not in candidates:
+        where = f" for {env_name}" if env_name else ""
+        raise ValueError(
+            f"unknown partition {preset!r}{where}; allowed: {', '.join(candidates)} "
+            "or a list of lists of joint names"
+        )
+    return [[names[j] for j in group] for group in candidates[preset]]
+
+
+def _joint_tree_distances(m: mujoco.MjModel, actuated: Sequence[int]) -> dict[int, dict[int, int]]:
+    """Hop distances between actuated joints in the joint tree (root node = -1)."""
+    by_body: dict[int, list[int]] = collections.defaultdict(list)
+    for j in actuated:
+        by_body[int(m.jnt_bodyid[j])].append(j)
+    adj: dict[int, set[int]] = collections.defaultdict(set)
+    for j in actuated:
+        b = int(m.jnt_bodyid[j])
+        same = [k for k in by_body[b] if k < j]
+        parent = same[-1] if same else -1
+        if not same:
+            for a in _ancestors(m, b):
+                if by_body.get(a):
+                    parent = by_body[a][-1]
+                    break
+        adj[j].add(parent)
+        adj[parent].add(j)
+    dist: dict[int, dict[int, int]] = {}
+    for j in actuated:
+        seen = {j: 0}
+        queue = collections.deque([j])
+        while queue:
+            k = queue.popleft()
+            for nb in adj[k]:
+                if nb not in seen:
+                    seen[nb] = seen[k] + 1
+                    queue.append(nb)
+        dist[j] = seen
+    return dist
+
+
+def derive_layout(
+    m: mujoco.MjModel,
+    partition: Sequence[Sequence[str]],
+    *,
+    obs_depth: int = 1,
+    root_obs: bool = True,
+    contact_forces: bool = False,
+) -> Layout:
+    """Index tables for `partition` (joint names per agent) of model `m`.
+
+    Local observation of an agent, in order: its own joints' qpos, their qvel, the qpos of
+    actuated joints within `obs_depth` hops (not its own), the root's state (if `root_obs`),
+    and the external contact forces ``cfrc_ext`` of its own joints' bodies (if
+    `contact_forces`). The global state is the standard single-agent observation: qpos without
+    the root's horizontal position, then qvel.
+    """
+    if obs_depth < 0:
+        raise ValueError(f"obs_depth must be >= 0, got {obs_depth}")
+    act_of = _actuated_joints(m)
+    by_name = {joint_name(m, j): j for j in act_of}
+    all_names = {joint_name(m, j): j for j in range(m.njnt)}
+    if not isinstance(partition, (list, tuple)) or not all(
+        isinstance(g, (list, tuple)) and g and all(isinstance(n, str) for n in g) for g in partition
+    ):
+        raise ValueError("a partition is a non-empty list of non-empty lists of joint names")
+    seen: dict[str, int] = {}
+    for i, group in enumerate(partition):
+        for name in group:
+            if name not in by_name:
+                kind = "is not actuated" if name in all_names else "is not a joint of this robot"
+                raise ValueError(
+                    f"joint {name!r} in agent {i} {kind}; actuated joints: {', '.join(by_name)}"
+                )
+            if name in seen:
+                raise ValueError(f"joint {name!r} is in agents {seen[name]} and {i}: repeated")
+            seen[name] = i
+    missing = [n for n in by_name if n not in seen]
+    if missing:
+        raise ValueError(
+            f"partition misses actuated joints {missing}; every actuator needs an agent"
+        )
+
+    root = _root_body(m)
+    root_joints = [j for j in range(m.njnt) if m.jnt_bodyid[j] == root]
+    nq, nv = m.nq, m.nv
+    qvel0 = nq
+    cfrc0 = nq + nv
+
+    # Global state: qpos minus the root's horizontal position, then qvel.
+    horizontal: set[int] = set()
+    x_qpos, z_qpos = -1, -1
+    for j in root_joints:
+        adr = int(m.jnt_qposadr[j])
+        if int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_FREE):
+            horizontal |= {adr, adr + 1}
+            x_qpos, z_qpos = adr, adr + 2
+        elif int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_SLIDE):
+            axis = np.asarray(m.jnt_axis[j])
+            if abs(axis[2]) < 1e-6:
+                horizontal.add(adr)
+                if abs(axis[0]) > 0.5:
+                    x_qpos = adr
+            elif abs(axis[2]) > 1 - 1e-6:
+                z_qpos = adr
+    if x_qpos < 0:
+        raise ValueError("the root has no joint along x: cannot measure forward velocity")
+    state_index = np.array(
+        [q for q in range(nq) if q not in horizontal] + [qvel0 + v for v in range(nv)]
+    )
+
+    root_q, root_v = [], []
+    for j in root_joints:
+        adr, dadr = int(m.jnt_qposadr[j]), int(m.jnt_dofadr[j])
+        width_q = {0: 7, 1: 4}.get(int(m.jnt_type[j]), 1)
+        width_v = {0: 6, 1: 3}.get(int(m.jnt_type[j]), 1)
+        root_q += [q for q in range(adr, adr + width_q) if q not in horizontal]
+        root_v += [qvel0 + v for v in range(dadr, dadr + width_v)]
+    root_state_index = np.array(root_q + root_v, dtype=np.int64)
+
+    for j in act_of:
+        if int(m.jnt_type[j]) not in (
+            int(mujoco.mjtJoint.mjJNT_HINGE),
+            int(mujoco.mjtJoint.mjJNT_SLIDE),
+        ):
+            raise ValueError(f"actuated joint {joint_name(m, j)} is not a hinge or slide joint")
+
+    dist = _joint_tree_distances(m, sorted(act_of))
+    rows, act_rows, neighbours = [], [], []
+    for group in partition:
+        joints = [by_name[n] for n in group]
+        own = set(joints)
+        near = sorted(
+            k
+            for j in joints
+            for k, d in dist[j].items()
+            if k >= 0 and k not in own and d <= obs_depth
+        )
+        near = sorted(set(near))
+        idx = [int(m.jnt_qposadr[j]) for j in joints] + [
+            qvel0 + int(m.jnt_dofadr[j]) for j in joints
+        ]
+        idx += [int(m.jnt_qposadr[k]) for k in near]
+        if root_obs:
+            idx += root_state_index.tolist()
+        if contact_forces:
+            bodies = sorted({int(m.jnt_bodyid[j]) for j in joints})
+            idx += [cfrc0 + 6 * b + c for b in bodies for c in range(6)]
+        rows.append(idx)
+        act_rows.append([u for j in joints for u in act_of[j]])
+        neighbours.append(tuple(joint_name(m, k) for k in near))
+
+    obs_dim = max(len(r) for r in rows)
+    act_dim = max(len(r) for r in act_rows)
+    obs_index = np.full((len(rows), obs_dim), -1, dtype=np.int64)
+    action_index = np.full((len(rows), act_dim), -1, dtype=np.int64)
+    for i, (r, a) in enumerate(zip(rows, act_rows, strict=True)):
+        obs_index[i, : len(r)] = r
+        action_index[i, : len(a)] = a
+    ctrl_source = np.zeros(m.nu, dtype=np.int64)
+    for i in range(len(rows)):
+        for s, u in enumerate(action_index[i]):
+            if u >= 0:
+                ctrl_source[u] = i * act_dim + s
+
+    return Layout(
+        agent_joints=tuple(tuple(g) for g in partition),
+        agent_actuators=tuple(tuple(a) for a in act_rows),
+        action_index=action_index,
+        ctrl_source=ctrl_source,
+        obs_index=obs_index,
+        state_index=state_index,
+        root_state_index=root_state_index,
+        neighbours=tuple(neighbours),
+        x_qpos=x_qpos,
+        z_qpos=z_qpos,
+        source_size=nq + nv + 6 * m.nbody,
+    )
+
+
+_PRESET_RE = re.compile(r"^\d+x\d+$")
+
+
+def is_preset_name(s: str) -> bool:
+    return bool(_PRESET_RE.match(s))
