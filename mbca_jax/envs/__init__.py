@@ -2,7 +2,8 @@
 
 >>> env = make("halfcheetah")                 # 6 agents, one per actuated joint
 >>> env = make("ant", partition="4x2")        # one agent per leg
->>> env = make("halfcheetah", partition=[["bthigh", "bshin", "bfoot"], ["fthigh", "fshin"]])
+>>> back, front = ["bthigh", "bshin", "bfoot"], ["fthigh", "fshin", "ffoot"]
+>>> env = make("halfcheetah", partition=[back, front])  # same as partition="2x3"
 """
 
 from __future__ import annotations

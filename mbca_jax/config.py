@@ -1,0 +1,384 @@
+"""Training configuration: a frozen dataclass, its validation and the command line behind it.
+
+Validation happens before anything is compiled; a bad value raises `ConfigError` naming the
+flag and what is allowed (the CLI turns it into one line on stderr and exit status 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import re
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+__all__ = ["TrainConfig", "ConfigError", "parse_args", "build_parser", "semivalue_p"]
+
+CREDITS = ("model", "q", "shared")
+_SEMIVALUE_RE = re.compile(r"^(shapley|banzhaf|loo|size-(\d+))$")
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot work: `flag` names the option."""
+
+    def __init__(self, flag: str, message: str):
+        super().__init__(f"{flag}: {message}")
+        self.flag = flag
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything that defines a training run (paper defaults where the paper gives them)."""
+
+    # Environment
+    env: str = "halfcheetah"
+    partition: str | tuple[tuple[str, ...], ...] | None = None  # preset or joint names per agent
+    obs_depth: int = 1
+    root_obs: bool = True
+    contact_forces: bool = False
+    episode_length: int = 1000
+    solver_iterations: int = 2
+    ls_iterations: int = 4
+    # Credit assignment
+    credit: str = "model"  # model (MB-*), q (Q-Shapley), shared (MAPPO)
+    semivalue: str = "shapley"  # shapley | banzhaf | loo | size-K
+    samples: int = 1  # coalitions sampled per agent per state; 0 = exact enumeration
+    credit_chunk: int = 0  # states per credit pass (0 = all at once); bounds memory
+    # Scale
+    seeds: int = 1
+    seed: int = 0
+    num_envs: int = 16
+    rollout_length: int = 64
+    total_steps: int = 200_000  # env steps per seed
+    iterations_per_chunk: int = 5  # iterations per scanned chunk (one log line per chunk)
+    # PPO
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    ppo_epochs: int = 4
+    num_minibatches: int = 4
+    entropy_coef: float = 0.0
+    actor_lr: float = 3e-4
+    critic_lr: float = 1e-3
+    critic_epochs: int = 4
+    max_grad_norm: float = 0.5
+    init_log_std: float = -0.5
+    fixed_std: bool = False
+    obs_norm: bool = True
+    adv_norm: bool = True
+    # Models (f_s, f_r, Q)
+    model_lr: float = 1e-3
+    model_epochs: int = 1
+    model_minibatch_size: int = 64
+    # Networks
+    actor_hidden: tuple[int, ...] = (32, 32, 32)
+    critic_hidden: tuple[int, ...] = (32, 32, 32)
+    dynamics_hidden: tuple[int, ...] = (128, 128, 128, 128)
+    reward_hidden: tuple[int, ...] = (128, 128, 128)
+    q_hidden: tuple[int, ...] = (128, 128, 128)
+    # Output
+    out: str | None = None
+    checkpoint_every: int = 1  # chunks between checkpoints
+    keep_checkpoints: int = 2
+
+    # -- derived ----------------------------------------------------------------------------
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.num_envs * self.rollout_length
+
+    @property
+    def num_chunks(self) -> int:
+        per_chunk = self.steps_per_iteration * self.iterations_per_chunk
+        return max(1, -(-self.total_steps // per_chunk))
+
+    @property
+    def num_iterations(self) -> int:
+        return self.num_chunks * self.iterations_per_chunk
+
+    @property
+    def model_minibatches(self) -> int:
+        return max(1, self.steps_per_iteration // self.model_minibatch_size)
+
+    def env_options(self) -> dict[str, Any]:
+        return {
+            "obs_depth": self.obs_depth,
+            "root_obs": self.root_obs,
+            "contact_forces": self.contact_forces,
+            "episode_length": self.episode_length,
+            "solver_iterations": self.solver_iterations,
+            "ls_iterations": self.ls_iterations,
+        }
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> TrainConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ConfigError("--resume", f"config.json has unknown fields {unknown}")
+        d = dict(d)
+        for k in ("actor_hidden", "critic_hidden", "dynamics_hidden", "reward_hidden", "q_hidden"):
+            if k in d:
+                d[k] = tuple(d[k])
+        if isinstance(d.get("partition"), list):
+            d["partition"] = tuple(tuple(g) for g in d["partition"])
+        return cls(**d)
+
+    # -- validation -------------------------------------------------------------------------
+    def validate(self) -> TrainConfig:
+        """Checks every value; raises ConfigError naming the flag. Returns self."""
+        from mbca_jax.envs import ENVS, canonical_name
+
+        try:
+            canonical_name(self.env)
+        except ValueError:
+            raise ConfigError("--env", f"unknown env {self.env!r}; allowed: {', '.join(ENVS)}")
+        if self.credit not in CREDITS:
+            raise ConfigError(
+                "--credit", f"unknown credit {self.credit!r}; allowed: {', '.join(CREDITS)}"
+            )
+        if not _SEMIVALUE_RE.match(self.semivalue):
+            raise ConfigError(
+                "--semivalue",
+                f"unknown semivalue {self.semivalue!r}; allowed: shapley, banzhaf, loo, size-K",
+            )
+        positive = {
+            "--num-envs": self.num_envs,
+            "--rollout-length": self.rollout_length,
+            "--total-steps": self.total_steps,
+            "--seeds": self.seeds,
+            "--iterations-per-chunk": self.iterations_per_chunk,
+            "--ppo-epochs": self.ppo_epochs,
+            "--num-minibatches": self.num_minibatches,
+            "--critic-epochs": self.critic_epochs,
+            "--model-epochs": self.model_epochs,
+            "--model-minibatch-size": self.model_minibatch_size,
+            "--episode-length": self.episode_length,
+            "--solver-iterations": self.solver_iterations,
+            "--ls-iterations": self.ls_iterations,
+            "--checkpoint-every": self.checkpoint_every,
+            "--keep-checkpoints": self.keep_checkpoints,
+        }
+        for flag, v in positive.items():
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ConfigError(flag, f"must be a positive integer, got {v!r}")
+        if not isinstance(self.samples, int) or self.samples < 0:
+            raise ConfigError(
+                "--samples", f"must be 0 (exact) or a positive integer, got {self.samples!r}"
+            )
+        if self.credit_chunk < 0:
+            raise ConfigError("--credit-chunk", f"must be >= 0, got {self.credit_chunk}")
+        if self.obs_depth < 0:
+            raise ConfigError("--obs-depth", f"must be >= 0, got {self.obs_depth}")
+        batch = self.steps_per_iteration
+        if batch % self.num_minibatches:
+            raise ConfigError(
+                "--num-minibatches",
+                f"num_envs * rollout_length = {batch} is not divisible by {self.num_minibatches}",
+            )
+        if self.credit_chunk and batch % self.credit_chunk:
+            raise ConfigError(
+                "--credit-chunk",
+                f"num_envs * rollout_length = {batch} is not divisible by {self.credit_chunk}",
+            )
+        if self.model_minibatch_size > batch:
+            raise ConfigError(
+                "--model-minibatch-size",
+                f"{self.model_minibatch_size} exceeds the batch of {batch} transitions per iteration",
+            )
+        for flag, v in {"--gamma": self.gamma, "--gae-lambda": self.gae_lambda}.items():
+            if not 0.0 <= v <= 1.0:
+                raise ConfigError(flag, f"must lie in [0, 1], got {v}")
+        if not 0.0 < self.clip_eps < 1.0:
+            raise ConfigError("--clip-eps", f"must lie in (0, 1), got {self.clip_eps}")
+        for flag, v in {
+            "--actor-lr": self.actor_lr,
+            "--critic-lr": self.critic_lr,
+            "--model-lr": self.model_lr,
+            "--max-grad-norm": self.max_grad_norm,
+        }.items():
+            if not (v > 0.0 and v < float("inf")):
+                raise ConfigError(flag, f"must be a positive finite number, got {v}")
+        if self.entropy_coef < 0:
+            raise ConfigError("--entropy-coef", f"must be >= 0, got {self.entropy_coef}")
+        for flag, h in {
+            "--actor-hidden": self.actor_hidden,
+            "--critic-hidden": self.critic_hidden,
+            "--dynamics-hidden": self.dynamics_hidden,
+            "--reward-hidden": self.reward_hidden,
+            "--q-hidden": self.q_hidden,
+        }.items():
+            if not h or any((not isinstance(x, int)) or x < 1 for x in h):
+                raise ConfigError(flag, f"must be a non-empty list of positive integers, got {h!r}")
+        # Partition and semivalue size need the robot.
+        try:
+            env = self.make_env()
+        except ValueError as e:
+            raise ConfigError("--partition", str(e))
+        n = env.n_agents
+        m = _SEMIVALUE_RE.match(self.semivalue)
+        if m.group(2) is not None and not 0 <= int(m.group(2)) <= n - 1:
+            raise ConfigError(
+                "--semivalue", f"size-K needs 0 <= K <= n_agents - 1 = {n - 1} for this partition"
+            )
+        if self.samples == 0 and n > 12 and self.credit != "shared":
+            raise ConfigError(
+                "--samples", f"exact enumeration (0) of 2^{n} coalitions is too costly; use M >= 1"
+            )
+        return self
+
+    def make_env(self):
+        from mbca_jax.envs import make
+
+        return make(self.env, partition=self.partition, **self.env_options())
+
+
+def semivalue_p(semivalue: str, n: int):
+    """The size distribution p (n,) of a semivalue flag value."""
+    from mbca_jax import semivalues
+
+    m = _SEMIVALUE_RE.match(semivalue)
+    if m is None:
+        raise ConfigError("--semivalue", f"unknown semivalue {semivalue!r}")
+    if m.group(2) is not None:
+        return semivalues.weights("size", n, size=int(m.group(2)))
+    return semivalues.weights(semivalue, n)
+
+
+# -- command line ---------------------------------------------------------------------------
+class _OneLineParser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one clear line, exit status 2
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def _partition_arg(s: str):
+    s = s.strip()
+    if s.startswith("["):
+        try:
+            v = json.loads(s)
+        except json.JSONDecodeError as e:
+            raise argparse.ArgumentTypeError(f"not valid JSON ({e.msg})")
+        if not isinstance(v, list):
+            raise argparse.ArgumentTypeError("a JSON partition is a list of lists of joint names")
+        return tuple(tuple(g) if isinstance(g, list) else (g,) for g in v)
+    if ";" in s or "," in s:  # "bthigh,bshin,bfoot;fthigh,fshin,ffoot"
+        return tuple(tuple(x.strip() for x in g.split(",") if x.strip()) for g in s.split(";"))
+    return s
+
+
+def _hidden_arg(s: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in s.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}")
+
+
+_HELP = {
+    "env": "robot: halfcheetah or ant",
+    "partition": "agents: a preset (halfcheetah 6x1|2x3, ant 8x1|4x2|2x4), or joint names "
+    'per agent as \'a,b;c,d\' or JSON [["a","b"],["c","d"]] (default: one agent per joint)',
+    "obs_depth": "an agent observes the qpos of joints within this many hops in the kinematic tree",
+    "root_obs": "give every agent the root's state (height, orientation, velocities)",
+    "contact_forces": "add each agent's bodies' external contact forces to its observation",
+    "episode_length": "steps before an episode is truncated",
+    "solver_iterations": "MJX Newton solver iterations (see README, Physics settings)",
+    "ls_iterations": "MJX line-search iterations",
+    "credit": "model: semivalues of a learned one-step model (MB-*); q: semivalues of a Q critic "
+    "(Q-Shapley); shared: one GAE advantage for all agents (MAPPO)",
+    "semivalue": "shapley | banzhaf | loo | size-K (all weight on coalitions of size K)",
+    "samples": "coalitions sampled per agent and state; 0 = exact (all 2^n coalitions)",
+    "credit_chunk": "evaluate coalition values this many states at a time (0 = all; bounds memory)",
+    "seeds": "independent seeds trained together (vmapped) in one program",
+    "seed": "base random seed",
+    "num_envs": "parallel environments per seed",
+    "rollout_length": "env steps collected per environment per iteration",
+    "total_steps": "env steps per seed to train for (rounded up to whole chunks)",
+    "iterations_per_chunk": "iterations per jitted lax.scan chunk; one log line and checkpoint per chunk",
+    "gamma": "discount factor",
+    "gae_lambda": "GAE lambda (MAPPO advantages and critic targets)",
+    "clip_eps": "PPO clipping epsilon",
+    "ppo_epochs": "PPO epochs over each iteration's data",
+    "num_minibatches": "PPO and critic minibatches per epoch",
+    "entropy_coef": "entropy bonus coefficient",
+    "actor_lr": "actor Adam learning rate (paper: 3e-4)",
+    "critic_lr": "critic Adam learning rate (paper: 1e-3)",
+    "critic_epochs": "critic regression epochs per iteration",
+    "max_grad_norm": "global gradient-norm clip of actor and critic updates",
+    "init_log_std": "initial log standard deviation of the Gaussian policies",
+    "fixed_std": "keep the policies' standard deviation fixed at exp(init_log_std)",
+    "obs_norm": "normalise observations with running mean/variance",
+    "adv_norm": "normalise each agent's advantages (zero mean, unit std) per iteration",
+    "model_lr": "dynamics/reward/Q model Adam learning rate (paper: 1e-3)",
+    "model_epochs": "model fitting epochs per iteration",
+    "model_minibatch_size": "model fitting minibatch size (paper: 64)",
+    "actor_hidden": "actor hidden layer sizes, comma-separated (paper: 32,32,32)",
+    "critic_hidden": "critic hidden layer sizes (paper: 32,32,32)",
+    "dynamics_hidden": "dynamics model hidden sizes (paper: 128,128,128,128)",
+    "reward_hidden": "reward model hidden sizes (paper: 128,128,128)",
+    "q_hidden": "Q critic hidden sizes",
+    "out": "output directory (config.json, metrics.jsonl, checkpoints/, actors.msgpack); "
+    "default runs/<env>-<credit>-<semivalue>-<time>",
+    "checkpoint_every": "chunks between checkpoints",
+    "keep_checkpoints": "checkpoints kept on disk",
+}
+
+
+def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentParser:
+    p = _OneLineParser(
+        prog=prog,
+        description="Train decentralised actors on a multi-agent MJX robot with model-based "
+        "semivalue credit assignment (MB-Shapley/Banzhaf/Loo), Q-Shapley or MAPPO.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    defaults = TrainConfig()
+    for f in dataclasses.fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        d = getattr(defaults, f.name)
+        kw: dict[str, Any] = {"help": _HELP.get(f.name, f.name), "dest": f.name, "default": None}
+        if isinstance(d, bool):
+            kw["action"] = argparse.BooleanOptionalAction
+            kw["help"] += f" (default: {d})"
+        elif f.name == "partition":
+            kw["type"] = _partition_arg
+        elif isinstance(d, tuple):
+            kw["type"] = _hidden_arg
+            kw["help"] += f" (default: {','.join(map(str, d))})"
+        elif isinstance(d, int):
+            kw["type"] = int
+            kw["help"] += f" (default: {d})"
+        elif isinstance(d, float):
+            kw["type"] = float
+            kw["help"] += f" (default: {d})"
+        else:
+            kw["help"] += f" (default: {d})"
+        p.add_argument(flag, **kw)
+    p.add_argument(
+        "--resume",
+        default=None,
+        metavar="OUT",
+        help="continue the run in OUT from its last checkpoint (its config.json is used; "
+        "--total-steps may extend it)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    return p
+
+
+def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, argparse.Namespace]:
+    """Parses flags into a validated TrainConfig (exits with status 2 on a bad value)."""
+    parser = build_parser()
+    ns = parser.parse_args(argv)
+    given = {
+        f.name: getattr(ns, f.name)
+        for f in dataclasses.fields(TrainConfig)
+        if getattr(ns, f.name) is not None
+    }
+    try:
+        cfg = TrainConfig(**given).validate()
+    except ConfigError as e:
+        parser.error(str(e))
+    return cfg, ns
