@@ -136,7 +136,9 @@ class TrainConfig:
         try:
             canonical_name(self.env)
         except ValueError:
-            raise ConfigError("--env", f"unknown env {self.env!r}; allowed: {', '.join(ENVS)}")
+            raise ConfigError(
+                "--env", f"unknown env {self.env!r}; allowed: {', '.join(ENVS)}"
+            ) from None
         if self.credit not in CREDITS:
             raise ConfigError(
                 "--credit", f"unknown credit {self.credit!r}; allowed: {', '.join(CREDITS)}"
@@ -218,7 +220,7 @@ class TrainConfig:
         try:
             env = self.make_env()
         except ValueError as e:
-            raise ConfigError("--partition", str(e))
+            raise ConfigError("--partition", str(e)) from None
         n = env.n_agents
         m = _SEMIVALUE_RE.match(self.semivalue)
         if m.group(2) is not None and not 0 <= int(m.group(2)) <= n - 1:
@@ -262,7 +264,7 @@ def _partition_arg(s: str):
         try:
             v = json.loads(s)
         except json.JSONDecodeError as e:
-            raise argparse.ArgumentTypeError(f"not valid JSON ({e.msg})")
+            raise argparse.ArgumentTypeError(f"not valid JSON ({e.msg})") from None
         if not isinstance(v, list):
             raise argparse.ArgumentTypeError("a JSON partition is a list of lists of joint names")
         return tuple(tuple(g) if isinstance(g, list) else (g,) for g in v)
@@ -275,7 +277,7 @@ def _hidden_arg(s: str) -> tuple[int, ...]:
     try:
         return tuple(int(x) for x in s.split(",") if x.strip())
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}")
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
 
 
 _HELP = {

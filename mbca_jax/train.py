@@ -582,7 +582,8 @@ def run(
             say(
                 f"[{c + 1}/{cfg.num_chunks}] steps {rec['env_steps']:,}  return "
                 + (f"{ret:8.1f}" if ret is not None else "     n/a")
-                + f"  |a| {rec['mean_abs_action']:.3f}  critic {rec['critic_loss']:.3g}"
+                + f"  reward/step {rec['mean_reward']:.3f}  |a| {rec['mean_abs_action']:.3f}"
+                f"  critic {rec['critic_loss']:.3g}"
                 f"  {rec['steps_per_sec']:,.0f} steps/s  ETA {_fmt_eta(eta)}"
             )
             if stop.signal:
