@@ -26,7 +26,6 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
-import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -34,10 +33,10 @@ import optax
 from flax import struct
 
 from mbca_jax import credit as credit_lib
-from mbca_jax.checkpoint import Checkpointer
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
 from mbca_jax import ppo
+from mbca_jax.checkpoint import Checkpointer
 from mbca_jax.config import ConfigError, TrainConfig, parse_args, semivalue_p
 from mbca_jax.envs import EnvState, MultiAgentEnv
 
