@@ -216,11 +216,18 @@ class TrainConfig:
         }.items():
             if not h or any((not isinstance(x, int)) or x < 1 for x in h):
                 raise ConfigError(flag, f"must be a non-empty list of positive integers, got {h!r}")
-        # Partition and semivalue size need the robot.
+        # Partition and semivalue size need the robot. MuJoCo's compiler warnings (e.g. on
+        # Brax's half_cheetah.xml) are held back here so a bad value gives one stderr line.
+        import mujoco
+
+        old_warning = mujoco.get_mju_user_warning()
+        mujoco.set_mju_user_warning(lambda msg: None)
         try:
             env = self.make_env()
         except ValueError as e:
             raise ConfigError("--partition", str(e)) from None
+        finally:
+            mujoco.set_mju_user_warning(old_warning)
         n = env.n_agents
         m = _SEMIVALUE_RE.match(self.semivalue)
         if m.group(2) is not None and not 0 <= int(m.group(2)) <= n - 1:

@@ -62,6 +62,7 @@ class TrainState:
     delta_stats: norm.RunningStats  # s' - s (S,)
     reward_stats: norm.RunningStats  # r ()
     env: EnvState  # (E,) batched environments
+    full_episode: Array  # (E,) bool: the env's current episode started at a reset (not staggered)
     key: Array
     iteration: Array  # () int32
 
@@ -80,6 +81,7 @@ class Batch(NamedTuple):
     truncated: Array  # (T, E)
     done: Array  # (T, E)
     episode_return: Array  # (T, E) return of the finished episode where done
+    full_episode: Array  # (T, E) bool: that episode ran its whole course (counts in statistics)
 
 
 class Trainer(NamedTuple):
@@ -136,9 +138,16 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             target=nets.Normalizer(target.mean, std(target)),
         )
 
+    def stagger(env_state: EnvState, key: Array) -> EnvState:
+        """Start every env at a random point of its time limit, so episodes end at all times
+        (not all E together). Each env's first, shortened episode is left out of the return
+        statistics (TrainState.full_episode)."""
+        offset = jax.random.randint(key, (e,), 0, cfg.episode_length, dtype=jnp.int32)
+        return env_state.replace(step_count=offset)
+
     # -- init ------------------------------------------------------------------------------
     def init(key: Array) -> TrainState:
-        k_actor, k_critic, k_model, k_env, key = jax.random.split(key, 5)
+        k_actor, k_critic, k_model, k_env, k_stagger, key = jax.random.split(key, 6)
         actor = nets.actor_init(
             k_actor, n, o, a_dim, cfg.actor_hidden, init_log_std=cfg.init_log_std
         )
@@ -164,16 +173,18 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             state_stats=norm.init_stats((s_dim,)),
             delta_stats=norm.init_stats((s_dim,)),
             reward_stats=norm.init_stats(()),
-            env=v_reset(jax.random.split(k_env, e)),
+            env=stagger(v_reset(jax.random.split(k_env, e)), k_stagger),
+            full_episode=jnp.zeros((e,), bool),
             key=key,
             iteration=jnp.zeros((), jnp.int32),
         )
 
     # -- collect (Alg. 1 line 4) ------------------------------------------------------------
-    def collect(ts: TrainState, key: Array) -> tuple[EnvState, Batch]:
+    def collect(ts: TrainState, key: Array) -> tuple[tuple[EnvState, Array], Batch]:
         log_std = nets.actor_log_std(ts.actor, cfg.fixed_std)
 
-        def step(env_state: EnvState, k: Array):
+        def step(carry: tuple[EnvState, Array], k: Array):
+            env_state, full = carry
             obs = norm.normalize(ts.obs_stats, env_state.obs) if cfg.obs_norm else env_state.obs
             mean = nets.actor_apply(ts.actor, obs)
             action = mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape)
@@ -191,10 +202,11 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
                 truncated=new.truncated,
                 done=new.done,
                 episode_return=new.episode_return,
+                full_episode=full,
             )
-            return new, tr
+            return (new, full | new.done), tr
 
-        return jax.lax.scan(step, ts.env, jax.random.split(key, t_len))
+        return jax.lax.scan(step, (ts.env, ts.full_episode), jax.random.split(key, t_len))
 
     # -- model fit (Alg. 1 lines 5-7) ----------------------------------------------------------
     def fit_model(ts: TrainState, key: Array, s, a, delta, r, returns) -> tuple[TrainState, dict]:
@@ -241,8 +253,8 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
     # -- one iteration ----------------------------------------------------------------------
     def iteration(ts: TrainState) -> tuple[TrainState, dict]:
         key, k_collect, k_model, k_credit, k_ppo, k_critic = jax.random.split(ts.key, 6)
-        env_state, batch = collect(ts, k_collect)
-        ts = ts.replace(env=env_state, key=key)
+        (env_state, full_episode), batch = collect(ts, k_collect)
+        ts = ts.replace(env=env_state, full_episode=full_episode, key=key)
 
         s, s_next = _flat(batch.state), _flat(batch.next_state)
         a_env = jnp.clip(_flat(batch.action), -1.0, 1.0) * act_mask  # what the env applied
@@ -346,7 +358,7 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             iteration=ts.iteration + 1,
         )
 
-        done = batch.done.astype(jnp.float32)
+        done = (batch.done & batch.full_episode).astype(jnp.float32)
         a_real = jnp.abs(jnp.clip(batch.action, -1.0, 1.0)) * act_mask
         metrics = {
             "episode_return_sum": jnp.sum(batch.episode_return * done),
@@ -379,7 +391,9 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
         env=env,
         init=init,
         iteration=iteration,
-        chunk=jax.jit(jax.vmap(chunk), donate_argnums=0),
+        # No buffer donation: run() must still hold the last good state when a chunk comes
+        # back non-finite (a donated input is deleted, on CPU too).
+        chunk=jax.jit(jax.vmap(chunk)),
         init_seeds=jax.jit(init_seeds),
     )
 

@@ -192,7 +192,7 @@ class MultiAgentEnv:
 
         data, _ = jax.lax.scan(physics, data0, None, length=self.n_frames)
         x_velocity = (data.qpos[lay.x_qpos] - data0.qpos[lay.x_qpos]) / self.dt
-        a_real = jnp.clip(actions, -1.0, 1.0) * self._act_mask
+        a_real = jnp.where(self._act_mask > 0, jnp.clip(actions, -1.0, 1.0), 0.0)
         ctrl_cost = t.ctrl_cost_weight * jnp.sum(jnp.square(a_real))
         finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
         healthy = finite

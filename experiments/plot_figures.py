@@ -1,0 +1,125 @@
+"""Plots and tables of the paper's figures from experiments/run_figure.py outputs.
+
+    python experiments/plot_figures.py experiments/results/overall_*.json
+
+For every input file (one figure on one robot): a PNG of episode return against env steps
+(mean ± std over seeds), for the overall figure also mean |action| (paper figure 2); appends
+records to experiments/results/summary.json and prints a markdown table (final return, AUC).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def seed_curves(metrics: list[dict], key: str = "episode_return_per_seed"):
+    """env_steps (P,), values (P, S) with NaN where a seed finished no episode."""
+    steps = np.array([m["env_steps"] for m in metrics], dtype=float)
+    vals = np.array([[np.nan if v is None else v for v in m[key]] for m in metrics], dtype=float)
+    return steps, vals
+
+
+def smooth_ffill(vals: np.ndarray) -> np.ndarray:
+    """Carry the last finished-episode value forward over chunks with none."""
+    out = vals.copy()
+    for j in range(out.shape[1]):
+        last = np.nan
+        for i in range(out.shape[0]):
+            if np.isnan(out[i, j]):
+                out[i, j] = last
+            else:
+                last = out[i, j]
+    return out
+
+
+def summarise(run: dict, figure: str, env: str, card: str) -> dict:
+    steps, vals = seed_curves(run["metrics"])
+    vals = smooth_ffill(vals)
+    tail = max(1, len(steps) // 10)  # final return: mean over the last 10% of log points
+    final = np.nanmean(vals[-tail:], axis=0)
+    auc = np.nanmean(vals, axis=0)  # area under the curve / steps = mean return over training
+    cfg = run["config"]
+    abs_a = [m["mean_abs_action"] for m in run["metrics"]]
+    return {
+        "figure": figure,
+        "env": env,
+        "partition": cfg["partition"] or ("6x1" if env == "halfcheetah" else "8x1"),
+        "method": run["label"],
+        "credit": cfg["credit"],
+        "semivalue": None if cfg["credit"] == "shared" else cfg["semivalue"],
+        "samples": None if cfg["credit"] == "shared" else cfg["samples"],
+        "seeds": cfg["seeds"],
+        "env_steps": int(steps[-1]),
+        "final_return_mean": float(np.nanmean(final)),
+        "final_return_std": float(np.nanstd(final)),
+        "auc_mean": float(np.nanmean(auc)),
+        "mean_abs_action": float(np.mean(abs_a[-tail:])),
+        "steps_per_sec": float(np.median([m["steps_per_sec"] for m in run["metrics"]])),
+        "card": card,
+    }
+
+
+def plot(result: dict, path: str) -> None:
+    figure = result["figure"]
+    ncols = 2 if figure == "overall" else 1
+    fig, axes = plt.subplots(1, ncols, figsize=(6 * ncols, 4), squeeze=False)
+    for run in result["runs"]:
+        steps, vals = seed_curves(run["metrics"])
+        vals = smooth_ffill(vals)
+        mu, sd = np.nanmean(vals, axis=1), np.nanstd(vals, axis=1)
+        (line,) = axes[0, 0].plot(steps, mu, label=run["label"])
+        axes[0, 0].fill_between(steps, mu - sd, mu + sd, color=line.get_color(), alpha=0.2)
+        if ncols == 2:
+            a = [m["mean_abs_action"] for m in run["metrics"]]
+            axes[0, 1].plot(steps, a, label=run["label"])
+    axes[0, 0].set(xlabel="env steps", ylabel="episode return", title=f"{result['env']}: {figure}")
+    axes[0, 0].legend(fontsize=8)
+    if ncols == 2:
+        axes[0, 1].set(xlabel="env steps", ylabel="mean |action|", title="average actions")
+    fig.suptitle(f"mean ± std over seeds, {result.get('card', '')}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("results", nargs="+")
+    ap.add_argument("--summary", default="experiments/results/summary.json")
+    args = ap.parse_args()
+    summary = json.load(open(args.summary)) if os.path.exists(args.summary) else []
+    for path in args.results:
+        result = json.load(open(path))
+        png = os.path.splitext(path)[0] + ".png"
+        plot(result, png)
+        rows = [
+            summarise(r, result["figure"], result["env"], result.get("card", ""))
+            for r in result["runs"]
+        ]
+        keyf = lambda r: (r["figure"], r["env"], r["method"])
+        new = {keyf(r) for r in rows}
+        summary = [r for r in summary if keyf(r) not in new] + rows
+        print(f"\n{png}\n")
+        print("| method | seeds | env steps | final return | AUC (mean return) | mean abs action |")
+        print("|---|---|---|---|---|---|")
+        for r in rows:
+            print(
+                f"| {r['method']} | {r['seeds']} | {r['env_steps']:,} | {r['final_return_mean']:.1f} ± "
+                f"{r['final_return_std']:.1f} | {r['auc_mean']:.1f} | {r['mean_abs_action']:.3f} |"
+            )
+    with open(args.summary, "w") as f:
+        json.dump(summary, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

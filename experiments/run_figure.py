@@ -1,0 +1,115 @@
+"""Run one paper figure's methods on one robot (seeds vmapped in one program per method) and
+collect every run's metrics into ONE JSON file (easy to bring back from a GPU machine).
+
+    python experiments/run_figure.py --figure overall --env halfcheetah --seeds 5 \
+        --total-steps 10000000 --out experiments/results/overall_halfcheetah.json
+
+Figures (paper §5): overall (MB-Shapley, MB-Banzhaf, MB-Loo, Q-Shapley, MAPPO; its mean |a|
+is figure 2), sizes (p_c = 1_{c=x} for each x, Shapley, Banzhaf), samples (MB-Shapley and
+MB-Banzhaf with M = 1, 3, 5 and exact). Plot with experiments/plot_figures.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import shutil
+import tempfile
+import time
+
+import jax
+
+from mbca_jax.config import TrainConfig
+from mbca_jax.train import run
+
+METHODS = {
+    "MB-Shapley": {"credit": "model", "semivalue": "shapley"},
+    "MB-Banzhaf": {"credit": "model", "semivalue": "banzhaf"},
+    "MB-Loo": {"credit": "model", "semivalue": "loo"},
+    "Q-Shapley": {"credit": "q", "semivalue": "shapley"},
+    "MAPPO": {"credit": "shared"},
+}
+
+
+def figure_methods(figure: str, n_agents: int) -> dict[str, dict]:
+    if figure == "overall":
+        return METHODS
+    if figure == "sizes":
+        out = {f"1(c={k})": {"credit": "model", "semivalue": f"size-{k}"} for k in range(n_agents)}
+        return {**out, "MB-Shapley": METHODS["MB-Shapley"], "MB-Banzhaf": METHODS["MB-Banzhaf"]}
+    if figure == "samples":
+        return {
+            f"{name} M={'exact' if m == 0 else m}": {**METHODS[name], "samples": m}
+            for name in ("MB-Shapley", "MB-Banzhaf")
+            for m in (1, 3, 5, 0)
+        }
+    raise SystemExit(f"unknown figure {figure!r}; allowed: overall, sizes, samples")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--figure", default="overall")
+    ap.add_argument("--env", default="halfcheetah")
+    ap.add_argument(
+        "--methods", default=None, help="comma-separated subset of the figure's methods"
+    )
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--total-steps", type=int, default=10_000_000)
+    ap.add_argument("--num-envs", type=int, default=4096)
+    ap.add_argument("--rollout-length", type=int, default=16)
+    ap.add_argument("--iterations-per-chunk", type=int, default=10)
+    ap.add_argument("--model-minibatch-size", type=int, default=2048)
+    ap.add_argument(
+        "--set", action="append", default=[], help="extra TrainConfig field=value (JSON value)"
+    )
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args()
+    base = TrainConfig(
+        env=args.env,
+        seeds=args.seeds,
+        total_steps=args.total_steps,
+        num_envs=args.num_envs,
+        rollout_length=args.rollout_length,
+        iterations_per_chunk=args.iterations_per_chunk,
+        model_minibatch_size=args.model_minibatch_size,
+    )
+    extra = {}
+    for kv in args.set:
+        k, v = kv.split("=", 1)
+        extra[k] = json.loads(v)
+    base = dataclasses.replace(base, **extra)
+    methods = figure_methods(args.figure, base.make_env().n_agents)
+    if args.methods:
+        methods = {k: methods[k] for k in args.methods.split(",")}
+    results = json.load(open(args.out)) if os.path.exists(args.out) else {"runs": []}
+    results.update(figure=args.figure, env=args.env, card=jax.devices()[0].device_kind)
+    for label, fields in methods.items():
+        cfg = dataclasses.replace(base, **fields).validate()
+        tmp = tempfile.mkdtemp()
+        t = time.time()
+        res = run(cfg, os.path.join(tmp, "run"), quiet=False)
+        with open(os.path.join(tmp, "run", "metrics.jsonl")) as f:
+            records = [json.loads(ln) for ln in f if ln.strip()]
+        shutil.rmtree(tmp, ignore_errors=True)
+        results["runs"] = [r for r in results["runs"] if r["label"] != label]
+        results["runs"].append(
+            {
+                "label": label,
+                "config": cfg.to_json(),
+                "status": res["status"],
+                "compile_s": res["compile_s"],
+                "wall_s": time.time() - t,
+                "metrics": records,
+            }
+        )
+        with open(args.out, "w") as f:
+            json.dump(results, f)
+        print(f"== {label}: {res['status']} in {time.time() - t:.0f} s", flush=True)
+
+
+if __name__ == "__main__":
+    main()
