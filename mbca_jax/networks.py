@@ -48,10 +48,36 @@ def _activation(name: str | None) -> Callable[[Array], Array]:
     return ACTIVATIONS[name]
 
 
+def orthogonal_init(scale: float = 1.0, iterations: int = 60) -> nn.initializers.Initializer:
+    """Orthogonal (Haar) initialiser without LAPACK: the polar factor of a Gaussian matrix by
+    Newton-Schulz iteration (matmuls only).
+
+    Why not `nn.initializers.orthogonal`: its batched QR runs LAPACK through XLA CPU's
+    ParallelBatchMap, and two of those at once (e.g. the layers of vmapped actors initialised
+    in one jitted call) deadlocked a 2-core CPU machine: both pool threads waited for sub-tasks
+    queued behind each other. The polar factor of a Gaussian matrix is Haar-distributed on the
+    Stiefel manifold, like QR's Q.
+    """
+
+    def init(key: Array, shape: Sequence[int], dtype: Any = jnp.float32) -> Array:
+        rows, cols = int(math.prod(shape[:-1])), int(shape[-1])
+        g = jax.random.normal(key, (max(rows, cols), min(rows, cols)), jnp.float32)
+        x = g / (jnp.linalg.norm(g) + 1e-12)  # all singular values in (0, 1]
+
+        def step(x, _):  # X <- 1.5 X - 0.5 X X^T X, converges to the polar factor
+            return 1.5 * x - 0.5 * x @ (x.T @ x), None
+
+        x, _ = jax.lax.scan(step, x, None, length=iterations)
+        q = x if rows >= cols else x.T
+        return (scale * q).reshape(shape).astype(dtype)
+
+    return init
+
+
 def _kernel_init(kind: str, scale: float) -> nn.initializers.Initializer:
     """`scale` is a gain (std multiplier): orthogonal(scale) or lecun_normal scaled by `scale`."""
     if kind == "orthogonal":
-        return nn.initializers.orthogonal(scale)
+        return orthogonal_init(scale)
     if kind == "lecun":
         return nn.initializers.variance_scaling(scale**2, "fan_in", "truncated_normal")
     raise ValueError(f"unknown kernel init {kind!r}; expected 'orthogonal' or 'lecun'")

@@ -93,6 +93,19 @@ class Trainer(NamedTuple):
     iteration: Callable[[TrainState], tuple[TrainState, dict]]  # one seed, one iteration
     chunk: Callable[[TrainState], tuple[TrainState, dict]]  # vmapped seeds, scanned iterations
     init_seeds: Callable[[Array], TrainState]  # key -> TrainState with a leading seed axis
+    phases: dict[str, Callable]  # the iteration's phases, one seed each (for profiling)
+
+
+class Derived(NamedTuple):
+    """Flattened (B = T*E) training data derived from a Batch."""
+
+    s: Array  # (B, S) states
+    a_env: Array  # (B, N, A) actions as applied (clipped, padding zeroed)
+    delta: Array  # (B, S) s' - s
+    r: Array  # (B,) rewards
+    ret: Array  # (B,) λ-returns (critic and Q targets)
+    gae_adv: Array  # (B,) GAE advantages (MAPPO)
+    not_terminal: Array  # (B,) 1 - terminated
 
 
 def _finite(tree: Any) -> Array:
@@ -250,12 +263,9 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
         q = lambda s, a: nets.q_apply(ts.model["q"], s, a, None)
         return lambda s, a, nt, masks: credit_lib.q_coalition_values(q, s, a, masks)
 
-    # -- one iteration ----------------------------------------------------------------------
-    def iteration(ts: TrainState) -> tuple[TrainState, dict]:
-        key, k_collect, k_model, k_credit, k_ppo, k_critic = jax.random.split(ts.key, 6)
-        (env_state, full_episode), batch = collect(ts, k_collect)
-        ts = ts.replace(env=env_state, full_episode=full_episode, key=key)
-
+    # -- the phases of one iteration --------------------------------------------------------
+    def prepare(ts: TrainState, batch: Batch) -> tuple[TrainState, Derived]:
+        """Flattened transitions, normaliser updates, V, GAE and λ-returns (Alg. 1 line 4)."""
         s, s_next = _flat(batch.state), _flat(batch.next_state)
         a_env = jnp.clip(_flat(batch.action), -1.0, 1.0) * act_mask  # what the env applied
         delta = s_next - s
@@ -267,7 +277,6 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             delta_stats=norm.update_stats(ts.delta_stats, delta, axes=(0,)),
             reward_stats=norm.update_stats(ts.reward_stats, r, axes=(0,)),
         )
-
         values = value(ts, ts.critic, batch.state)  # (T, E)
         next_values = value(ts, ts.critic, batch.next_state)
         gae_adv, returns = ppo.gae(
@@ -279,22 +288,47 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             cfg.gamma,
             cfg.gae_lambda,
         )
-        ret = _flat(returns)
+        d = Derived(
+            s=s,
+            a_env=a_env,
+            delta=delta,
+            r=r,
+            ret=_flat(returns),
+            gae_adv=_flat(gae_adv),
+            not_terminal=1.0 - _flat(batch.terminated).astype(jnp.float32),
+        )
+        return ts, d
 
-        ts, model_info = fit_model(ts, k_model, s, a_env, delta, r, ret)
+    def fit(ts: TrainState, key: Array, d: Derived) -> tuple[TrainState, dict]:
+        """Model fit (f_s, f_r or Q; Alg. 1 lines 5-7)."""
+        return fit_model(ts, key, d.s, d.a_env, d.delta, d.r, d.ret)
 
+    def credit(ts: TrainState, key: Array, d: Derived) -> tuple[Array, Array]:
+        """Per-agent advantages (B, N) (Alg. 1 lines 8-13) and their mean |.| before
+        normalisation."""
         if cfg.credit == "shared":
-            adv = jnp.broadcast_to(_flat(gae_adv)[:, None], (b, n))
+            adv = jnp.broadcast_to(d.gae_adv[:, None], (b, n))
         else:
-            not_term = 1.0 - _flat(batch.terminated).astype(jnp.float32)
             adv = credit_lib.semivalue_credit(
-                coalition_values(ts), k_credit, s, a_env, not_term, p, cfg.samples, cfg.credit_chunk
+                coalition_values(ts),
+                key,
+                d.s,
+                d.a_env,
+                d.not_terminal,
+                p,
+                cfg.samples,
+                cfg.credit_chunk,
             )
         credit_abs = jnp.mean(jnp.abs(adv))
         if cfg.adv_norm:
             adv = ppo.normalize_advantages(adv, axis=0)
+        return adv, credit_abs
 
-        # PPO-clip update of every actor with its own credit (Alg. 1 lines 14-16).
+    def update_actors(
+        ts: TrainState, key: Array, batch: Batch, adv: Array
+    ) -> tuple[TrainState, dict]:
+        """PPO-clip update of every actor with its own credit (Alg. 1 lines 14-16)."""
+
         def actor_update(carry, mb):
             params, opt = carry
 
@@ -322,16 +356,19 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             "logp": _flat(batch.log_prob),
             "adv": adv,
         }
-        (actor, actor_opt), actor_info = ppo.minibatch_epochs(
-            k_ppo,
+        (actor, actor_opt), info = ppo.minibatch_epochs(
+            key,
             ppo_data,
             cfg.ppo_epochs,
             cfg.num_minibatches,
             actor_update,
             (ts.actor, ts.actor_opt),
         )
+        return ts.replace(actor=actor, actor_opt=actor_opt), info
 
-        # Critic regression on returns (Alg. 1 lines 17-18).
+    def update_critic(ts: TrainState, key: Array, d: Derived) -> tuple[TrainState, dict]:
+        """Critic regression on λ-returns (Alg. 1 lines 17-18)."""
+
         def critic_update(carry, mb):
             params, opt = carry
             loss, g = jax.value_and_grad(
@@ -340,21 +377,28 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             upd, opt = critic_tx.update(g, opt, params)
             return (optax.apply_updates(params, upd), opt), {"critic_loss": loss}
 
-        (critic, critic_opt), critic_info = ppo.minibatch_epochs(
-            k_critic,
-            {"s": s, "ret": ret},
+        (critic, critic_opt), info = ppo.minibatch_epochs(
+            key,
+            {"s": d.s, "ret": d.ret},
             cfg.critic_epochs,
             cfg.num_minibatches,
             critic_update,
             (ts.critic, ts.critic_opt),
         )
-        obs_stats = norm.update_stats(ts.obs_stats, _flat(batch.raw_obs), axes=(0,))
+        return ts.replace(critic=critic, critic_opt=critic_opt), info
+
+    # -- one iteration ----------------------------------------------------------------------
+    def iteration(ts: TrainState) -> tuple[TrainState, dict]:
+        key, k_collect, k_model, k_credit, k_ppo, k_critic = jax.random.split(ts.key, 6)
+        (env_state, full_episode), batch = collect(ts, k_collect)
+        ts = ts.replace(env=env_state, full_episode=full_episode, key=key)
+        ts, d = prepare(ts, batch)
+        ts, model_info = fit(ts, k_model, d)
+        adv, credit_abs = credit(ts, k_credit, d)
+        ts, actor_info = update_actors(ts, k_ppo, batch, adv)
+        ts, critic_info = update_critic(ts, k_critic, d)
         ts = ts.replace(
-            actor=actor,
-            actor_opt=actor_opt,
-            critic=critic,
-            critic_opt=critic_opt,
-            obs_stats=obs_stats,
+            obs_stats=norm.update_stats(ts.obs_stats, _flat(batch.raw_obs), axes=(0,)),
             iteration=ts.iteration + 1,
         )
 
@@ -395,6 +439,14 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
         # back non-finite (a donated input is deleted, on CPU too).
         chunk=jax.jit(jax.vmap(chunk)),
         init_seeds=jax.jit(init_seeds),
+        phases={
+            "collect": collect,
+            "prepare": prepare,
+            "model fit": fit,
+            "credit": credit,
+            "actor": update_actors,
+            "critic": update_critic,
+        },
     )
 
 

@@ -1,6 +1,7 @@
 """Tests for mbca_jax.networks: stacked actors, critic, dynamics/reward/Q models."""
 
 import functools
+import re
 
 import jax
 import jax.numpy as jnp
@@ -205,3 +206,16 @@ def test_mlp_options():
     p = jax.eval_shape(lambda k: nets.critic_init(k, S, hidden=(16, 8)), jax.random.key(0))
     assert nets.mlp_layer_sizes(p) == ((16, 8), 1)
     assert jax.eval_shape(nets.critic_apply, p, jnp.zeros((3, S))).shape == (3,)
+
+
+def test_orthogonal_init_is_orthogonal_without_lapack():
+    """W^T W = I (or W W^T = I for wide matrices), with the gain applied; the jaxpr has no
+    LAPACK call (the QR-based initialiser deadlocked XLA CPU on 2 cores)."""
+    from mbca_jax.networks import orthogonal_init
+
+    for shape in [(32, 32), (17, 32), (145, 128), (128, 6)]:
+        w = orthogonal_init(2.0)(jax.random.PRNGKey(3), shape)
+        gram = w.T @ w if shape[0] >= shape[1] else w @ w.T
+        np.testing.assert_allclose(gram, 4.0 * np.eye(gram.shape[0]), atol=1e-5)
+    jaxpr = str(jax.make_jaxpr(lambda k: orthogonal_init()(k, (8, 8)))(jax.random.PRNGKey(0)))
+    assert not re.search(r"\bqr\b|geqrf|householder|\beigh\b|\bsvd\b", jaxpr)

@@ -1,0 +1,606 @@
+"""Spec of `mbca_jax.envs`: physics against MuJoCo C, the agent <-> joint mapping, layouts,
+errors, compilation and episode bookkeeping.
+
+Compiling an MJX step takes ~7-18 s on a CPU, so compiled functions are shared: one
+`Robot` per robot (default env, its jitted reset, one jitted vmapped step and one rollout),
+and one jitted step per extra env configuration (`_stepper`). Every step function is only ever
+called on a batch of exactly `B` envs (`_run` pads smaller batches), so each compiles once.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from mbca_jax.envs import PARTITIONS, SOLVER_DEFAULTS, load_model, make
+
+# The tests run tiny batches, so compile time is all that matters: LLVM without optimization
+# compiles an MJX step in half the time (~7 s instead of ~14 s on this CPU). Same HLO, same
+# semantics; only the machine code is slower.
+_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
+
+ROBOTS = ("halfcheetah", "ant")
+B = 48  # batch size of every jitted step (also the number of teacher-forced steps)
+# An uneven custom partition: agent 1 has two padded action slots. The same env also checks
+# truncation (episode_length=5), which saves one compile.
+PAD_PARTITION = (("bthigh", "bshin", "bfoot", "fthigh"), ("fshin", "ffoot"))
+PAD_EPISODE = 5
+
+
+# ----------------------------------------------------------------------------- shared pieces
+
+
+# Batches are assembled on the host with numpy (eager jnp ops on the ~100 leaves of mjx.Data
+# would compile one small program per leaf shape) and handed to jitted functions as jax arrays
+# (`_dev`), so every call of a step function sees the same argument types.
+
+
+def _tile(state, n):
+    return jax.tree.map(lambda x: np.repeat(np.asarray(x)[None], n, axis=0), state)
+
+
+def _stack(states):
+    return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *states)
+
+
+def _row(batch, i):
+    return jax.tree.map(lambda x: np.asarray(x)[i], batch)
+
+
+def _dev(tree):
+    return jax.device_put(tree)
+
+
+def _run(step, states, actions):
+    """`step` (jit(vmap(env.step))) on n <= B envs, padded to B rows by repeating the last;
+    returns the n rows as numpy."""
+    n = int(np.shape(actions)[0])
+    assert n <= B
+    pad = lambda x: np.concatenate([x, np.repeat(x[-1:], B - n, axis=0)])
+    states = jax.tree.map(lambda x: pad(np.asarray(x)), states)
+    out = step(_dev(states), _dev(pad(np.asarray(actions, np.float32))))
+    return jax.tree.map(lambda x: np.asarray(x)[:n], out)
+
+
+def _adapt(env, state):
+    """A single-env state of another env of the same robot as a fresh episode of `env` (same
+    physics, `obs` shaped for env's partition; `step` never reads the incoming obs)."""
+    zero_f, zero_i, no = np.float32(0), np.int32(0), np.bool_(False)
+    return state.replace(
+        obs=np.zeros((env.n_agents, env.obs_dim), np.float32),
+        done=no,
+        terminated=no,
+        truncated=no,
+        step_count=zero_i,
+        episode_return=zero_f,
+        episode_length=zero_i,
+    )
+
+
+class Robot:
+    """The default env of one robot and its compiled functions."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.env = env = make(name)
+        self.reset = _jit(env.reset)
+        self.step = _jit(jax.vmap(env.step))
+
+        def rollout(state, key, length=10):
+            def body(carry, _):
+                s, k = carry
+                k, sub = jax.random.split(k)
+                a = jax.random.uniform(
+                    sub, s.obs.shape[:1] + (env.n_agents, env.act_dim), minval=-1.0, maxval=1.0
+                )
+                s = jax.vmap(env.step)(s, a)
+                return (s, k), s.reward
+
+            (state, key), rewards = jax.lax.scan(body, (state, key), None, length=length)
+            return state, key, rewards
+
+        self.rollout = _jit(rollout)
+
+    @functools.cached_property
+    def settled(self):
+        """Reset, then 10 zero-action steps: the robot has landed on the floor."""
+        s = _tile(self.reset(jax.random.PRNGKey(0)), B)
+        zeros = np.zeros((B, self.env.n_agents, self.env.act_dim), np.float32)
+        for _ in range(10):
+            s = _run(self.step, s, zeros)
+        assert not bool(s.done.any())
+        return _row(s, 0)
+
+
+_ROBOTS: dict[str, Robot] = {}
+_STEPPERS: dict[tuple, tuple] = {}
+
+
+def _robot(name: str) -> Robot:
+    if name not in _ROBOTS:
+        _ROBOTS[name] = Robot(name)
+    return _ROBOTS[name]
+
+
+def _stepper(name, partition=None, **options):
+    """An env of another configuration and its jit(vmap(step)), built once per session."""
+    key = (name, partition, tuple(sorted(options.items())))
+    if key not in _STEPPERS:
+        env = make(name, partition=partition, **options)
+        _STEPPERS[key] = env, _jit(jax.vmap(env.step))
+    return _STEPPERS[key]
+
+
+@pytest.fixture(scope="module", params=ROBOTS)
+def robot(request) -> Robot:
+    return _robot(request.param)
+
+
+def _qadr(m, joint):
+    return int(m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, joint)])
+
+
+def _vadr(m, joint):
+    return int(m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, joint)])
+
+
+def _jname(m, j):
+    return mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, int(j))
+
+
+def _c_rollout(m, qpos, qvel, ctrls, n_frames):
+    """MuJoCo C: qpos, qvel, qacc_warmstart before/after each control step (T+1 rows)."""
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = qpos, qvel
+    mujoco.mj_forward(m, d)
+    out = [[d.qpos.copy(), d.qvel.copy(), d.qacc_warmstart.copy()]]
+    for u in ctrls:
+        d.ctrl[:] = u
+        for _ in range(n_frames):
+            mujoco.mj_step(m, d)
+        out.append([d.qpos.copy(), d.qvel.copy(), d.qacc_warmstart.copy()])
+    return tuple(np.array(x) for x in zip(*out, strict=True))
+
+
+# ----------------------------------------------------------------------------- physics
+
+# Seeds of the teacher-forced comparison. With ant's seed 3 the C trajectory stays healthy
+# (torso z in [0.5, 0.84]) for all 48 steps, so no row is lost to an auto-reset (seeds 0-2 leave
+# [0.2, 1.0]: Brax's ant torso has no collision geometry and can sink below the floor).
+TF_SEED = {"halfcheetah": 0, "ant": 3}
+
+
+def _teacher_forced_errors(robot: Robot, step, seed: int):
+    """From MuJoCo C's state (qpos, qvel, warm start) at each of B steps of a C rollout with
+    the XML's own solver settings, one env.step vs one C control step. Per-step max-abs errors
+    of qpos and qvel, over the steps the env did not end (an auto-reset replaces the state)."""
+    env = robot.env
+    rng = np.random.default_rng(seed)
+    acts = rng.uniform(-1, 1, (B, env.n_agents, env.act_dim)).astype(np.float32)
+    s0 = robot.reset(jax.random.PRNGKey(seed))
+    ctrls = np.asarray(jax.vmap(env.actions_to_ctrl)(jnp.asarray(acts)), np.float64)
+    q_c, v_c, w_c = _c_rollout(
+        load_model(robot.name),
+        np.asarray(s0.data.qpos, np.float64),
+        np.asarray(s0.data.qvel, np.float64),
+        ctrls,
+        env.n_frames,
+    )
+    f32 = lambda x: np.asarray(x, np.float32)
+    batch = _tile(s0, B)
+    batch = batch.replace(
+        data=batch.data.replace(
+            qpos=f32(q_c[:-1]), qvel=f32(v_c[:-1]), qacc_warmstart=f32(w_c[:-1])
+        )
+    )
+    out = _run(step, batch, acts)
+    keep = ~np.asarray(out.done)
+    err_q = np.abs(np.asarray(out.data.qpos, np.float64) - q_c[1:]).max(axis=1)
+    err_v = np.abs(np.asarray(out.data.qvel, np.float64) - v_c[1:]).max(axis=1)
+    return err_q[keep], err_v[keep]
+
+
+def test_solver_defaults():
+    # The env runs Newton with 2 iterations and 4 line-search steps; MuJoCo C's reference
+    # (load_model) keeps the XML's 4 iterations / 50 line-search steps.
+    assert SOLVER_DEFAULTS == {"solver_iterations": 2, "ls_iterations": 4}
+    for name in ROBOTS:
+        env = make(name)
+        assert (env.mj_model.opt.iterations, env.mj_model.opt.ls_iterations) == (2, 4)
+        ref = load_model(name)
+        assert (ref.opt.iterations, ref.opt.ls_iterations) == (4, 50)
+    assert make("ant", solver_iterations=3, ls_iterations=7).mj_model.opt.iterations == 3
+
+
+def test_one_step_matches_mujoco_c(robot):
+    # Measured (seeds above): median qpos / qvel error 1.4e-7 / 5.5e-6 (halfcheetah), 4.1e-7 /
+    # 1.2e-5 (ant). The tail is heavy: 12% (halfcheetah) / 19% (ant) of steps are off by more
+    # than 1e-3 in qpos (worst 0.2 / 0.05): contact onsets, where 2 Newton iterations do not
+    # converge. MuJoCo C itself with 2 iterations leaves C with 4 at exactly these steps, so
+    # this is the solver setting, not MJX. Hence the median.
+    err_q, err_v = _teacher_forced_errors(robot, robot.step, TF_SEED[robot.name])
+    assert len(err_q) == B  # no episode ended: every step is compared
+    assert np.median(err_q) < 1e-4, np.median(err_q)
+    assert np.median(err_v) < 1e-3, np.median(err_v)
+
+
+def test_one_solver_iteration_is_not_enough():
+    # Why the default is 2 iterations: with 1, Ant's one-step qvel error has median 0.42 (qpos
+    # 8e-3; the test above would fail); with 2 it is 1.2e-5. (physics_fidelity.py, from zero
+    # warm starts, measured a median of 1.16.)
+    robot = _robot("ant")
+    env1, step1 = _stepper("ant", solver_iterations=1)
+    assert env1.mj_model.opt.iterations == 1
+    _, err_v1 = _teacher_forced_errors(robot, step1, TF_SEED["ant"])
+    _, err_v2 = _teacher_forced_errors(robot, robot.step, TF_SEED["ant"])
+    assert len(err_v1) >= B // 2
+    assert np.median(err_v1) > 1e-1, np.median(err_v1)
+    assert np.median(err_v1) > 1000 * np.median(err_v2)
+
+
+def test_free_run_matches_mujoco_c(robot):
+    """10 control steps of env.step (carrying its own state: warm start, time) against MuJoCo
+    C with the same solver settings as the XML (4 iterations, 50 line-search steps)."""
+    m_c = load_model(robot.name)
+    env, step = _stepper(
+        robot.name, solver_iterations=m_c.opt.iterations, ls_iterations=m_c.opt.ls_iterations
+    )
+    n_envs, horizon = 4, 10
+    rng = np.random.default_rng(1)
+    acts = rng.uniform(-1, 1, (horizon, n_envs, env.n_agents, env.act_dim)).astype(np.float32)
+    s0 = _stack([_adapt(env, robot.reset(jax.random.PRNGKey(10 + e))) for e in range(n_envs)])
+    s, q_x = s0, []
+    for t in range(horizon):
+        s = _run(step, s, acts[t])
+        assert not bool(s.done.any())
+        q_x.append(np.asarray(s.data.qpos, np.float64))
+    q_x = np.stack(q_x, axis=1)  # (E, T, nq)
+    worst = 0.0
+    for e in range(n_envs):
+        ctrls = np.asarray(jax.vmap(env.actions_to_ctrl)(jnp.asarray(acts[:, e])), np.float64)
+        q_c, _, _ = _c_rollout(
+            m_c, np.asarray(s0.data.qpos[e]), np.asarray(s0.data.qvel[e]), ctrls, env.n_frames
+        )
+        worst = max(worst, float(np.abs(q_x[e] - q_c[1:]).max()))
+    # Measured on these 4 starts: worst 6.4e-6 (halfcheetah), 3.1e-5 (ant); on 6 other starts
+    # per robot up to 3e-4 (halfcheetah, after a contact event at step 8). 1e-3 leaves a 3x
+    # margin over the worst seen. The env's default solver (2 iterations) is not checked here:
+    # on 5 of these 8 starts it leaves C by 0.01-0.26 within 10 steps, from the first contact
+    # onset it does not converge on (see test_one_step_matches_mujoco_c).
+    assert worst < 1e-3, worst
+
+
+# ----------------------------------------------------------------------------- agent mapping
+
+MAPPING_CASES = [(n, p) for n in ROBOTS for p in PARTITIONS[n]] + [("halfcheetah", PAD_PARTITION)]
+MAPPING_IDS = [f"{n}-{p if isinstance(p, str) else 'uneven'}" for n, p in MAPPING_CASES]
+
+
+def _mapping_env(name, partition):
+    if partition == PAD_PARTITION:
+        return _stepper(name, PAD_PARTITION, episode_length=PAD_EPISODE)
+    default = {"halfcheetah": "6x1", "ant": "8x1"}[name]
+    if partition == default:
+        return _robot(name).env, _robot(name).step
+    return _stepper(name, partition)
+
+
+def test_hand_checked_mappings():
+    hc = make("halfcheetah")
+    assert hc.agent_joints == (
+        ("bthigh",),
+        ("bshin",),
+        ("bfoot",),
+        ("fthigh",),
+        ("fshin",),
+        ("ffoot",),
+    )
+    assert hc.agent_actuators == ((0,), (1,), (2,), (3,), (4,), (5,))
+    ant = make("ant")
+    # Ant's XML lists the hip_4 motor first: agent 0 (hip_1) is driven by actuator 2.
+    assert ant.agent_joints[0] == ("hip_1",)
+    assert ant.agent_actuators[0] == (2,)
+    a = np.zeros((ant.n_agents, ant.act_dim), np.float32)
+    a[0, 0] = 1.0
+    np.testing.assert_array_equal(np.asarray(ant.actions_to_ctrl(a)), np.eye(8)[2])
+
+
+@pytest.mark.parametrize("name,partition", MAPPING_CASES, ids=MAPPING_IDS)
+def test_agent_drives_and_observes_its_own_joints(name, partition):
+    """+1 on one action slot for one step (all others 0) from a settled state moves that slot's
+    own joint most; every agent observes its own joints' qpos and qvel; obs padding is 0."""
+    env, step = _mapping_env(name, partition)
+    m = env.mj_model
+    start = _adapt(env, _robot(name).settled)
+    slots = [(i, k) for i in range(env.n_agents) for k in range(len(env.agent_actuators[i]))]
+    acts = np.zeros((1 + len(slots), env.n_agents, env.act_dim), np.float32)
+    for r, (i, k) in enumerate(slots, start=1):
+        acts[r, i, k] = 1.0
+    out = _run(step, _tile(start, len(acts)), acts)
+    assert not bool(out.done.any())
+    qpos, qvel, obs = (np.asarray(x) for x in (out.data.qpos, out.data.qvel, out.obs))
+
+    actuated = sorted({int(m.actuator_trnid[u, 0]) for u in range(m.nu)})
+    adr = np.array([m.jnt_qposadr[j] for j in actuated])
+    for r, (i, k) in enumerate(slots, start=1):
+        moved = actuated[int(np.argmax(np.abs(qpos[r, adr] - qpos[0, adr])))]
+        driven = int(m.actuator_trnid[env.agent_actuators[i][k], 0])
+        assert moved == driven, (name, partition, i, k, _jname(m, moved), _jname(m, driven))
+        assert _jname(m, moved) == env.agent_joints[i][k]
+
+    for i, joints in enumerate(env.agent_joints):
+        n_own = len(joints)
+        for s, joint in enumerate(joints):
+            qa, va = _qadr(m, joint), _vadr(m, joint)
+            assert env.layout.obs_index[i, s] == qa
+            assert env.layout.obs_index[i, n_own + s] == m.nq + va
+            np.testing.assert_array_equal(obs[:, i, s], qpos[:, qa])
+            np.testing.assert_array_equal(obs[:, i, n_own + s], qvel[:, va])
+    pad = env.layout.obs_index < 0
+    assert (obs[:, pad] == 0).all()
+    if name == "halfcheetah" and partition in ("6x1", PAD_PARTITION):
+        assert pad.any()  # these layouts have padding to check
+
+
+# ----------------------------------------------------------------------------- layouts
+
+
+@pytest.mark.parametrize("name,partition", MAPPING_CASES, ids=MAPPING_IDS)
+def test_partition_covers_every_actuator_once(name, partition):
+    env = make(name, partition=partition)
+    m = env.mj_model
+    flat = [u for acts in env.agent_actuators for u in acts]
+    assert sorted(flat) == list(range(m.nu))
+    assert env.n_agents == len(env.agent_joints) == len(env.agent_actuators)
+    for i, (joints, acts) in enumerate(zip(env.agent_joints, env.agent_actuators, strict=True)):
+        assert [_jname(m, m.actuator_trnid[u, 0]) for u in acts] == list(joints)
+        row = env.layout.action_index[i]
+        assert list(row[: len(acts)]) == list(acts) and (row[len(acts) :] == -1).all()
+        np.testing.assert_array_equal(env.action_mask[i], row >= 0)
+        for k, u in enumerate(acts):  # one slot drives exactly its actuator
+            a = np.zeros((env.n_agents, env.act_dim), np.float32)
+            a[i, k] = 1.0
+            np.testing.assert_array_equal(np.asarray(env.actions_to_ctrl(a)), np.eye(m.nu)[u])
+    assert env.act_dim == max(len(a) for a in env.agent_actuators)
+    assert env.state_dim == (m.nq - (2 if name == "ant" else 1)) + m.nv
+
+
+def test_custom_partition_equals_preset():
+    back, front = ["bthigh", "bshin", "bfoot"], ["fthigh", "fshin", "ffoot"]
+    legs = [[f"hip_{k}", f"ankle_{k}"] for k in (1, 2, 3, 4)]
+    for name, groups, preset in [("halfcheetah", [back, front], "2x3"), ("ant", legs, "4x2")]:
+        a, b = make(name, partition=groups).layout, make(name, partition=preset).layout
+        for f in a.__dataclass_fields__:
+            x, y = getattr(a, f), getattr(b, f)
+            if isinstance(x, np.ndarray):
+                np.testing.assert_array_equal(x, y, err_msg=f)
+            else:
+                assert x == y, f
+    # A single joint name per agent may be given as a string.
+    assert make("halfcheetah", partition=[back[0], *back[1:], *front]).layout.agent_joints == (
+        make("halfcheetah").layout.agent_joints
+    )
+
+
+def test_action_padding_is_ignored():
+    env, step = _stepper("halfcheetah", PAD_PARTITION, episode_length=PAD_EPISODE)
+    assert env.act_dim == 4 and env.action_mask.tolist() == [[True] * 4, [True, True, False, False]]
+    start = _adapt(env, _robot("halfcheetah").settled)
+    rng = np.random.default_rng(0)
+    base = rng.uniform(-1, 1, (env.n_agents, env.act_dim)).astype(np.float32)
+    variants = []
+    for fill in (0.0, 0.9, -7.0, np.inf, np.nan):
+        a = base.copy()
+        a[1, 2:] = fill
+        variants.append(a)
+    out = _run(step, _tile(start, len(variants)), np.stack(variants))
+    for r in range(1, len(variants)):
+        for path, x in jax.tree_util.tree_leaves_with_path(out):
+            np.testing.assert_array_equal(
+                np.asarray(x[r]), np.asarray(x[0]), err_msg=jax.tree_util.keystr(path)
+            )
+
+
+def test_shapes_and_dtypes_under_vmap(robot):
+    env = robot.env
+    zeros = np.zeros((B, env.n_agents, env.act_dim), np.float32)
+    out = robot.step(_dev(_tile(robot.settled, B)), _dev(zeros))
+    assert out.obs.shape == (B, env.n_agents, env.obs_dim) and out.obs.dtype == jnp.float32
+    assert out.global_obs.shape == out.next_global_obs.shape == (B, env.state_dim)
+    for f in ("reward", "episode_return"):
+        assert getattr(out, f).shape == (B,) and getattr(out, f).dtype == jnp.float32
+    for f in ("done", "terminated", "truncated"):
+        assert getattr(out, f).shape == (B,) and getattr(out, f).dtype == jnp.bool_
+    for f in ("step_count", "episode_length"):
+        assert getattr(out, f).shape == (B,) and getattr(out, f).dtype == jnp.int32
+    assert out.data.qpos.shape == (B, env.mj_model.nq)
+    assert env.action_mask.shape == (env.n_agents, env.act_dim)
+
+
+# ----------------------------------------------------------------------------- errors
+
+
+def test_helpful_errors():
+    with pytest.raises(ValueError, match=r"unknown env 'humanoid'; allowed: halfcheetah, ant"):
+        make("humanoid")
+    with pytest.raises(
+        ValueError, match=r"unknown partition '3x3' for ant; allowed: 8x1, 4x2, 2x4"
+    ):
+        make("ant", partition="3x3")
+    with pytest.raises(ValueError, match=r"allowed: 6x1, 2x3"):
+        make("halfcheetah", partition="8x1")
+    with pytest.raises(ValueError, match=r"misses actuated joints \['ffoot'\]"):
+        make("halfcheetah", partition=[["bthigh", "bshin", "bfoot"], ["fthigh", "fshin"]])
+    with pytest.raises(ValueError, match=r"'bshin' is in agents 0 and 1: repeated"):
+        make("halfcheetah", partition=[["bthigh", "bshin", "bfoot"], ["bshin", "fthigh"]])
+    with pytest.raises(ValueError, match=r"'knee' in agent 0 is not a joint of this robot"):
+        make("halfcheetah", partition=[["knee"]])
+    with pytest.raises(
+        ValueError, match=r"'rootx' in agent 1 is not actuated; actuated joints: bthigh"
+    ):
+        make("halfcheetah", partition=[["bthigh"], ["rootx"]])
+    with pytest.raises(
+        ValueError, match=r"unknown env option\(s\) \['gravity'\]; allowed: obs_depth"
+    ):
+        make("ant", gravity=0)
+    for bad in (0, -3):
+        with pytest.raises(ValueError, match=r"episode_length must be a positive integer"):
+            make("ant", episode_length=bad)
+    with pytest.raises(ValueError, match=r"non-empty list of non-empty lists of joint names"):
+        make("ant", partition=[[]])
+    env = make("halfcheetah")
+    state = _robot("halfcheetah").settled
+    with pytest.raises(
+        ValueError, match=r"must have shape \(n_agents, act_dim\) = \(6, 1\), got \(6,\)"
+    ):
+        env.step(state, jnp.zeros(6))
+    with pytest.raises(ValueError, match=r"got \(6, 2\)"):
+        jax.vmap(env.step)(_tile(state, 2), jnp.zeros((2, 6, 2)))
+
+
+# ----------------------------------------------------------------------------- compilation
+
+
+def _assert_strong(state):
+    for path, x in jax.tree_util.tree_leaves_with_path(state):
+        assert not jax.typeof(x).weak_type, jax.tree_util.keystr(path)
+
+
+def test_no_weak_types(robot):
+    s = robot.reset(jax.random.PRNGKey(3))
+    _assert_strong(s)
+    zeros = np.zeros((B, robot.env.n_agents, robot.env.act_dim), np.float32)
+    _assert_strong(robot.step(_dev(_tile(s, B)), _dev(zeros)))
+
+
+def test_rollout_fed_its_own_output_compiles_once(robot):
+    state = _dev(_tile(robot.reset(jax.random.PRNGKey(4)), 4))
+    key = jax.random.PRNGKey(5)
+    for _ in range(3):
+        state, key, rewards = robot.rollout(state, key)
+    jax.block_until_ready(rewards)
+    assert rewards.shape == (10, 4) and bool(jnp.isfinite(rewards).all())
+    assert robot.rollout._cache_size() == 1
+
+
+def test_step_from_reset_then_own_output_compiles_once(robot):
+    # A fresh jit of the same function (its executable comes from the persistent cache): its
+    # own cache must hold one entry after being fed a reset state and then its own outputs.
+    step = _jit(jax.vmap(robot.env.step))
+    s = _dev(_tile(robot.reset(jax.random.PRNGKey(6)), B))
+    a = _dev(np.zeros((B, robot.env.n_agents, robot.env.act_dim), np.float32))
+    for _ in range(3):
+        s = step(s, a)
+    assert step._cache_size() == 1
+
+
+# ----------------------------------------------------------------------------- episodes
+
+
+def test_ant_terminates_out_of_healthy_range_and_auto_resets():
+    robot = _robot("ant")
+    env, m = robot.env, robot.env.mj_model
+    z = _qadr(m, "root") + 2
+    start = robot.settled
+    rows = []
+    # Too low: z = 0.1 upside down. (Right side up, the feet would be pushed out of the floor
+    # to z > 0.2 within the step; upside down nothing pushes back, as the torso has no
+    # collision geometry.) Too high: z = 1.3. Unchanged: healthy.
+    for height, quat in ((0.1, [0.0, 1.0, 0.0, 0.0]), (1.3, None), (None, None)):
+        qpos = start.data.qpos.copy()
+        if height is not None:
+            qpos[z] = height
+        if quat is not None:
+            qpos[z + 1 : z + 5] = quat
+        rows.append(start.replace(data=start.data.replace(qpos=qpos)))
+    out = _run(robot.step, _stack(rows), np.zeros((3, env.n_agents, env.act_dim)))
+    done, term, trunc = (np.asarray(x) for x in (out.done, out.terminated, out.truncated))
+    np.testing.assert_array_equal(done, [True, True, False])
+    np.testing.assert_array_equal(term, [True, True, False])
+    np.testing.assert_array_equal(trunc, [False, False, False])
+    qz = np.asarray(out.data.qpos[:, z])
+    assert (np.abs(qz[:2] - m.qpos0[z]) <= 0.1 + 1e-6).all(), qz  # fresh: qpos0 + U(-0.1, 0.1)
+    np.testing.assert_array_equal(np.asarray(out.step_count), [0, 0, 11])
+    np.testing.assert_array_equal(np.asarray(out.episode_length), [11, 11, 11])
+    # next_global_obs is the state the step reached (global obs drops x, y: z comes first).
+    gz = env.layout.state_index.tolist().index(z)
+    assert abs(float(out.next_global_obs[0, gz]) - 0.1) < 0.05
+    assert abs(float(out.global_obs[0, gz]) - qz[0]) < 1e-6
+
+
+def test_truncation_at_episode_length():
+    robot = _robot("halfcheetah")
+    env, step = _stepper("halfcheetah", PAD_PARTITION, episode_length=PAD_EPISODE)
+    zeros = lambda e: np.zeros((1, e.n_agents, e.act_dim))
+    s = _tile(_adapt(env, robot.settled), 1)
+    ref = _tile(_adapt(robot.env, robot.settled), 1)  # same physics, no time limit
+    rewards = []
+    for t in range(1, PAD_EPISODE + 1):
+        s, ref = _run(step, s, zeros(env)), _run(robot.step, ref, zeros(robot.env))
+        rewards.append(float(s.reward[0]))
+        assert bool(s.done[0]) == (t == PAD_EPISODE) and not bool(s.terminated[0])
+        assert bool(s.truncated[0]) == (t == PAD_EPISODE)
+    assert int(s.episode_length[0]) == PAD_EPISODE and int(s.step_count[0]) == 0
+    # next_global_obs: the pre-reset state, as reached by the env without a time limit.
+    np.testing.assert_allclose(s.next_global_obs[0], ref.global_obs[0], atol=1e-5)
+    assert np.abs(np.asarray(s.next_global_obs[0] - s.global_obs[0])).max() > 0.1
+    qpos = np.asarray(s.data.qpos[0])
+    assert np.abs(qpos - env.mj_model.qpos0).max() <= 0.1 + 1e-6  # a fresh episode
+    np.testing.assert_allclose(s.episode_return[0], sum(rewards), rtol=1e-5, atol=1e-5)
+    s = _run(step, s, zeros(env))  # ... that continues
+    assert not bool(s.done[0]) and int(s.step_count[0]) == 1 and int(s.episode_length[0]) == 1
+    np.testing.assert_allclose(s.episode_return[0], s.reward[0], rtol=1e-6)
+
+
+def test_rewards(robot):
+    env, m = robot.env, robot.env.mj_model
+    x = _qadr(m, "rootx" if robot.name == "halfcheetah" else "root")
+    rng = np.random.default_rng(7)
+    acts = rng.uniform(-1.5, 1.5, (B, env.n_agents, env.act_dim)).astype(np.float32)
+    start = _tile(robot.settled, B)
+    out = _run(robot.step, start, acts)
+    keep = ~np.asarray(out.done)
+    assert keep.sum() >= B // 2
+    velocity = (np.asarray(out.data.qpos[:, x]) - np.asarray(start.data.qpos[:, x])) / env.dt
+    ctrl = (np.clip(acts, -1, 1) ** 2 * env.action_mask).sum(axis=(1, 2))
+    if robot.name == "halfcheetah":
+        want = velocity - 0.1 * ctrl
+    else:
+        want = velocity + 1.0 - 0.5 * ctrl
+    np.testing.assert_allclose(np.asarray(out.reward)[keep], want[keep], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(out.episode_return, out.reward + start.episode_return, rtol=1e-6)
+
+
+def test_ant_contact_forces_in_obs():
+    robot = _robot("ant")
+    env, step = _stepper("ant", contact_forces=True)
+    m, base = env.mj_model, robot.env
+    bodies = [
+        sorted({int(m.jnt_bodyid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)]) for j in js})
+        for js in env.agent_joints
+    ]
+    assert env.obs_dim == base.obs_dim + 6 * max(len(b) for b in bodies)
+    out = _run(step, _tile(_adapt(env, robot.settled), 1), np.zeros((1, env.n_agents, env.act_dim)))
+    ref = _run(robot.step, _tile(robot.settled, 1), np.zeros((1, base.n_agents, base.act_dim)))
+    obs = np.asarray(out.obs[0])
+    assert np.isfinite(obs).all()
+    np.testing.assert_allclose(obs[:, : base.obs_dim], np.asarray(ref.obs[0]), atol=1e-5)
+    for i, bs in enumerate(bodies):
+        src = env.layout.obs_index[i, base.obs_dim :]
+        assert src.tolist() == [m.nq + m.nv + 6 * b + c for b in bs for c in range(6)]
+    forces = obs[:, base.obs_dim :]
+    assert (np.abs(forces) <= 1).all()  # clipped to [-1, 1]
+    assert np.abs(forces).max() > 0  # the settled ant stands on its feet
+
+
+def test_shared_functions_compiled_once():
+    # Every use above fed the shared step functions the same argument types (after the first
+    # call, their own outputs): each holds exactly one compiled executable.
+    steps = [r.step for r in _ROBOTS.values()] + [st for _, st in _STEPPERS.values()]
+    assert all(f._cache_size() <= 1 for f in steps), [f._cache_size() for f in steps]
+    assert all(r.rollout._cache_size() <= 1 for r in _ROBOTS.values())
