@@ -1,0 +1,116 @@
+"""Time one training iteration by phase (collect / prepare / model fit / credit / actor /
+critic), each phase jitted alone on the same inputs, against the whole fused iteration.
+
+    python benchmarks/phase_profile.py --env halfcheetah --n-envs 4096 --credit model --samples 1
+
+Each phase is warmed up twice before timing (median of --repeats calls, block_until_ready).
+Prints a table and appends JSON records to --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+
+from mbca_jax.config import TrainConfig
+from mbca_jax.train import make_trainer
+
+
+def timed(fn, *args, repeats: int = 5) -> tuple[float, object]:
+    out = None
+    for _ in range(2):
+        out = fn(*args)
+    jax.block_until_ready(out)
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn(*args)
+        jax.block_until_ready(out)
+        ts.append(time.perf_counter() - t)
+    ts.sort()
+    return ts[len(ts) // 2], out
+
+
+def profile(cfg: TrainConfig, repeats: int) -> dict:
+    tr = make_trainer(cfg)
+    ph = tr.phases
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
+    key = jax.random.PRNGKey(1)
+    t_collect, ((env_state, full), batch) = timed(jax.jit(ph["collect"]), ts, key, repeats=repeats)
+    ts = ts.replace(env=env_state, full_episode=full)
+    t_prep, (ts, d) = timed(jax.jit(ph["prepare"]), ts, batch, repeats=repeats)
+    t_fit, (ts, _) = timed(jax.jit(ph["model fit"]), ts, key, d, repeats=repeats)
+    t_credit, (adv, _) = timed(jax.jit(ph["credit"]), ts, key, d, repeats=repeats)
+    t_actor, _ = timed(jax.jit(ph["actor"]), ts, key, batch, adv, repeats=repeats)
+    t_critic, _ = timed(jax.jit(ph["critic"]), ts, key, d, repeats=repeats)
+    t_iter, _ = timed(jax.jit(tr.iteration), ts, repeats=repeats)
+    phases = {
+        "collect": t_collect,
+        "prepare": t_prep,
+        "model fit": t_fit,
+        "credit": t_credit,
+        "actor": t_actor,
+        "critic": t_critic,
+    }
+    return {"phases_s": phases, "sum_s": sum(phases.values()), "iteration_s": t_iter}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--env", default="halfcheetah")
+    ap.add_argument("--n-envs", type=int, default=16)
+    ap.add_argument("--rollout-length", type=int, default=16)
+    ap.add_argument("--credit", default="model")
+    ap.add_argument("--semivalue", default="shapley")
+    ap.add_argument("--samples", type=int, default=1)
+    ap.add_argument("--model-minibatch-size", type=int, default=64)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    cfg = TrainConfig(
+        env=args.env,
+        num_envs=args.n_envs,
+        rollout_length=args.rollout_length,
+        credit=args.credit,
+        semivalue=args.semivalue,
+        samples=args.samples,
+        model_minibatch_size=min(args.model_minibatch_size, args.n_envs * args.rollout_length),
+        total_steps=1,
+    )
+    r = profile(cfg, args.repeats)
+    card = jax.devices()[0].device_kind
+    print(
+        f"{args.env} {args.n_envs} envs x {args.rollout_length} steps, credit={args.credit} "
+        f"M={args.samples} on {card}"
+    )
+    for k, v in r["phases_s"].items():
+        print(f"  {k:10s} {v * 1e3:9.2f} ms  {100 * v / r['sum_s']:5.1f} %")
+    print(
+        f"  {'sum':10s} {r['sum_s'] * 1e3:9.2f} ms;  fused iteration {r['iteration_s'] * 1e3:.2f} ms"
+    )
+    rec = {
+        "card": card,
+        "jax": jax.__version__,
+        "date": time.strftime("%Y-%m-%d"),
+        "env": args.env,
+        "n_envs": args.n_envs,
+        "rollout_length": args.rollout_length,
+        "credit": args.credit,
+        "samples": args.samples,
+        "model_minibatch_size": cfg.model_minibatch_size,
+        **r,
+    }
+    out = args.out or f"benchmarks/results/phase_profile_{jax.devices()[0].platform}.json"
+    records = json.load(open(out)) if os.path.exists(out) else []
+    with open(out, "w") as f:
+        json.dump(records + [rec], f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
