@@ -70,7 +70,7 @@ class TrainConfig:
     adv_norm: bool = True
     # Models (f_s, f_r, Q)
     model_lr: float = 1e-3
-    model_epochs: int = 1
+    model_epochs: int = 4  # passes over each batch; 4 learned ~2x faster than 1 (tests/test_train.py)
     model_minibatch_size: int = 64
     # Networks
     actor_hidden: tuple[int, ...] = (32, 32, 32)
@@ -191,6 +191,15 @@ class TrainConfig:
             raise ConfigError(
                 "--model-minibatch-size",
                 f"{self.model_minibatch_size} exceeds the batch of {batch} transitions per iteration",
+            )
+        if self.credit != "shared" and batch % self.model_minibatches:
+            fits = [s for s in range(1, batch + 1) if batch % s == 0]
+            near = min(fits, key=lambda s: (abs(s - self.model_minibatch_size), s))
+            raise ConfigError(
+                "--model-minibatch-size",
+                f"num_envs * rollout_length = {batch} does not split into {batch} // "
+                f"{self.model_minibatch_size} = {self.model_minibatches} equal minibatches; "
+                f"use e.g. {near}",
             )
         for flag, v in {"--gamma": self.gamma, "--gae-lambda": self.gae_lambda}.items():
             if not 0.0 <= v <= 1.0:

@@ -1,0 +1,314 @@
+"""Tests for mbca_jax.credit: coalition values (model / Q) and their semivalue credit.
+
+Pure functions only (no environments): problems whose credit is known in closed form, and the
+coalition masks / values checked against explicit loops.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mbca_jax import credit, semivalues
+from mbca_jax import networks as nets
+
+N, A, S, B = 4, 2, 3, 6  # agents, action dims per agent, state dims, states
+GAMMA = 0.9
+SEMIVALUES = ("shapley", "banzhaf", "loo")
+
+
+def _data(seed=0, b=B):
+    rng = np.random.default_rng(seed)
+    states = rng.normal(size=(b, S)).astype(np.float32)
+    actions = rng.uniform(-1, 1, size=(b, N, A)).astype(np.float32)
+    return jnp.asarray(states), jnp.asarray(actions)
+
+
+def _p(name, n=N):
+    return semivalues.weights(name, n)
+
+
+# Toy one-step models with known credit: f_s = 0 and a constant V, so v(C) = f_r(s, ã) + γ·3.
+def _zero_dynamics(s, a):
+    return jnp.zeros((*a.shape[:-2], s.shape[-1]), s.dtype)
+
+
+def _const_value(s):
+    return jnp.full(s.shape[:-1], 3.0, s.dtype)
+
+
+@functools.partial(jax.jit, static_argnames=("reward_fn", "semivalue", "samples", "chunk"))
+def _model_credit(reward_fn, states, actions, semivalue, samples, key=None, chunk=0):
+    """credit.semivalue_credit on model coalition values, as the trainer wires it (jitted)."""
+
+    def coalition_values(s, a, nt, masks):
+        return credit.model_coalition_values(
+            reward_fn, _zero_dynamics, _const_value, s, a, masks, GAMMA, nt
+        )
+
+    key = jax.random.PRNGKey(0) if key is None else key
+    not_term = jnp.ones(states.shape[:1])
+    return credit.semivalue_credit(
+        coalition_values, key, states, actions, not_term, _p(semivalue), samples, chunk
+    )
+
+
+# ------------------------------------------------------------------ known truth
+
+
+W = np.random.default_rng(42).normal(size=(N, A)).astype(np.float32)
+
+
+def _additive_reward(s, a):
+    # A state term that no coalition changes, plus sum_i w_i · a_i.
+    return 0.3 * jnp.sum(s, -1) + jnp.sum(jnp.asarray(W) * a, axis=(-2, -1))
+
+
+@pytest.mark.parametrize("semivalue", SEMIVALUES)
+@pytest.mark.parametrize("samples", [0, 1, 3])
+def test_additive_reward_credits_each_agent_its_own_term(semivalue, samples):
+    """f_r = sum_i w_i a_i, f_s = 0, V const: every marginal is w_i a_i, so every semivalue
+    (exact or sampled, any key) is exactly each agent's own term."""
+    states, actions = _data(1)
+    want = np.sum(W * np.asarray(actions), axis=-1)  # (B, N)
+    for k in range(3 if samples else 1):
+        got = _model_credit(
+            _additive_reward, states, actions, semivalue, samples, jax.random.PRNGKey(k)
+        )
+        assert got.shape == (B, N)
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+def _pair_reward(s, a):
+    return a[..., 0, 0] * a[..., 1, 0]  # needs agents 0 and 1 together; agents 2, 3 are null
+
+
+@pytest.mark.parametrize("semivalue,share", [("shapley", 0.5), ("banzhaf", 0.5), ("loo", 1.0)])
+def test_pair_interaction_exact(semivalue, share):
+    """f_r = a_0 a_1: Shapley and Banzhaf give agents 0 and 1 half each (P(partner in C) = 1/2),
+    leave-one-out gives each the full product, null agents get 0."""
+    states, actions = _data(2)
+    x = np.asarray(actions[:, 0, 0] * actions[:, 1, 0])
+    want = np.stack([share * x, share * x, 0 * x, 0 * x], axis=-1)
+    got = _model_credit(_pair_reward, states, actions, semivalue, 0)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    if semivalue == "shapley":  # efficiency: the agents' credit sums to v(N) - v(∅)
+        np.testing.assert_allclose(np.sum(got, -1), x, rtol=1e-5, atol=1e-6)
+
+
+def test_pair_interaction_loo_sampled_is_exact():
+    """loo puts all mass on the coalition N \\ {i}: one sample already is the exact value."""
+    states, actions = _data(3)
+    x = np.asarray(actions[:, 0, 0] * actions[:, 1, 0])
+    for k in range(3):
+        got = _model_credit(_pair_reward, states, actions, "loo", 1, jax.random.PRNGKey(k))
+        np.testing.assert_allclose(got[:, :2], np.stack([x, x], -1), rtol=1e-5, atol=1e-6)
+        np.testing.assert_array_equal(got[:, 2:], 0.0)
+
+
+@pytest.mark.parametrize("semivalue", ["shapley", "banzhaf"])
+def test_pair_interaction_monte_carlo_mean_over_keys(semivalue):
+    """The sampled estimate is unbiased: its mean over many keys is x/2 for agents 0 and 1.
+
+    Each (key, state, sample) gives x·Bernoulli(1/2); with 2000 keys x 4 samples the std of the
+    mean is 0.5/sqrt(8000) = 0.0056 x, so a 0.03 x tolerance is > 5 sigma. Null agents: the
+    marginal of an agent the reward does not depend on is exactly 0 for every coalition.
+    """
+    states, actions = _data(4, b=4)
+    x = np.asarray(actions[:, 0, 0] * actions[:, 1, 0])
+    fn = jax.jit(jax.vmap(lambda k: _model_credit(_pair_reward, states, actions, semivalue, 4, k)))
+    got = np.asarray(fn(jax.random.split(jax.random.PRNGKey(7), 2000)))  # (keys, B, N)
+    np.testing.assert_array_equal(got[..., 2:], 0.0)
+    mean = got.mean(0)
+    np.testing.assert_allclose(mean[:, 0] / x, 0.5, atol=0.03)
+    np.testing.assert_allclose(mean[:, 1] / x, 0.5, atol=0.03)
+    # Individual estimates are genuinely random (the test is not vacuous) and lie in {0, .., x}.
+    assert np.std(got[:, 0, 0]) > 0.1 * abs(x[0])
+    frac = got[..., :2] / x[None, :, None]
+    assert np.all((frac > -1e-5) & (frac < 1 + 1e-5))
+
+
+# ------------------------------------------------------------------ masks and values
+
+
+def test_mask_actions_matches_loop():
+    _, actions = _data(5)
+    masks = np.asarray(semivalues.all_coalitions(N))  # (2^N, N)
+    masks_b = np.broadcast_to(masks[:, None, :], (2**N, B, N))
+    got = np.asarray(credit.mask_actions(actions, jnp.asarray(masks_b)))
+    assert got.shape == (2**N, B, N, A)
+    a = np.asarray(actions)
+    for k, m in enumerate(masks):
+        want = np.zeros_like(a)
+        for i in range(N):
+            if m[i]:
+                want[:, i, :] = a[:, i, :]
+        np.testing.assert_array_equal(got[k], want)
+
+
+def test_mask_of_one_agent_changes_exactly_its_actuators():
+    _, actions = _data(6)
+    a = np.asarray(actions)
+    full = np.ones((1, B, N), bool)
+    for i in range(N):
+        only_i = np.zeros((1, B, N), bool)
+        only_i[..., i] = True
+        all_but_i = full.copy()
+        all_but_i[..., i] = False
+        # {i}: agent i's actuators are its actions, everyone else's are zero.
+        got = np.asarray(credit.mask_actions(actions, jnp.asarray(only_i)))[0]
+        np.testing.assert_array_equal(got[:, i], a[:, i])
+        np.testing.assert_array_equal(np.delete(got, i, axis=1), 0.0)
+        # Dropping i from N changes agent i's actuators and nobody else's.
+        with_i = np.asarray(credit.mask_actions(actions, jnp.asarray(full)))[0]
+        without_i = np.asarray(credit.mask_actions(actions, jnp.asarray(all_but_i)))[0]
+        changed = np.any(with_i != without_i, axis=-1)  # (B, N)
+        np.testing.assert_array_equal(changed, np.eye(N, dtype=bool)[i][None].repeat(B, 0))
+
+
+def test_mask_actions_per_state_masks():
+    """Masks may differ per state (the sampled case): row b of coalition k uses masks[k, b]."""
+    _, actions = _data(7)
+    rng = np.random.default_rng(0)
+    masks = rng.random((5, B, N)) < 0.5
+    got = np.asarray(credit.mask_actions(actions, jnp.asarray(masks)))
+    np.testing.assert_array_equal(got, np.where(masks[..., None], np.asarray(actions)[None], 0))
+
+
+@functools.cache
+def _nets():
+    k = jax.random.split(jax.random.PRNGKey(3), 4)
+    return {
+        "reward": nets.reward_init(k[0], S, N, A, (8,)),
+        "dynamics": nets.dynamics_init(k[1], S, N, A, (8,)),
+        "critic": nets.critic_init(k[2], S, (8,)),
+        "q": nets.q_init(k[3], S, N, A, (8,)),
+    }
+
+
+def _f_r(s, a):
+    return nets.reward_apply(_nets()["reward"], s, a)
+
+
+def _f_s(s, a):
+    return nets.dynamics_apply(_nets()["dynamics"], s, a)
+
+
+def _v(s):
+    return nets.critic_apply(_nets()["critic"], s)
+
+
+def _q(s, a):
+    return nets.q_apply(_nets()["q"], s, a)
+
+
+def test_model_values_of_grand_and_empty_coalition():
+    """v(N) = f_r(s, a) + γ V(s + f_s(s, a)) with the unmasked actions; v(∅) uses zeros."""
+    states, actions = _data(8)
+    masks = jnp.asarray(np.stack([np.ones((B, N), bool), np.zeros((B, N), bool)]))
+    got = np.asarray(credit.model_coalition_values(_f_r, _f_s, _v, states, actions, masks, GAMMA))
+    assert got.shape == (2, B)
+    zeros = jnp.zeros_like(actions)
+    v_all = _f_r(states, actions) + GAMMA * _v(states + _f_s(states, actions))
+    v_none = _f_r(states, zeros) + GAMMA * _v(states + _f_s(states, zeros))
+    np.testing.assert_allclose(got[0], v_all, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(got[1], v_none, rtol=1e-5, atol=1e-6)
+    assert not np.allclose(got[0], got[1])  # the actions matter in these nets
+
+
+def test_model_values_every_coalition_matches_loop():
+    states, actions = _data(9)
+    masks = np.broadcast_to(np.asarray(semivalues.all_coalitions(N))[:, None], (2**N, B, N))
+    got = np.asarray(
+        credit.model_coalition_values(_f_r, _f_s, _v, states, actions, jnp.asarray(masks), GAMMA)
+    )
+    a = np.asarray(actions)
+    for k in range(2**N):
+        a_t = jnp.asarray(a * masks[k][..., None])
+        want = _f_r(states, a_t) + GAMMA * _v(states + _f_s(states, a_t))
+        np.testing.assert_allclose(got[k], want, rtol=1e-5, atol=1e-6)
+
+
+def test_terminal_flags_zero_the_bootstrap():
+    states, actions = _data(10)
+    masks = np.broadcast_to(np.asarray(semivalues.all_coalitions(N))[:, None], (2**N, B, N))
+    masks = jnp.asarray(masks)
+    not_term = jnp.asarray([1.0, 0.0, 1.0, 0.0, 0.0, 1.0])
+    got = np.asarray(
+        credit.model_coalition_values(_f_r, _f_s, _v, states, actions, masks, GAMMA, not_term)
+    )
+    live = np.asarray(credit.model_coalition_values(_f_r, _f_s, _v, states, actions, masks, GAMMA))
+    reward_only = np.asarray(_f_r(states, credit.mask_actions(actions, masks)))
+    term = np.asarray(not_term) == 0
+    np.testing.assert_allclose(got[:, term], reward_only[:, term], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(got[:, ~term], live[:, ~term], rtol=1e-6, atol=1e-6)
+    assert not np.allclose(live[:, term], reward_only[:, term])
+
+
+@pytest.mark.parametrize("semivalue", SEMIVALUES)
+@pytest.mark.parametrize("chunk", [2, 4])
+def test_chunked_equals_unchunked_exact(semivalue, chunk):
+    states, actions = _data(11, b=8)
+    not_term = jnp.asarray([1, 1, 0, 1, 1, 1, 0, 1], jnp.float32)
+
+    def cv(s, a, nt, masks):
+        return credit.model_coalition_values(_f_r, _f_s, _v, s, a, masks, GAMMA, nt)
+
+    key = jax.random.PRNGKey(0)
+    whole = credit.semivalue_credit(cv, key, states, actions, not_term, _p(semivalue), 0, 0)
+    parts = jax.jit(
+        lambda s, a, nt: credit.semivalue_credit(cv, key, s, a, nt, _p(semivalue), 0, chunk)
+    )(states, actions, not_term)
+    assert parts.shape == (8, N)
+    np.testing.assert_allclose(parts, whole, rtol=1e-5, atol=1e-6)
+    # The credit is per state: each state's credit is its own exact semivalue.
+    vals = np.asarray(
+        cv(
+            states,
+            actions,
+            not_term,
+            jnp.broadcast_to(semivalues.all_coalitions(N)[:, None], (2**N, 8, N)),
+        )
+    )
+    np.testing.assert_allclose(whole, semivalues.exact(vals.T, _p(semivalue)), rtol=1e-5, atol=1e-6)
+
+
+def test_chunked_monte_carlo_shape_and_validity():
+    """Sampled credit in chunks: right shape, finite, and exact on the additive problem."""
+    states, actions = _data(12, b=8)
+    got = _model_credit(_additive_reward, states, actions, "shapley", 2, chunk=4)
+    np.testing.assert_allclose(got, np.sum(W * np.asarray(actions), -1), rtol=1e-5, atol=1e-5)
+
+
+def test_q_coalition_values_equal_q_of_masked_actions():
+    states, actions = _data(13)
+    rng = np.random.default_rng(1)
+    masks = rng.random((7, B, N)) < 0.5
+    masks[0] = True
+    masks[1] = False
+    got = np.asarray(credit.q_coalition_values(_q, states, actions, jnp.asarray(masks)))
+    assert got.shape == (7, B)
+    a = np.asarray(actions)
+    for k in range(7):
+        for b in range(B):
+            a_t = jnp.asarray(a[b] * masks[k, b][:, None])
+            np.testing.assert_allclose(got[k, b], _q(states[b], a_t), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(got[0], _q(states, actions), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(got[1], _q(states, jnp.zeros_like(actions)), rtol=1e-5, atol=1e-6)
+
+
+def test_q_credit_on_additive_q_is_each_agents_term():
+    """Q-Shapley through semivalue_credit: an additive Q credits each agent its own term."""
+    states, actions = _data(14)
+
+    def cv(s, a, nt, masks):
+        return credit.q_coalition_values(_additive_reward, s, a, masks)
+
+    want = np.sum(W * np.asarray(actions), -1)
+    for samples in (0, 2):
+        got = credit.semivalue_credit(
+            cv, jax.random.PRNGKey(1), states, actions, jnp.ones(B), _p("shapley"), samples
+        )
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)

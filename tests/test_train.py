@@ -1,0 +1,365 @@
+"""Tests of the trainer (mbca_jax.train) on the real MJX robots, on CPU.
+
+Compiling one trainer chunk costs ~40-60 s on a 2-core CPU, so every compiled configuration is
+built once per module (`_trained`) and shared by the tests that need it:
+
+* LEARN (halfcheetah, one per credit mode, 2 seeds, 8 chunks of 5 iterations): the learning
+  tests, the finite-metrics tests on halfcheetah and the distinct-seeds test;
+* TINY (ant, one per credit mode): the finite-metrics tests on ant; the shared-credit one is
+  also what `run()` trains in the files/resume tests (same program -> JAX's persistent
+  compilation cache, see conftest.py, serves it without a second compile). Resuming does
+  compile once more: the state restored from a checkpoint is committed to the device, which
+  gives a (numerically identical) program with sharding annotations.
+"""
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from mbca_jax import train
+from mbca_jax.config import TrainConfig
+
+CREDITS = ("model", "q", "shared")
+
+# Plumbing: the smallest networks and batches the checks need; episodes of 10 steps finish.
+TINY = TrainConfig(
+    env="ant",
+    seeds=2,
+    num_envs=4,
+    rollout_length=8,
+    episode_length=10,
+    iterations_per_chunk=2,
+    total_steps=3 * 2 * 4 * 8,  # 3 chunks
+    num_minibatches=2,
+    ppo_epochs=1,
+    critic_epochs=1,
+    model_minibatch_size=16,
+    actor_hidden=(8,),
+    critic_hidden=(8,),
+    dynamics_hidden=(16,),
+    reward_hidden=(16,),
+    q_hidden=(16,),
+)
+
+# Learning: halfcheetah with short episodes; library defaults (paper networks and learning
+# rates, samples=1 Shapley) except model_epochs=4 (4 passes of f_s/f_r or Q over each batch
+# instead of 1: with 1 the model-based credit learns about half as fast here).
+LEARN = TrainConfig(
+    env="halfcheetah",
+    seeds=2,
+    num_envs=16,
+    rollout_length=64,
+    episode_length=100,
+    iterations_per_chunk=5,
+    total_steps=8 * 5 * 16 * 64,  # 8 chunks = 40 iterations
+    model_epochs=4,
+)
+
+REQUIRED_FIELDS = (
+    "env_steps",
+    "iteration",
+    "episode_return",
+    "episode_return_per_seed",
+    "mean_abs_action",
+    "critic_loss",
+    "model_loss_state",
+    "model_loss_reward",
+    "steps_per_sec",
+    "wall_time",
+)
+TIMING_FIELDS = ("steps_per_sec", "wall_time", "compile_s")
+
+
+@functools.cache
+def _trained(env: str, credit: str):
+    """(trainer, final TrainState, metrics of every chunk stacked to (chunks, seeds, K))."""
+    base = LEARN if env == "halfcheetah" else TINY
+    cfg = dataclasses.replace(base, credit=credit)
+    trainer = train.make_trainer(cfg)
+    ts = trainer.init_seeds(jax.random.PRNGKey(cfg.seed))
+    chunks = []
+    for _ in range(cfg.num_chunks):
+        ts, m = trainer.chunk(ts)
+        chunks.append(jax.device_get(m))
+    metrics = {k: np.stack([c[k] for c in chunks]) for k in chunks[0]}
+    return trainer, jax.device_get(ts), metrics
+
+
+# ------------------------------------------------------------------ every mode runs
+
+
+@pytest.mark.parametrize("credit", CREDITS)
+@pytest.mark.parametrize("env", ["halfcheetah", "ant"])
+def test_every_credit_mode_runs_with_finite_metrics(env, credit):
+    trainer, ts, m = _trained(env, credit)
+    cfg = trainer.config
+    k = cfg.iterations_per_chunk
+    assert m["critic_loss"].shape == (cfg.num_chunks, cfg.seeds, k)
+    for phase in train.PHASES:
+        assert np.all(m[f"finite_{phase}"]), phase
+    for key in ("critic_loss", "actor_loss", "approx_kl", "entropy", "mean_reward"):
+        assert np.all(np.isfinite(m[key])), key
+    assert np.all(m["critic_loss"] >= 0)
+    model_keys = {"model": ("model_loss_state", "model_loss_reward"), "q": ("q_loss",)}
+    for key in ("model_loss_state", "model_loss_reward", "q_loss"):
+        if key in model_keys.get(credit, ()):
+            assert np.all(np.isfinite(m[key]) & (m[key] >= 0)), key
+        else:  # not fitted in this mode: logged as NaN -> null in metrics.jsonl
+            assert np.all(np.isnan(m[key])), key
+    assert np.all((m["mean_abs_action"] > 0) & (m["mean_abs_action"] <= 1))
+    assert np.all(np.isfinite(m["credit_abs_mean"]) & (m["credit_abs_mean"] > 0))
+    assert np.all(m["episodes"].sum(axis=(0, 2)) > 0), "no episode finished"
+    assert np.all(np.isfinite(m["episode_return_sum"]))
+    assert np.all(np.asarray(ts.iteration) == cfg.num_iterations)
+    for leaf in jax.tree.leaves((ts.actor, ts.critic, ts.model)):
+        assert np.all(np.isfinite(leaf))
+
+
+def test_seeds_give_distinct_results():
+    _, ts, m = _trained("halfcheetah", "model")
+    for leaf in jax.tree.leaves(ts.actor):
+        assert leaf.shape[0] == 2
+        if leaf.size > 2 * 8:  # weight matrices (a constant log-std init may coincide)
+            assert not np.allclose(leaf[0], leaf[1])
+    assert not np.allclose(m["mean_reward"][:, 0], m["mean_reward"][:, 1])
+    returns = m["episode_return_sum"].sum(axis=(0, 2)) / m["episodes"].sum(axis=(0, 2))
+    assert returns[0] != returns[1]
+    # Same for the smaller ant programs (every mode).
+    for credit in CREDITS:
+        _, ts, m = _trained("ant", credit)
+        w = jax.tree.leaves(ts.critic)
+        assert any(not np.allclose(x[0], x[1]) for x in w)
+        assert not np.allclose(m["mean_reward"][:, 0], m["mean_reward"][:, 1])
+
+
+# ------------------------------------------------------------------ learning
+
+
+# Mean reward per step (all envs and steps of a chunk) of the first chunk (iterations 1-5) vs
+# the last two chunks (iterations 31-40), per seed. Measured on a 2-core CPU, 3 base keys x 2
+# seeds each (rise of the last two chunks over the first; initial policies ~ -0.3 per step):
+#   model  0.24 .. 0.40 (seed-pair means 0.28-0.35)
+#   q      0.16 .. 0.29 (0.21-0.28)
+#   shared 0.32 .. 0.49 (0.41-0.45)
+#   no learning (actor_lr=1e-9, shared): -0.03 .. 0.05 (pair means 0.01-0.05); a fixed
+#   policy's chunk means scatter by ~0.03.
+# With model_epochs=1 (the default) model rose 0.14-0.27, q 0.07-0.31; with actor_lr=1e-3
+# both became erratic (-0.09 .. 0.6).
+MIN_RISE_MEAN = 0.12  # mean over the 2 seeds: ~4 sd of the no-learning pair mean above it
+MIN_RISE_EACH = 0.05  # and every seed improves
+
+
+@pytest.mark.parametrize("credit", CREDITS)
+def test_every_credit_mode_raises_the_return(credit):
+    _, _, m = _trained("halfcheetah", credit)
+    per_chunk = m["mean_reward"].mean(axis=2)  # (chunks, seeds)
+    rise = per_chunk[-2:].mean(axis=0) - per_chunk[0]
+    msg = f"{credit}: mean reward per step by chunk (rows) and seed:\n{np.round(per_chunk, 3)}"
+    assert rise.mean() > MIN_RISE_MEAN, msg
+    assert np.all(rise > MIN_RISE_EACH), msg
+
+
+# ------------------------------------------------------------------ run(): files and resume
+
+
+RUN_CFG = dataclasses.replace(TINY, credit="shared", total_steps=2 * 2 * 4 * 8)  # 2 chunks
+
+
+def _records(out):
+    with open(os.path.join(out, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("run") / "full")
+    result = train.run(RUN_CFG, out, quiet=True)
+    return out, result
+
+
+def test_run_writes_config_metrics_checkpoints_and_actors(full_run):
+    out, result = full_run
+    assert result["status"] == "completed"
+    with open(os.path.join(out, "config.json")) as f:
+        assert TrainConfig.from_json(json.load(f)) == RUN_CFG
+    recs = _records(out)
+    assert [r["iteration"] for r in recs] == [2, 4]
+    assert [r["env_steps"] for r in recs] == [64, 128]
+    for r in recs:
+        for field in REQUIRED_FIELDS:
+            assert field in r, field
+        assert len(r["episode_return_per_seed"]) == RUN_CFG.seeds
+        assert 0 < r["mean_abs_action"] <= 1
+        assert math.isfinite(r["critic_loss"]) and r["steps_per_sec"] > 0
+        assert r["model_loss_state"] is None and r["model_loss_reward"] is None  # shared
+    assert "compile_s" in recs[0]
+    assert recs[-1]["episode_return"] is not None
+    assert result["final"] == recs[-1]
+    ckpts = os.listdir(os.path.join(out, "checkpoints"))
+    assert "1" in ckpts, ckpts  # the last chunk's checkpoint
+
+    from flax import serialization
+
+    with open(os.path.join(out, "actors.msgpack"), "rb") as f:
+        actors = serialization.msgpack_restore(f.read())
+    assert set(actors) == {"actor", "obs_stats"}
+    n_agents = RUN_CFG.make_env().n_agents
+    for leaf in jax.tree.leaves(actors["actor"]):
+        assert leaf.shape[:2] == (RUN_CFG.seeds, n_agents)
+        assert np.all(np.isfinite(leaf))
+
+
+def test_resume_equals_uninterrupted(full_run, tmp_path):
+    out_full, _ = full_run
+    out = str(tmp_path / "resumed")
+    short = dataclasses.replace(RUN_CFG, total_steps=RUN_CFG.total_steps // 2)  # 1 chunk
+    assert train.run(short, out, quiet=True)["status"] == "completed"
+    assert len(_records(out)) == 1
+    assert train.run(RUN_CFG, out, resume=True, quiet=True)["status"] == "completed"
+    full, resumed = _records(out_full), _records(out)
+    assert len(full) == len(resumed) == 2
+    for a, b in zip(full, resumed, strict=True):
+        strip = lambda r: {k: v for k, v in r.items() if k not in TIMING_FIELDS}
+        assert strip(a) == strip(b)
+    # The final actors are the same too.
+    with open(os.path.join(out_full, "actors.msgpack"), "rb") as f1:
+        with open(os.path.join(out, "actors.msgpack"), "rb") as f2:
+            assert f1.read() == f2.read()
+
+
+def test_nonfinite_chunk_stops_and_keeps_last_good_state(tmp_path, monkeypatch):
+    """A chunk with non-finite values is not logged; the run stops with a status naming the
+    phase, keeps checkpoint 0 and still writes the (last good) actors."""
+    calls = []
+
+    def fake_first_nonfinite(m):
+        calls.append(1)
+        return "critic" if len(calls) == 2 else None
+
+    monkeypatch.setattr(train, "_first_nonfinite", fake_first_nonfinite)
+    out = str(tmp_path / "bad")
+    logs = []
+    result = train.run(RUN_CFG, out, quiet=True, log=logs.append)
+    assert result["status"] == "non-finite values in phase 'critic' at chunk 1"
+    assert len(_records(out)) == 1
+    assert any("non-finite" in line for line in logs)
+    assert os.listdir(os.path.join(out, "checkpoints")) == ["0"]
+    assert os.path.exists(os.path.join(out, "actors.msgpack"))
+
+
+# ------------------------------------------------------------------ CLI
+
+
+def _cli(*args, cwd=None):
+    # The same persistent compilation cache as this process (conftest.py), so a CLI run of a
+    # program compiled here does not compile again.
+    cache = {
+        "JAX_COMPILATION_CACHE_DIR": jax.config.jax_compilation_cache_dir or "",
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "-1",
+    }
+    return subprocess.Popen(
+        [sys.executable, "-m", "mbca_jax.train", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=cwd,
+        env={**os.environ, "JAX_PLATFORMS": "cpu", **cache},
+    )
+
+
+def _wait(proc, timeout=120):
+    out, err = proc.communicate(timeout=timeout)
+    return proc.returncode, out, err
+
+
+def test_cli_help_documents_the_flags():
+    rc, out, err = _wait(_cli("--help"))
+    assert rc == 0, err
+    for flag in (
+        "--env",
+        "--partition",
+        "--credit",
+        "--semivalue",
+        "--samples",
+        "--seeds",
+        "--num-envs",
+        "--total-steps",
+        "--out",
+        "--resume",
+        "--actor-hidden",
+    ):
+        assert flag in out, flag
+    assert "shapley" in out and "MAPPO" in out
+
+
+BAD_VALUES = [
+    (("--num-envs", "0"), "--num-envs"),
+    (("--credit", "foo"), "--credit"),
+    (("--env", "halfcheetah", "--semivalue", "size-9"), "--semivalue"),
+    (("--num-minibatches", "3"), "--num-minibatches"),  # 16 * 64 = 1024 not divisible by 3
+    (("--partition", "bthigh;nope"), "--partition"),
+    (("--num-envs", "x"), "--num-envs"),
+    (("--rollout-length", "50"), "--model-minibatch-size"),  # 800 // 64 = 12 does not divide 800
+]
+
+
+def test_cli_bad_values_exit_2_with_one_line(tmp_path):
+    procs = [(flag, _cli(*args, cwd=tmp_path)) for args, flag in BAD_VALUES]  # in parallel
+    for flag, proc in procs:
+        rc, _, err = _wait(proc)
+        lines = err.strip().splitlines()
+        assert rc == 2, (flag, err)
+        assert len(lines) == 1, (flag, err)
+        assert flag in lines[0] and "Traceback" not in err, (flag, err)
+    assert os.listdir(tmp_path) == []  # nothing was written (no runs/ directory)
+
+
+def test_cli_refuses_an_out_holding_a_run(full_run, tmp_path):
+    out_full, _ = full_run
+    before = {
+        name: open(os.path.join(out_full, name), "rb").read()
+        for name in ("config.json", "metrics.jsonl", "actors.msgpack")
+    }
+    listing = sorted(os.listdir(out_full))
+    bad_resume = str(tmp_path / "nothing-here")
+    procs = [
+        _cli("--out", out_full, "--num-envs", "4", "--quiet"),
+        _cli("--resume", bad_resume),
+        _cli("--resume", out_full, "--num-envs", "8"),  # the run's own config is used
+    ]
+    results = [_wait(p) for p in procs]
+    for (rc, _, err), needle in zip(results, ["--out", "--resume", "--resume"], strict=True):
+        assert rc == 2, err
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and needle in lines[0] and "Traceback" not in err, err
+    assert sorted(os.listdir(out_full)) == listing
+    for name, data in before.items():
+        assert open(os.path.join(out_full, name), "rb").read() == data, name
+    assert not os.path.exists(bad_resume)
+
+
+def test_cli_resume_extends_total_steps(full_run, tmp_path):
+    """--resume OUT --total-steps N continues the run in OUT to N steps; the records of the
+    chunks it already had stay as they were."""
+    out_full, _ = full_run
+    out = str(tmp_path / "extended")
+    shutil.copytree(out_full, out)
+    steps = RUN_CFG.total_steps * 3 // 2  # 3 chunks
+    rc, stdout, err = _wait(_cli("--resume", out, "--total-steps", str(steps), "--quiet"), 300)
+    assert rc == 0, err
+    assert "completed" in stdout
+    strip = lambda r: {k: v for k, v in r.items() if k not in TIMING_FIELDS}
+    full, extended = _records(out_full), _records(out)
+    assert [r["iteration"] for r in extended] == [2, 4, 6]
+    assert [strip(r) for r in extended[:2]] == [strip(r) for r in full]
+    assert sorted(os.listdir(os.path.join(out, "checkpoints")))[-1] == "2"
