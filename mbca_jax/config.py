@@ -70,7 +70,9 @@ class TrainConfig:
     adv_norm: bool = True
     # Models (f_s, f_r, Q)
     model_lr: float = 1e-3
-    model_epochs: int = 4  # passes over each batch; 4 learned ~2x faster than 1 (tests/test_train.py)
+    model_epochs: int = (
+        4  # passes over each batch; 4 learned ~2x faster than 1 (tests/test_train.py)
+    )
     model_minibatch_size: int = 64
     # Networks
     actor_hidden: tuple[int, ...] = (32, 32, 32)

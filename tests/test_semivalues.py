@@ -51,9 +51,7 @@ def _brute(values: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 def _game(n: int, fn) -> np.ndarray:
     """Characteristic function over players 0..n-1 -> table (2**n,) in bitmask order."""
-    return np.array(
-        [fn({j for j in range(n) if k >> j & 1}) for k in range(2**n)], np.float32
-    )
+    return np.array([fn({j for j in range(n) if k >> j & 1}) for k in range(2**n)], np.float32)
 
 
 def _all_p(n: int, rng: np.random.Generator) -> list[tuple[str, np.ndarray]]:
@@ -270,9 +268,7 @@ def test_single_value_fn_call_and_mask_shapes():
     assert seen == [((2 * n * m, n), jnp.bool_)]
     seen.clear()
     per = counted(_per_state_fn(table))
-    out = jax.jit(lambda k: sv.monte_carlo_per_state(per, k, n, "banzhaf", m, b))(
-        jax.random.key(0)
-    )
+    out = jax.jit(lambda k: sv.monte_carlo_per_state(per, k, n, "banzhaf", m, b))(jax.random.key(0))
     assert out.shape == (b, n) and seen == [((2 * n * m, b, n), jnp.bool_)]
     seen.clear()
     out = jax.jit(lambda k: sv.credit_per_state(per, k, n, "banzhaf", 0, b))(jax.random.key(0))
