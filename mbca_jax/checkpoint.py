@@ -7,6 +7,8 @@ import os
 from typing import Any
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 
 __all__ = ["Checkpointer"]
@@ -39,7 +41,10 @@ class Checkpointer:
         leaves, treedef = jax.tree.flatten(like)
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, self._to_saved(like))
         saved = self._mngr.restore(step, args=ocp.args.StandardRestore(abstract))
-        out = [saved.get(f"{i:05d}", x) for i, x in enumerate(leaves)]
+        # Restored arrays come back committed to a device; hand them over as plain
+        # (uncommitted) arrays like the fresh state's, so the chunk lowers to the same program
+        # and a resumed run reuses the compilation cache.
+        out = [jnp.asarray(np.asarray(saved.get(f"{i:05d}", x))) for i, x in enumerate(leaves)]
         return jax.tree.unflatten(treedef, out)
 
     def close(self) -> None:
