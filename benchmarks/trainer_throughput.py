@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from mbca_jax.config import TrainConfig
+from mbca_jax.envs import DEFAULT_PARTITION
 from mbca_jax.train import make_trainer
 
 
@@ -125,8 +126,7 @@ def main() -> None:
                     "jax": jax.__version__,
                     "date": time.strftime("%Y-%m-%d"),
                     "env": env,
-                    "partition": cfg.make_env().layout.agent_joints
-                    and (args.partition or "default"),
+                    "partition": args.partition or DEFAULT_PARTITION[env],
                     "n_envs": n,
                     "method": method,
                     "rollout_length": args.rollout_length,
