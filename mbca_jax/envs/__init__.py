@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from importlib import resources
 from typing import Any
@@ -125,8 +126,6 @@ def make(
         if k in opts
     }
     if task_fields:
-        import dataclasses
-
         task = dataclasses.replace(task, **task_fields)
     return MultiAgentEnv(
         name,

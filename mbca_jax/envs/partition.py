@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import re
 from collections.abc import Sequence
 
 import mujoco
@@ -273,12 +272,13 @@ def derive_layout(
         joints = [by_name[n] for n in group]
         own = set(joints)
         near = sorted(
-            k
-            for j in joints
-            for k, d in dist[j].items()
-            if k >= 0 and k not in own and d <= obs_depth
+            {
+                k
+                for j in joints
+                for k, d in dist[j].items()
+                if k >= 0 and k not in own and d <= obs_depth
+            }
         )
-        near = sorted(set(near))
         idx = [int(m.jnt_qposadr[j]) for j in joints] + [
             qvel0 + int(m.jnt_dofadr[j]) for j in joints
         ]
@@ -318,10 +318,3 @@ def derive_layout(
         z_qpos=z_qpos,
         source_size=nq + nv + 6 * m.nbody,
     )
-
-
-_PRESET_RE = re.compile(r"^\d+x\d+$")
-
-
-def is_preset_name(s: str) -> bool:
-    return bool(_PRESET_RE.match(s))
