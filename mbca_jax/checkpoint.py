@@ -44,7 +44,15 @@ class Checkpointer:
         # Restored arrays come back committed to a device; hand them over as plain
         # (uncommitted) arrays like the fresh state's, so the chunk lowers to the same program
         # and a resumed run reuses the compilation cache.
-        out = [jnp.asarray(np.asarray(saved.get(f"{i:05d}", x))) for i, x in enumerate(leaves)]
+        out = []
+        for i, x in enumerate(leaves):
+            y = np.asarray(saved.get(f"{i:05d}", x))
+            if y.shape != x.shape or y.dtype != x.dtype:
+                raise ValueError(
+                    f"checkpoint {step} leaf {i} is {y.dtype}{list(y.shape)}, "
+                    f"expected {x.dtype}{list(x.shape)}"
+                )
+            out.append(jnp.asarray(y))
         return jax.tree.unflatten(treedef, out)
 
     def close(self) -> None:

@@ -18,6 +18,15 @@ __all__ = ["TrainConfig", "ConfigError", "parse_args", "build_parser", "semivalu
 
 CREDITS = ("model", "q", "shared")
 _SEMIVALUE_RE = re.compile(r"^(shapley|banzhaf|loo|size-(\d+))$")
+_NUMBER = r"\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*"
+_P_VECTOR_RE = re.compile(rf"^{_NUMBER}(,{_NUMBER})*$")  # a user's own p: "0.5,0,0,0,0,0.5"
+
+
+def _p_vector(semivalue: str) -> list[float] | None:
+    """The custom p of a `--semivalue` given as comma-separated numbers, else None."""
+    if not _P_VECTOR_RE.match(semivalue):
+        return None
+    return [float(x) for x in semivalue.split(",")]
 
 
 class ConfigError(ValueError):
@@ -145,10 +154,11 @@ class TrainConfig:
             raise ConfigError(
                 "--credit", f"unknown credit {self.credit!r}; allowed: {', '.join(CREDITS)}"
             )
-        if not _SEMIVALUE_RE.match(self.semivalue):
+        if not _SEMIVALUE_RE.match(self.semivalue) and _p_vector(self.semivalue) is None:
             raise ConfigError(
                 "--semivalue",
-                f"unknown semivalue {self.semivalue!r}; allowed: shapley, banzhaf, loo, size-K",
+                f"unknown semivalue {self.semivalue!r}; allowed: shapley, banzhaf, loo, size-K, "
+                "or p_0,...,p_(n-1) (comma-separated coalition-size weights summing to 1)",
             )
         positive = {
             "--num-envs": self.num_envs,
@@ -241,7 +251,12 @@ class TrainConfig:
             mujoco.set_mju_user_warning(old_warning)
         n = env.n_agents
         m = _SEMIVALUE_RE.match(self.semivalue)
-        if m.group(2) is not None and not 0 <= int(m.group(2)) <= n - 1:
+        if m is None:  # a custom p vector
+            try:
+                semivalue_p(self.semivalue, n)
+            except ValueError as e:
+                raise ConfigError("--semivalue", f"{e} ({n} agents)") from None
+        elif m.group(2) is not None and not 0 <= int(m.group(2)) <= n - 1:
             raise ConfigError(
                 "--semivalue", f"size-K needs 0 <= K <= n_agents - 1 = {n - 1} for this partition"
             )
@@ -263,7 +278,10 @@ def semivalue_p(semivalue: str, n: int):
 
     m = _SEMIVALUE_RE.match(semivalue)
     if m is None:
-        raise ConfigError("--semivalue", f"unknown semivalue {semivalue!r}")
+        custom = _p_vector(semivalue)
+        if custom is None:
+            raise ConfigError("--semivalue", f"unknown semivalue {semivalue!r}")
+        return semivalues.weights(custom, n)
     if m.group(2) is not None:
         return semivalues.weights("size", n, size=int(m.group(2)))
     return semivalues.weights(semivalue, n)
@@ -310,7 +328,8 @@ _HELP = {
     "ls_iterations": "MJX line-search iterations",
     "credit": "model: semivalues of a learned one-step model (MB-*); q: semivalues of a Q critic "
     "(Q-Shapley); shared: one GAE advantage for all agents (MAPPO)",
-    "semivalue": "shapley | banzhaf | loo | size-K (all weight on coalitions of size K)",
+    "semivalue": "shapley | banzhaf | loo | size-K (all weight on coalitions of size K) | "
+    "p_0,...,p_(n-1): your own coalition-size distribution (n numbers >= 0 summing to 1)",
     "samples": "coalitions sampled per agent and state; 0 = exact (all 2^n coalitions)",
     "credit_chunk": "evaluate coalition values this many states at a time (0 = all; bounds memory)",
     "seeds": "independent seeds trained together (vmapped) in one program",
@@ -385,6 +404,11 @@ def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentPar
         "--total-steps may extend it)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument(
+        "--tensorboard",
+        action="store_true",
+        help="also write TensorBoard event files to OUT/tensorboard (tensorboard --logdir OUT)",
+    )
     return p
 
 

@@ -123,7 +123,7 @@ def weights(name: PLike, n: int, *, size: int | None = None) -> Array:
     if np.any(p < 0):
         raise ValueError(f"custom p must be non-negative, got {p}")
     if abs(p.sum() - 1.0) > 1e-6:
-        raise ValueError(f"custom p must sum to 1 (within 1e-6), sums to {p.sum()!r}")
+        raise ValueError(f"custom p must sum to 1 (within 1e-6), sums to {float(p.sum()):.6g}")
     return jnp.asarray(p, jnp.float32)
 
 

@@ -479,11 +479,19 @@ def _chunk_record(cfg: TrainConfig, m: dict, chunk_index: int) -> dict:
 
 
 def _first_nonfinite(m: dict) -> str | None:
-    for phase in PHASES:
+    """The phase that first produced a non-finite value in a chunk's metrics (leaves
+    (seeds, K)): the earliest iteration with a bad flag, and in it the earliest phase (a NaN
+    born in the critic update spreads to the next iteration's credit, which is not the cause)."""
+    first: tuple[int, int, str] | None = None
+    for order, phase in enumerate(PHASES):
         flags = m.get(f"finite_{phase}")
-        if flags is not None and not bool(np.all(flags)):
-            return phase
-    return None
+        if flags is None:
+            continue
+        bad = ~np.all(np.asarray(flags).reshape(-1, np.shape(flags)[-1]), axis=0)  # (K,)
+        if bad.any():
+            cand = (int(np.argmax(bad)), order, phase)
+            first = cand if first is None or cand < first else first
+    return None if first is None else first[2]
 
 
 def _fmt_eta(seconds: float) -> str:
@@ -493,7 +501,10 @@ def _fmt_eta(seconds: float) -> str:
 
 
 def default_out(cfg: TrainConfig) -> str:
-    tag = cfg.credit if cfg.credit == "shared" else f"{cfg.credit}-{cfg.semivalue}-m{cfg.samples}"
+    semivalue = cfg.semivalue
+    if "," in semivalue:  # a custom p vector
+        semivalue = "p" + "_".join(x.strip() for x in semivalue.split(","))
+    tag = cfg.credit if cfg.credit == "shared" else f"{cfg.credit}-{semivalue}-m{cfg.samples}"
     return os.path.join("runs", f"{cfg.env}-{tag}-{time.strftime('%Y%m%d-%H%M%S')}")
 
 
@@ -536,6 +547,54 @@ def save_actors(out: str, ts: TrainState) -> str:
     return path
 
 
+class _ProgressBar:
+    """A progress bar with ETA kept on the last line of a terminal; log lines print above it."""
+
+    def __init__(self, stream, width: int = 30):
+        self.stream, self.width, self._bar = stream, width, ""
+
+    def line(self, text: str) -> None:
+        self.stream.write("\r\x1b[K" + text + "\n" + self._bar)
+        self.stream.flush()
+
+    def show(self, done: int, total: int, eta_s: float) -> None:
+        filled = int(self.width * done / max(1, total))
+        pct = 100.0 * done / max(1, total)
+        self._bar = (
+            f"[{'#' * filled}{'.' * (self.width - filled)}] {pct:5.1f}%  chunk {done}/{total}"
+            f"  ETA {_fmt_eta(eta_s)}"
+        )
+        self.stream.write("\r\x1b[K" + self._bar)
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self._bar:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _tensorboard_writer(out: str, start_chunk: int, cfg: TrainConfig):
+    """A tensorboardX writer on OUT/tensorboard; a resumed run purges the events it redoes."""
+    from tensorboardX import SummaryWriter
+
+    purge = start_chunk * cfg.iterations_per_chunk * cfg.steps_per_iteration or None
+    return SummaryWriter(os.path.join(out, "tensorboard"), purge_step=purge)
+
+
+def _tensorboard_write(writer, rec: dict) -> None:
+    """Every numeric field of a metrics record as a scalar at x = env steps (per seed too)."""
+    step = rec["env_steps"]
+    for k, v in rec.items():
+        if k in ("env_steps", "iteration"):
+            continue
+        if isinstance(v, int | float) and np.isfinite(v):
+            writer.add_scalar(k, v, step)
+    for i, v in enumerate(rec.get("episode_return_per_seed") or []):
+        if v is not None:
+            writer.add_scalar(f"episode_return_per_seed/{i}", v, step)
+    writer.flush()
+
+
 class _StopFlag:
     """SIGINT/SIGTERM finish the current chunk, checkpoint and exit cleanly."""
 
@@ -565,14 +624,18 @@ def run(
     resume: bool = False,
     quiet: bool = False,
     log: Callable[[str], None] | None = None,
+    tensorboard: bool = False,
 ) -> dict:
-    """Trains `cfg`, writing OUT/config.json, metrics.jsonl, checkpoints/ and actors.msgpack.
+    """Trains `cfg`, writing OUT/config.json, metrics.jsonl, checkpoints/ and actors.msgpack
+    (and OUT/tensorboard/ event files with `tensorboard`).
 
     Returns a summary dict (out, env_steps, final record, status). With `resume`, continues
     from OUT's last checkpoint and rewrites metrics.jsonl from there (same numbers as an
-    uninterrupted run).
+    uninterrupted run). Progress goes to `log` (default: stdout, with a progress bar when
+    stdout is a terminal, plain lines otherwise).
     """
-    log = log or (lambda s: print(s, flush=True))
+    bar = _ProgressBar(sys.stdout) if log is None and not quiet and sys.stdout.isatty() else None
+    log = log or (bar.line if bar else (lambda s: print(s, flush=True)))
     say = (lambda s: None) if quiet else log
     out = out or default_out(cfg)
     _prepare_out(cfg, out, resume)
@@ -588,7 +651,12 @@ def run(
         last = ckpt.latest()
         if last is None:
             raise RunError(f"--resume {out}: no checkpoint to resume from")
-        ts = ckpt.restore(last, ts)
+        try:
+            ts = ckpt.restore(last, ts)
+        except (ValueError, KeyError, TypeError) as e:
+            raise RunError(
+                f"--resume {out}: checkpoint {last} does not fit its config.json ({e})"
+            ) from None
         start_chunk = last + 1
         if os.path.exists(metrics_path):
             with open(metrics_path) as f:
@@ -617,6 +685,7 @@ def run(
     rec: dict = {}
     steps_per_chunk = cfg.steps_per_iteration * cfg.iterations_per_chunk * cfg.seeds
     run_t0 = time.time()
+    writer = _tensorboard_writer(out, start_chunk, cfg) if tensorboard else None
     with _StopFlag() as stop, open(metrics_path, "a") as mf:
         for c in range(start_chunk, cfg.num_chunks):
             tc = time.time()
@@ -639,6 +708,8 @@ def run(
                 rec["compile_s"] = compile_s
             mf.write(json.dumps(rec) + "\n")
             mf.flush()
+            if writer is not None:
+                _tensorboard_write(writer, rec)
             if (c + 1) % cfg.checkpoint_every == 0 or c == cfg.num_chunks - 1 or stop.signal:
                 ckpt.save(c, ts)
             done_chunks = c + 1 - start_chunk
@@ -651,6 +722,8 @@ def run(
                 f"  critic {rec['critic_loss']:.3g}"
                 f"  {rec['steps_per_sec']:,.0f} steps/s  ETA {_fmt_eta(eta)}"
             )
+            if bar is not None:
+                bar.show(c + 1, cfg.num_chunks, eta)
             if stop.signal:
                 status = f"interrupted by signal {stop.signal}"
                 if ckpt.latest() != c:
@@ -658,6 +731,10 @@ def run(
                 log(f"{status}: checkpoint {c} saved; continue with --resume {out}")
                 break
     ckpt.close()
+    if writer is not None:
+        writer.close()
+    if bar is not None:
+        bar.close()
     save_actors(out, ts)
     return {"out": out, "status": status, "final": rec, "compile_s": compile_s}
 
@@ -688,7 +765,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg, ns = parse_args(argv)
         out, resume = cfg.out, False
     try:
-        result = run(cfg, out, resume=resume, quiet=ns.quiet)
+        result = run(cfg, out, resume=resume, quiet=ns.quiet, tensorboard=ns.tensorboard)
     except RunError as e:
         parser.error(str(e))
     print(

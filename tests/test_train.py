@@ -363,3 +363,61 @@ def test_cli_resume_extends_total_steps(full_run, tmp_path):
     assert [r["iteration"] for r in extended] == [2, 4, 6]
     assert [strip(r) for r in extended[:2]] == [strip(r) for r in full]
     assert sorted(os.listdir(os.path.join(out, "checkpoints")))[-1] == "2"
+
+
+# ------------------------------------------------------------------ progress and TensorBoard
+
+
+def _tfrecords(path):
+    """The serialized records of a TFRecord file (TensorBoard's event file format)."""
+    import struct
+
+    data, out, i = open(path, "rb").read(), [], 0
+    while i < len(data):
+        (n,) = struct.unpack("<Q", data[i : i + 8])
+        out.append(data[i + 12 : i + 12 + n])
+        i += 12 + n + 4
+    return out
+
+
+def test_tensorboard_events_hold_the_metrics(tmp_path, capsys):
+    from tensorboardX.proto import event_pb2
+
+    out = str(tmp_path / "tb")
+    assert train.run(RUN_CFG, out, tensorboard=True)["status"] == "completed"
+    printed = capsys.readouterr().out
+    assert "\r" not in printed and "ETA" in printed  # not a terminal: plain lines, no bar
+    files = os.listdir(os.path.join(out, "tensorboard"))
+    assert len(files) == 1 and files[0].startswith("events.out.tfevents")
+    scalars: dict[str, list] = {}
+    for raw in _tfrecords(os.path.join(out, "tensorboard", files[0])):
+        ev = event_pb2.Event.FromString(raw)
+        for v in ev.summary.value:
+            scalars.setdefault(v.tag, []).append((ev.step, v.simple_value))
+    recs = _records(out)
+    assert [s for s, _ in scalars["critic_loss"]] == [r["env_steps"] for r in recs]
+    np.testing.assert_allclose(
+        [v for _, v in scalars["critic_loss"]], [r["critic_loss"] for r in recs], rtol=1e-6
+    )
+    assert {
+        "episode_return",
+        "mean_abs_action",
+        "steps_per_sec",
+        "episode_return_per_seed/1",
+    } <= set(scalars)
+
+
+def test_progress_bar_keeps_the_bar_below_the_log_lines():
+    import io
+
+    s = io.StringIO()
+    bar = train._ProgressBar(s, width=10)
+    bar.show(3, 10, 75.0)
+    bar.line("[4/10] steps 128")
+    bar.show(4, 10, 60.0)
+    bar.close()
+    text = s.getvalue()
+    assert "[###.......]  30.0%  chunk 3/10  ETA 0:01:15" in text
+    # A log line clears the bar's line, prints, and redraws the bar under it.
+    assert "\r\x1b[K[4/10] steps 128\n[###.......]" in text
+    assert text.endswith("[####......]  40.0%  chunk 4/10  ETA 0:01:00\n")
