@@ -1,0 +1,238 @@
+"""Shared loading helpers of the views (plot, render, credit_view): a run directory's files,
+method labels, a deterministic one-env rollout of the trained actors and the restored
+TrainState.
+
+    from mbca_jax import runs
+    cfg = runs.read_config("runs/x")                 # config.json as a dict
+    recs = runs.read_metrics("runs/x")               # metrics.jsonl as a list of dicts
+    runs.run_label(cfg)                              # "MB-Shapley (m1)", "MAPPO", "Q-Shapley"
+    roll = runs.rollout(tcfg, env, actor, obs_stats, steps=100, key=jax.random.PRNGKey(0))
+
+Importing this module is light (no JAX); the functions that need JAX import it. Problems a
+user can fix (a missing file, an unwritable output) raise `ViewError` with one
+line; the command lines turn it into exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import Any, NamedTuple
+
+import numpy as np
+
+__all__ = [
+    "ViewError",
+    "OneLineParser",
+    "read_config",
+    "read_metrics",
+    "run_label",
+    "check_out",
+    "Rollout",
+    "rollout",
+    "seed_slice",
+    "restore_train_state",
+    "action_labels",
+    "agent_labels",
+]
+
+
+class ViewError(RuntimeError):
+    """A problem with the user's input (one line; exit status 2 from the CLIs)."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with one-line errors (exit status 2), like python -m mbca_jax.train."""
+
+    def error(self, message: str) -> None:
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+    def fail(self, err: Exception) -> None:
+        """Exits 2 with `err` as one line."""
+        self.error(str(err))
+
+
+# -- files ------------------------------------------------------------------------------------
+def _need_file(run_dir: str, name: str) -> str:
+    path = os.path.join(run_dir, name)
+    if not os.path.isfile(path):
+        what = "no such directory" if not os.path.isdir(run_dir) else f"no {name}"
+        raise ViewError(f"{run_dir}: {what} (expected a run directory of python -m mbca_jax.train)")
+    return path
+
+
+def read_config(run_dir: str) -> dict[str, Any]:
+    """RUN_DIR/config.json as a dict."""
+    with open(_need_file(run_dir, "config.json")) as f:
+        return json.load(f)
+
+
+def read_metrics(run_dir: str) -> list[dict[str, Any]]:
+    """RUN_DIR/metrics.jsonl: one dict per chunk (at least one)."""
+    path = _need_file(run_dir, "metrics.jsonl")
+    with open(path) as f:
+        try:
+            recs = [json.loads(line) for line in f if line.strip()]
+        except json.JSONDecodeError as e:
+            raise ViewError(f"{path}: not JSON lines ({e.msg} at line {e.lineno})") from None
+    if not recs:
+        raise ViewError(f"{path}: empty (the run logged no chunk yet)")
+    return recs
+
+
+def train_config(run_dir: str):
+    """RUN_DIR/config.json as a TrainConfig."""
+    from mbca_jax.config import TrainConfig
+
+    return TrainConfig.from_json(read_config(run_dir))
+
+
+_SEMIVALUE_NAMES = {"shapley": "Shapley", "banzhaf": "Banzhaf", "loo": "LOO"}
+
+
+def semivalue_name(semivalue: str) -> str:
+    """Display name of a --semivalue value: "Shapley", "Banzhaf", "LOO", "Size-2"."""
+    return _SEMIVALUE_NAMES.get(semivalue, semivalue.capitalize())
+
+
+def run_label(cfg: dict[str, Any]) -> str:
+    """Method name of a run's config: "MB-Shapley (m1)", "MB-Banzhaf (exact)", "Q-Shapley",
+    "MAPPO"."""
+    credit = cfg.get("credit", "model")
+    if credit == "shared":
+        return "MAPPO"
+    name = semivalue_name(str(cfg.get("semivalue", "shapley")))
+    if credit == "q":
+        return f"Q-{name}"
+    samples = int(cfg.get("samples", 1))
+    return f"MB-{name} ({'exact' if samples == 0 else f'm{samples}'})"
+
+
+def check_out(out: str, suffixes: tuple[str, ...]) -> str:
+    """Checks that `out` ends in one of `suffixes` and can be written (creating its folder).
+    Returns the lower-case suffix."""
+    ext = os.path.splitext(out)[1].lower()
+    if ext not in suffixes:
+        raise ViewError(f"--out {out}: the name must end in {' or '.join(suffixes)}")
+    folder = os.path.dirname(os.path.abspath(out))
+    try:
+        os.makedirs(folder, exist_ok=True)
+        probe = os.path.join(folder, f".write_test_{os.getpid()}")
+        with open(probe, "w"):
+            pass
+        os.remove(probe)
+    except OSError as e:
+        raise ViewError(f"--out {out}: not writable ({e.strerror})") from None
+    if os.path.isdir(out):
+        raise ViewError(f"--out {out}: is a directory")
+    return ext
+
+
+# -- labels -----------------------------------------------------------------------------------
+def agent_labels(env) -> list[str]:
+    """One label per agent: its joints' names joined by '+' (N,)."""
+    return ["+".join(j) for j in env.agent_joints]
+
+
+def action_labels(env) -> list[list[str]]:
+    """(N, A) joint name driven by each action slot ('' for padding)."""
+    import mujoco
+
+    m = env.mj_model
+    out = []
+    for row in np.asarray(env.layout.action_index):
+        names = []
+        for act in row:
+            if act < 0:
+                names.append("")
+            else:
+                jnt = int(m.actuator_trnid[act, 0])
+                names.append(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, jnt) or f"j{jnt}")
+        out.append(names)
+    return out
+
+
+# -- rollouts ---------------------------------------------------------------------------------
+class Rollout(NamedTuple):
+    """A deterministic rollout of one env, T steps. Index t is the state the actors saw at
+    step t and what followed from their action."""
+
+    qpos: np.ndarray  # (T, nq) physics state at step t (before the action)
+    qvel: np.ndarray  # (T, nv)
+    obs: np.ndarray  # (T, N, O) local observations, raw (not normalised)
+    state: np.ndarray  # (T, S) global state s_t
+    next_state: np.ndarray  # (T, S) s_{t+1} before any auto-reset
+    action: np.ndarray  # (T, N, A) actor means (what the env applied, in (-1, 1))
+    reward: np.ndarray  # (T,) reward of step t
+    terminated: np.ndarray  # (T,) bool
+    truncated: np.ndarray  # (T,) bool
+    done: np.ndarray  # (T,) bool: step t ended an episode (the env then auto-reset)
+
+
+def seed_slice(tree: Any, index: int) -> Any:
+    """Drops the leading seed axis of every leaf, keeping seed `index`."""
+    import jax
+
+    return jax.tree.map(lambda x: x[index], tree)
+
+
+def rollout(cfg, env, actor, obs_stats, steps: int, key: Any) -> Rollout:
+    """Rolls out ONE env for `steps` steps with the actors' means (no seed axis in `actor`,
+    `obs_stats`), observations normalised as in mbca_jax.evaluate; jit + lax.scan."""
+    import jax
+
+    from mbca_jax import networks as nets
+    from mbca_jax import normalization as norm
+
+    def step(state, _):
+        obs = norm.normalize(obs_stats, state.obs) if cfg.obs_norm else state.obs
+        a = nets.actor_apply(actor, obs)
+        new = env.step(state, a)
+        out = (
+            state.data.qpos,
+            state.data.qvel,
+            state.obs,
+            state.global_obs,
+            new.next_global_obs,
+            a,
+            new.reward,
+            new.terminated,
+            new.truncated,
+            new.done,
+        )
+        return new, out
+
+    @jax.jit
+    def run(key):
+        return jax.lax.scan(step, env.reset(key), None, length=steps)[1]
+
+    return Rollout(*(np.asarray(x) for x in jax.device_get(run(key))))
+
+
+# -- the trainer's state ----------------------------------------------------------------------
+def restore_train_state(run_dir: str, trainer) -> Any:
+    """The final TrainState (leading seed axis) of RUN_DIR/checkpoints, restored as
+    `mbca_jax.train.run` does (into the structure of `trainer.init_seeds`)."""
+    import jax
+    import jax.numpy as jnp
+
+    from mbca_jax.checkpoint import Checkpointer
+
+    directory = os.path.join(run_dir, "checkpoints")
+    if not os.path.isdir(directory):
+        raise ViewError(f"{run_dir}: no checkpoints/ (expected a run of python -m mbca_jax.train)")
+    cfg = trainer.config
+    # The structure only: shapes/dtypes without running (or compiling) the env resets.
+    shapes = jax.eval_shape(trainer.init_seeds, jax.random.PRNGKey(cfg.seed))
+    like = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
+    ckpt = Checkpointer(directory, keep=cfg.keep_checkpoints)
+    try:
+        last = ckpt.latest()
+        if last is None:
+            raise ViewError(f"{directory}: no checkpoint saved")
+        return jax.tree.map(jnp.asarray, ckpt.restore(last, like))
+    finally:
+        ckpt.close()
