@@ -1,0 +1,266 @@
+"""Tests of the views of a run: learning curves (mbca_jax.plot), rollout videos
+(mbca_jax.render) and per-agent credit (mbca_jax.credit_view).
+
+One tiny CPU training run (Ant, MB-Shapley, 2 seeds, tests/test_train.py's TINY shapes so the
+persistent compilation cache of conftest.py serves its chunk) is shared by every test.
+"""
+
+import os
+import subprocess
+import sys
+
+import imageio.v2 as imageio
+import imageio.v3 as iio
+import jax
+import numpy as np
+import pytest
+from PIL import Image
+
+from mbca_jax import credit_view, plot, render, runs, train
+from mbca_jax.config import TrainConfig
+
+# tests/test_train.py's TINY configuration with credit=model, 2 chunks.
+CFG = TrainConfig(
+    env="ant",
+    credit="model",
+    seeds=2,
+    num_envs=4,
+    rollout_length=8,
+    episode_length=10,
+    iterations_per_chunk=2,
+    total_steps=2 * 2 * 4 * 8,
+    num_minibatches=2,
+    ppo_epochs=1,
+    critic_epochs=1,
+    model_minibatch_size=16,
+    actor_hidden=(8,),
+    critic_hidden=(8,),
+    dynamics_hidden=(16,),
+    reward_hidden=(16,),
+    q_hidden=(16,),
+)
+STEPS, WIDTH, HEIGHT = 8, 96, 64
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("views") / "run")
+    assert train.run(CFG, out, quiet=True)["status"] == "completed"
+    return out
+
+
+def _cli(module, *args, env=None):
+    """`python -m module args` with this process's compilation cache; (rc, stdout, stderr)."""
+    cache = {
+        "JAX_PLATFORMS": "cpu",
+        "JAX_COMPILATION_CACHE_DIR": jax.config.jax_compilation_cache_dir or "",
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "-1",
+    }
+    env = {**os.environ, **cache, **(env or {})}
+    env = {k: v for k, v in env.items() if v is not None}
+    return subprocess.Popen(
+        [sys.executable, "-m", module, *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+
+
+def _wait(proc, timeout=180):
+    out, err = proc.communicate(timeout=timeout)
+    return proc.returncode, out, err
+
+
+def _error_lines(err: str) -> list[str]:
+    """stderr without MuJoCo's and mjx's import chatter."""
+    skip = ("warp", "settotalmass")
+    return [ln for ln in err.strip().splitlines() if ln.strip() and not any(s in ln for s in skip)]
+
+
+# ------------------------------------------------------------------ labels
+
+
+def test_run_labels():
+    assert runs.run_label(CFG.to_json()) == "MB-Shapley (m1)"
+    assert runs.run_label({"credit": "model", "semivalue": "banzhaf", "samples": 0}) == (
+        "MB-Banzhaf (exact)"
+    )
+    assert runs.run_label({"credit": "q", "semivalue": "shapley", "samples": 1}) == "Q-Shapley"
+    assert runs.run_label({"credit": "shared", "semivalue": "shapley"}) == "MAPPO"
+
+
+# ------------------------------------------------------------------ plot
+
+
+def test_plot_overlays_two_runs(run_dir, tmp_path, capsys):
+    out = str(tmp_path / "curves.png")
+    assert plot.main([run_dir, run_dir, "--out", out, "--labels", "a,b", "--smooth", "2"]) == 0
+    assert capsys.readouterr().out.strip() == out
+    with Image.open(out) as img:
+        assert img.format == "PNG"
+        assert img.size == (plot.FIGSIZE[0] * plot.DPI, plot.FIGSIZE[1] * plot.DPI)
+        assert np.asarray(img.convert("L")).std() > 10  # not blank
+    # From Python, default labels.
+    assert plot.plot_runs([run_dir], str(tmp_path / "one.png")) == str(tmp_path / "one.png")
+    with pytest.raises(runs.ViewError, match="--labels"):
+        plot.plot_runs([run_dir, run_dir], str(tmp_path / "x.png"), labels=["only one"])
+
+
+def test_plot_bad_input_exits_2_with_one_line(run_dir, tmp_path):
+    missing = str(tmp_path / "no-run-here")
+    not_dir = tmp_path / "a-file"
+    not_dir.write_text("")
+    cases = [
+        ((missing, "--out", str(tmp_path / "p.png")), missing),
+        ((run_dir, "--out", str(not_dir / "p.png")), "--out"),  # folder is a file
+        ((run_dir, "--out", str(tmp_path / "p.txt")), "--out"),
+        ((run_dir,), "--out"),
+    ]
+    procs = [(needle, _cli("mbca_jax.plot", *args)) for args, needle in cases]  # in parallel
+    for needle, proc in procs:
+        rc, _, err = _wait(proc, 60)
+        lines = _error_lines(err)
+        assert rc == 2, err
+        assert len(lines) == 1 and needle in lines[0] and "Traceback" not in err, err
+    assert not (tmp_path / "p.png").exists()
+
+
+# ------------------------------------------------------------------ render
+
+
+def _frames_mp4(path):
+    with imageio.get_reader(path, format="FFMPEG") as r:
+        return np.stack(list(r.iter_data()))
+
+
+@pytest.mark.filterwarnings("ignore:os.fork")  # imageio-ffmpeg starts ffmpeg to read the MP4
+def test_render_writes_mp4_and_gif(run_dir, tmp_path):
+    for ext, read in ((".gif", lambda p: iio.imread(p, index=None)), (".mp4", _frames_mp4)):
+        out = str(tmp_path / f"rollout{ext}")
+        res = render.render_run(run_dir, out, steps=STEPS, width=WIDTH, height=HEIGHT)
+        assert res["frames"] == STEPS and np.isfinite(res["return"])
+        frames = read(out)
+        assert frames.shape[:3] == (STEPS, HEIGHT, WIDTH), frames.shape
+        assert frames[..., :3].std() > 10  # a scene, not a blank image
+        assert not np.array_equal(frames[0], frames[-1])  # captions (and the robot) change
+
+
+def test_render_cli_falls_back_from_egl_to_osmesa(run_dir, tmp_path):
+    """With MUJOCO_GL unset and EGL broken (an EGL device that does not exist), the renderer
+    is made with OSMesa in the same process; with MUJOCO_GL=egl set by the user it is not,
+    and the command exits 2 naming what to install."""
+    out = str(tmp_path / "fallback.gif")
+    broken_egl = {"MUJOCO_EGL_DEVICE_ID": "999"}
+    fallback = _cli(
+        "mbca_jax.render",
+        run_dir,
+        "--out",
+        out,
+        "--steps",
+        str(STEPS),
+        "--width",
+        "32",
+        "--height",
+        "32",
+        env={**broken_egl, "MUJOCO_GL": None},
+    )
+    honoured = _cli(
+        "mbca_jax.render",
+        run_dir,
+        "--out",
+        str(tmp_path / "no.gif"),
+        env={**broken_egl, "MUJOCO_GL": "egl"},
+    )
+    rc, stdout, err = _wait(honoured)
+    lines = _error_lines(err)
+    assert rc == 2, err
+    assert len(lines) == 1 and "libosmesa6" in lines[0] and "MUJOCO_GL" in lines[0], err
+    assert not (tmp_path / "no.gif").exists()
+    rc, stdout, err = _wait(fallback)
+    assert rc == 0, err
+    assert "MUJOCO_GL=osmesa" in stdout and f"{STEPS} frames" in stdout, stdout
+    assert iio.imread(out, index=None).shape[0] == STEPS
+
+
+def test_render_bad_input(run_dir, tmp_path):
+    with pytest.raises(runs.ViewError, match="no such directory"):
+        render.render_run(str(tmp_path / "nothing"), str(tmp_path / "r.gif"))
+    with pytest.raises(runs.ViewError, match="--out"):
+        render.render_run(run_dir, str(tmp_path / "r.avi"))
+    with pytest.raises(runs.ViewError, match="--seed-index"):
+        render.render_run(run_dir, str(tmp_path / "r.gif"), seed_index=CFG.seeds)
+    with pytest.raises(runs.ViewError, match="cameras"):
+        render.render_run(run_dir, str(tmp_path / "r.gif"), camera="nope")
+
+
+# ------------------------------------------------------------------ credit view
+
+
+def test_credit_view_png_and_npz(run_dir, tmp_path):
+    out = str(tmp_path / "credit.png")
+    res = credit_view.credit_view(run_dir, out, steps=STEPS)
+    assert res["method"] == "MB-Shapley (m1)"
+    with Image.open(out) as img:
+        assert img.format == "PNG" and img.size[0] > 200 and img.size[1] > 200
+    z = np.load(os.path.splitext(out)[0] + ".npz")
+    env = CFG.make_env()
+    n, a = env.n_agents, env.act_dim
+    assert z["credit"].shape == (STEPS, n)
+    assert z["actions"].shape == (STEPS, n, a)
+    assert np.all(np.isfinite(z["credit"])) and np.all(np.isfinite(z["actions"]))
+    assert list(z["agents"]) == ["+".join(j) for j in env.agent_joints]
+    assert str(z["method"]) == "MB-Shapley (m1)"
+    # Model credit is per agent: the agents' semivalues differ (MAPPO's would all coincide).
+    assert not np.allclose(z["credit"], z["credit"][:, :1])
+    # The same arrays from Python (deterministic given the seed).
+    view = credit_view.compute_credit(run_dir, STEPS)
+    np.testing.assert_allclose(view.credit, z["credit"], rtol=1e-6, atol=1e-8)
+
+
+def test_credit_view_matches_the_trainers_semivalue_call(run_dir):
+    """The view's credit equals credit.semivalue_credit called as make_trainer does (the
+    model coalition values of the restored state, the run's p and samples)."""
+    from mbca_jax import credit as credit_lib
+    from mbca_jax import networks as nets
+    from mbca_jax import normalization as norm
+    from mbca_jax.config import semivalue_p
+
+    trainer = train.make_trainer(CFG)
+    ts = runs.seed_slice(runs.restore_train_state(run_dir, trainer), 0)
+    key_roll, key_credit = jax.random.split(jax.random.PRNGKey(0))
+    roll = runs.rollout(CFG, trainer.env, ts.actor, ts.obs_stats, STEPS, key_roll)
+    std = lambda st: jax.numpy.sqrt(st.var) + 1e-6
+    stats = lambda target: nets.ModelStats(
+        state=nets.Normalizer(ts.state_stats.mean, std(ts.state_stats)),
+        target=nets.Normalizer(target.mean, std(target)),
+    )
+    f_r = lambda s, a: nets.reward_apply(ts.model["reward"], s, a, stats(ts.reward_stats))
+    f_s = lambda s, a: nets.dynamics_apply(ts.model["dynamics"], s, a, stats(ts.delta_stats))
+    v = lambda s: nets.critic_apply(ts.critic, norm.normalize(ts.state_stats, s))
+    values = lambda s, a, nt, m: credit_lib.model_coalition_values(
+        f_r, f_s, v, s, a, m, CFG.gamma, nt
+    )
+    a_env = np.clip(roll.action, -1, 1) * np.asarray(trainer.env.action_mask, np.float32)
+    p = semivalue_p(CFG.semivalue, trainer.env.n_agents)
+    not_terminal = 1.0 - roll.terminated.astype(np.float32)
+    want = jax.jit(
+        lambda k, s, a, nt: credit_lib.semivalue_credit(values, k, s, a, nt, p, CFG.samples)
+    )(key_credit, roll.state, a_env, not_terminal)
+    got = credit_view.compute_credit(run_dir, STEPS).credit
+    np.testing.assert_allclose(got, np.asarray(want), rtol=1e-4, atol=1e-6)
+
+
+def test_credit_view_bad_input_exits_2(tmp_path):
+    missing = str(tmp_path / "none")
+    rc, _, err = _wait(_cli("mbca_jax.credit_view", missing, "--out", str(tmp_path / "c.png")))
+    lines = _error_lines(err)
+    assert rc == 2 and len(lines) == 1 and missing in lines[0], err
+
+
+@pytest.mark.parametrize("module", ["mbca_jax.plot", "mbca_jax.render", "mbca_jax.credit_view"])
+def test_help(module):
+    rc, out, err = _wait(_cli(module, "--help"), 60)
+    assert rc == 0, err
+    assert "--out" in out and "RUN_DIR" in out and "python -m " + module in out
