@@ -16,7 +16,9 @@ import dataclasses
 import json
 import os
 import shutil
+import signal
 import tempfile
+import threading
 import time
 
 import jax
@@ -66,6 +68,13 @@ def main() -> None:
     ap.add_argument(
         "--set", action="append", default=[], help="extra TrainConfig field=value (JSON value)"
     )
+    ap.add_argument(
+        "--time-budget-s",
+        type=float,
+        default=None,
+        help="per method: after this many seconds the run stops at its next chunk boundary "
+        "(as on Ctrl-C) and its curve so far is kept; for time-limited machines",
+    )
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     base = TrainConfig(
@@ -91,7 +100,15 @@ def main() -> None:
         cfg = dataclasses.replace(base, **fields).validate()
         tmp = tempfile.mkdtemp()
         t = time.time()
-        res = run(cfg, os.path.join(tmp, "run"), quiet=False)
+        timer = None
+        if args.time_budget_s:  # the same clean stop as Ctrl-C: finish the chunk, keep it
+            timer = threading.Timer(args.time_budget_s, os.kill, (os.getpid(), signal.SIGINT))
+            timer.start()
+        try:
+            res = run(cfg, os.path.join(tmp, "run"), quiet=False)
+        finally:
+            if timer is not None:
+                timer.cancel()
         with open(os.path.join(tmp, "run", "metrics.jsonl")) as f:
             records = [json.loads(ln) for ln in f if ln.strip()]
         shutil.rmtree(tmp, ignore_errors=True)
@@ -103,6 +120,7 @@ def main() -> None:
                 "status": res["status"],
                 "compile_s": res["compile_s"],
                 "wall_s": time.time() - t,
+                "env_steps": records[-1]["env_steps"] if records else 0,
                 "metrics": records,
             }
         )

@@ -405,6 +405,20 @@ def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentPar
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        metavar="N",
+        help="shard the seeds and envs over N devices (default: all visible devices that the "
+        "seeds x envs batch divides over; results match one device at the same batch)",
+    )
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="call jax.distributed.initialize() first (one process per host, cluster settings "
+        "auto-detected, e.g. SLURM); --devices then counts the devices of every host",
+    )
+    p.add_argument(
         "--tensorboard",
         action="store_true",
         help="also write TensorBoard event files to OUT/tensorboard (tensorboard --logdir OUT)",

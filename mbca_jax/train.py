@@ -35,7 +35,7 @@ from flax import struct
 from mbca_jax import credit as credit_lib
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
-from mbca_jax import ppo
+from mbca_jax import parallel, ppo
 from mbca_jax.checkpoint import Checkpointer
 from mbca_jax.config import ConfigError, TrainConfig, parse_args, semivalue_p
 from mbca_jax.envs import EnvState, MultiAgentEnv
@@ -94,6 +94,9 @@ class Trainer(NamedTuple):
     chunk: Callable[[TrainState], tuple[TrainState, dict]]  # vmapped seeds, scanned iterations
     init_seeds: Callable[[Array], TrainState]  # key -> TrainState with a leading seed axis
     phases: dict[str, Callable]  # the iteration's phases, one seed each (for profiling)
+    chunk_fn: Callable[[TrainState], tuple[TrainState, dict]]  # `chunk` before jit
+    init_seeds_fn: Callable[[Array], TrainState]  # `init_seeds` before jit
+    shardings: Any = None  # the TrainState's NamedShardings when sharded (mbca_jax.parallel)
 
 
 class Derived(NamedTuple):
@@ -439,6 +442,8 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
         # back non-finite (a donated input is deleted, on CPU too).
         chunk=jax.jit(jax.vmap(chunk)),
         init_seeds=jax.jit(init_seeds),
+        chunk_fn=jax.vmap(chunk),
+        init_seeds_fn=init_seeds,
         phases={
             "collect": collect,
             "prepare": prepare,
@@ -506,6 +511,23 @@ def default_out(cfg: TrainConfig) -> str:
         semivalue = "p" + "_".join(x.strip() for x in semivalue.split(","))
     tag = cfg.credit if cfg.credit == "shared" else f"{cfg.credit}-{semivalue}-m{cfg.samples}"
     return os.path.join("runs", f"{cfg.env}-{tag}-{time.strftime('%Y%m%d-%H%M%S')}")
+
+
+def _num_devices(cfg: TrainConfig, devices: int | None) -> int:
+    """`devices` checked against the batch, or (None) the most devices the batch divides into."""
+    try:
+        if devices is not None:
+            parallel.plan(cfg, devices)
+            return devices
+        for d in range(jax.device_count(), 0, -1):
+            try:
+                parallel.plan(cfg, d)
+                return d
+            except ConfigError:
+                continue
+    except ConfigError as e:
+        raise RunError(str(e)) from None
+    return 1
 
 
 def _prepare_out(cfg: TrainConfig, out: str, resume: bool) -> None:
@@ -625,6 +647,7 @@ def run(
     quiet: bool = False,
     log: Callable[[str], None] | None = None,
     tensorboard: bool = False,
+    devices: int | None = None,
 ) -> dict:
     """Trains `cfg`, writing OUT/config.json, metrics.jsonl, checkpoints/ and actors.msgpack
     (and OUT/tensorboard/ event files with `tensorboard`).
@@ -632,14 +655,18 @@ def run(
     Returns a summary dict (out, env_steps, final record, status). With `resume`, continues
     from OUT's last checkpoint and rewrites metrics.jsonl from there (same numbers as an
     uninterrupted run). Progress goes to `log` (default: stdout, with a progress bar when
-    stdout is a terminal, plain lines otherwise).
+    stdout is a terminal, plain lines otherwise). `devices` > 1 shards the seeds and envs over
+    that many devices (mbca_jax.parallel); None uses as many of them as the batch divides into.
     """
     bar = _ProgressBar(sys.stdout) if log is None and not quiet and sys.stdout.isatty() else None
     log = log or (bar.line if bar else (lambda s: print(s, flush=True)))
     say = (lambda s: None) if quiet else log
     out = out or default_out(cfg)
+    num_devices = _num_devices(cfg, devices)
     _prepare_out(cfg, out, resume)
     trainer = make_trainer(cfg)
+    if num_devices > 1:
+        trainer = parallel.shard_trainer(trainer, parallel.make_mesh(cfg, num_devices))
     metrics_path = os.path.join(out, "metrics.jsonl")
     ckpt = Checkpointer(os.path.join(out, "checkpoints"), keep=cfg.keep_checkpoints)
 
@@ -674,7 +701,7 @@ def run(
         + ("" if cfg.credit == "shared" else f" semivalue={cfg.semivalue} samples={cfg.samples}")
         + f", {cfg.seeds} seed(s) x {cfg.num_envs} envs, {cfg.num_iterations} iterations"
         f" of {cfg.steps_per_iteration} steps -> {cfg.num_iterations * cfg.steps_per_iteration:,}"
-        f" env steps per seed; out={out}"
+        f" env steps per seed; out={out}" + (f"; {num_devices} devices" if num_devices > 1 else "")
     )
     tc = time.time()
     compiled = trainer.chunk.lower(ts).compile()
@@ -744,6 +771,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from mbca_jax.config import build_parser
 
     parser = build_parser()
+    if "--distributed" in argv:  # before anything touches a JAX backend (config checks do)
+        parallel.initialize_distributed()
     if "--resume" in argv or any(a.startswith("--resume=") for a in argv):
         ns = parser.parse_args(argv)
         try:
@@ -765,7 +794,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg, ns = parse_args(argv)
         out, resume = cfg.out, False
     try:
-        result = run(cfg, out, resume=resume, quiet=ns.quiet, tensorboard=ns.tensorboard)
+        result = run(
+            cfg, out, resume=resume, quiet=ns.quiet, tensorboard=ns.tensorboard, devices=ns.devices
+        )
     except RunError as e:
         parser.error(str(e))
     print(
