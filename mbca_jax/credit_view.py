@@ -79,7 +79,11 @@ def _kind(cfg) -> str:
         return "MAPPO's shared GAE advantage (the same for every agent)"
     from mbca_jax.runs import semivalue_name
 
-    m = "exact" if cfg.samples == 0 else f"{cfg.samples} sampled coalition(s) per agent"
+    m = (
+        "exact"
+        if cfg.samples == 0
+        else f"{cfg.samples} sampled coalition{'s' * (cfg.samples > 1)} per agent and step"
+    )
     game = (
         "model coalition values f_r + γV(s + f_s)"
         if cfg.credit == "model"

@@ -233,6 +233,11 @@ def restore_train_state(run_dir: str, trainer) -> Any:
         last = ckpt.latest()
         if last is None:
             raise ViewError(f"{directory}: no checkpoint saved")
-        return jax.tree.map(jnp.asarray, ckpt.restore(last, like))
+        try:
+            return jax.tree.map(jnp.asarray, ckpt.restore(last, like))
+        except ValueError as e:  # shapes of the checkpoint differ from config.json's
+            raise ViewError(
+                f"{directory}: checkpoint {last} does not match config.json ({e})"
+            ) from None
     finally:
         ckpt.close()
