@@ -72,8 +72,8 @@ def main() -> None:
         "--time-budget-s",
         type=float,
         default=None,
-        help="per method: after this many seconds the run stops at its next chunk boundary "
-        "(as on Ctrl-C) and its curve so far is kept; for time-limited machines",
+        help="per method: after this many seconds of training (compile excluded) the run stops "
+        "at its next chunk boundary (as on Ctrl-C) and its curve so far is kept",
     )
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
@@ -100,14 +100,21 @@ def main() -> None:
         cfg = dataclasses.replace(base, **fields).validate()
         tmp = tempfile.mkdtemp()
         t = time.time()
-        timer = None
-        if args.time_budget_s:  # the same clean stop as Ctrl-C: finish the chunk, keep it
-            timer = threading.Timer(args.time_budget_s, os.kill, (os.getpid(), signal.SIGINT))
-            timer.start()
+        timers: list[threading.Timer] = []
+
+        def log(line: str, timers: list[threading.Timer] = timers) -> None:
+            print(line, flush=True)
+            if args.time_budget_s and line.startswith("compiled one chunk") and not timers:
+                # Training time, compile excluded; the stop is the same clean one as Ctrl-C
+                # (finish the chunk, checkpoint, keep the curve so far).
+                kill = (os.getpid(), signal.SIGINT)
+                timers.append(threading.Timer(args.time_budget_s, os.kill, kill))
+                timers[0].start()
+
         try:
-            res = run(cfg, os.path.join(tmp, "run"), quiet=False)
+            res = run(cfg, os.path.join(tmp, "run"), log=log)
         finally:
-            if timer is not None:
+            for timer in timers:
                 timer.cancel()
         with open(os.path.join(tmp, "run", "metrics.jsonl")) as f:
             records = [json.loads(ln) for ln in f if ln.strip()]
