@@ -1,12 +1,18 @@
 """Steady-state env-steps/sec of the whole training loop (collect, model fit, credit, PPO,
 critic) per credit method, against raw MJX stepping of the same envs on the same device.
 
-    python benchmarks/trainer_throughput.py --envs halfcheetah --n-envs 4096 \
+    python benchmarks/trainer_throughput.py --envs halfcheetah --n-envs 4096 \\
         --methods shared,model-1,model-0,q-1 --out benchmarks/results/trainer_throughput_gpu.json
 
 A method is `shared` (MAPPO), `model-M` (MB-Shapley with M samples, 0 = exact) or `q-M`
-(Q-Shapley). Compile time is measured on its own (AOT); the timed call comes after two warm-up
-calls that feed the chunk its own output (no recompilation inside the timed region).
+(Q-Shapley). Per method: `init_s` is the first (compiling) call of the jitted init,
+`compile_s` the ahead-of-time lowering + compilation of the scanned chunk alone; the timed
+calls come after warm-up calls that feed the chunk its own output (no recompilation inside the
+timed region); `steps_per_sec` is the best of the timed calls. `peak_mem_gb` is the compiled
+chunk's device footprint from XLA's memory analysis (arguments + outputs + temporaries +
+code - aliased), a per-program number that does not depend on what ran before in the process;
+`process_peak_mem_gb` is the allocator's peak since the process started (None on CPU).
+compare.py is the script that puts these next to raw stepping and Brax's PPO.
 """
 
 from __future__ import annotations
@@ -15,7 +21,9 @@ import argparse
 import dataclasses
 import json
 import os
+import platform
 import time
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -24,125 +32,198 @@ from mbca_jax.config import TrainConfig
 from mbca_jax.envs import DEFAULT_PARTITION
 from mbca_jax.train import make_trainer
 
+METHODS = ("shared", "model-1", "model-3", "model-5", "model-0", "q-1")
 
-def raw_rate(cfg: TrainConfig, steps: int) -> float:
-    env = cfg.make_env()
-    e = cfg.num_envs
 
-    @jax.jit
-    def rollout(state, key):
-        def f(s, k):
-            a = jax.random.uniform(k, (e, env.n_agents, env.act_dim), minval=-1, maxval=1)
-            s = jax.vmap(env.step)(s, a)
-            return s, s.reward.mean()
+def card_name() -> str:
+    """The accelerator's name (`device_kind`, e.g. "NVIDIA H200"), or "cpu: <processor>"."""
+    dev = jax.devices()[0]
+    if dev.platform != "cpu":
+        return dev.device_kind
+    name = platform.processor() or dev.device_kind
+    try:
+        with open("/proc/cpuinfo") as f:
+            name = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return f"cpu: {name}"
 
-        return jax.lax.scan(f, state, jax.random.split(key, steps))
 
-    s = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), e))
-    for i in range(2):
-        s, r = rollout(s, jax.random.PRNGKey(i))
-    jax.block_until_ready(r)
-    t = time.perf_counter()
-    s, r = rollout(s, jax.random.PRNGKey(9))
-    jax.block_until_ready(r)
-    return e * steps / (time.perf_counter() - t)
+def use_compile_cache(path: str) -> None:
+    """JAX's persistent compilation cache in `path`. Programs that lower to the same HLO are
+    compiled once: the init of `model-1`, `model-3`, `model-5` and `model-0` (the chunks of
+    different methods differ, so `compile_s` stays a cold compilation in a fresh `path`)."""
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def base_config(
+    env: str,
+    n_envs: int,
+    partition: str | None = None,
+    rollout_length: int = 16,
+    iterations: int = 4,
+    model_minibatch_size: int = 2048,
+    credit_chunk: int = 0,
+) -> TrainConfig:
+    """The benchmark's training config (model minibatches capped at one iteration's batch)."""
+    return TrainConfig(
+        env=env,
+        partition=partition,
+        num_envs=n_envs,
+        rollout_length=rollout_length,
+        iterations_per_chunk=iterations,
+        model_minibatch_size=min(model_minibatch_size, n_envs * rollout_length),
+        credit_chunk=credit_chunk,
+        total_steps=1,
+    )
 
 
 def method_config(base: TrainConfig, method: str) -> TrainConfig:
+    """`base` with the credit method `method` ("shared", "model-M", "q-M")."""
     if method == "shared":
         return dataclasses.replace(base, credit="shared")
     credit, m = method.split("-")
     return dataclasses.replace(base, credit=credit, samples=int(m))
 
 
-def measure(cfg: TrainConfig) -> dict:
+def program_mem_gb(compiled: Any) -> float | None:
+    """Device memory of one compiled program in GiB, from XLA's memory analysis."""
+    try:
+        ma = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001 - backends without the analysis
+        return None
+    if ma is None:
+        return None
+    total = (
+        ma.argument_size_in_bytes
+        + ma.output_size_in_bytes
+        + ma.temp_size_in_bytes
+        + ma.generated_code_size_in_bytes
+        - ma.alias_size_in_bytes
+    )
+    return total / 2**30
+
+
+def process_peak_mem_gb() -> float | None:
+    """The device allocator's peak since the process started, GiB (None on CPU)."""
+    try:
+        stats = jax.local_devices()[0].memory_stats() or {}
+    except Exception:  # noqa: BLE001 - CPU has no memory stats
+        return None
+    peak = stats.get("peak_bytes_in_use")
+    return peak / 2**30 if peak else None
+
+
+def measure(cfg: TrainConfig, warmup: int = 2, repeats: int = 2) -> dict[str, Any]:
+    """Compile and time `cfg`'s scanned chunk (see module doc for the fields)."""
     tr = make_trainer(cfg)
-    ts = tr.init_seeds(jax.random.PRNGKey(0))
+    t = time.perf_counter()
+    ts = jax.block_until_ready(tr.init_seeds(jax.random.PRNGKey(0)))
+    init_s = time.perf_counter() - t
     t = time.perf_counter()
     compiled = tr.chunk.lower(ts).compile()
     compile_s = time.perf_counter() - t
-    for _ in range(2):
+    m = None
+    for _ in range(warmup):
         ts, m = compiled(ts)
     jax.block_until_ready(m)
     times = []
-    for _ in range(2):
+    for _ in range(repeats):
         t = time.perf_counter()
         ts, m = compiled(ts)
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t)
     dt = min(times)
     steps = cfg.seeds * cfg.steps_per_iteration * cfg.iterations_per_chunk
-    mem = None
-    try:
-        stats = jax.devices()[0].memory_stats() or {}
-        mem = stats.get("peak_bytes_in_use", 0) / 2**30 or None
-    except Exception:  # noqa: BLE001 - CPU has no memory stats
-        pass
     return {
         "steps_per_sec": steps / dt,
         "compile_s": compile_s,
+        "init_s": init_s,
         "seconds_per_iteration": dt / cfg.iterations_per_chunk,
-        "peak_mem_gb": mem,
+        "peak_mem_gb": program_mem_gb(compiled),
+        "process_peak_mem_gb": process_peak_mem_gb(),
         "finite": bool(all(bool(jnp.all(v)) for k, v in m.items() if k.startswith("finite_"))),
     }
 
 
+def record(cfg: TrainConfig, method: str, r: dict[str, Any]) -> dict[str, Any]:
+    """One JSON record: card, versions, date, the config's scale and `r`."""
+    part = cfg.partition or DEFAULT_PARTITION[cfg.env]
+    return {
+        "card": card_name(),
+        "jax": jax.__version__,
+        "date": time.strftime("%Y-%m-%d"),
+        "env": cfg.env,
+        "partition": part if isinstance(part, str) else json.dumps(part),
+        "n_envs": cfg.num_envs,
+        "method": method,
+        "rollout_length": cfg.rollout_length,
+        "iterations_per_chunk": cfg.iterations_per_chunk,
+        "model_minibatch_size": cfg.model_minibatch_size,
+        **r,
+    }
+
+
+def fmt(rec: dict[str, Any]) -> str:
+    """One table line of a method record."""
+    mem = rec["peak_mem_gb"]
+    return (
+        f"  {rec['method']:8s} {rec['steps_per_sec']:>12,.0f} steps/s"
+        f"  compile {rec['compile_s']:6.1f}s  init {rec['init_s']:5.1f}s"
+        f"  iter {rec['seconds_per_iteration'] * 1e3:8.1f} ms"
+        f"  mem {'-' if mem is None else f'{mem:.3f} GB'}"
+    )
+
+
 def main() -> None:
+    import env_throughput
+
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--envs", default="halfcheetah,ant")
     ap.add_argument("--partition", default=None)
     ap.add_argument("--n-envs", default="1024,4096")
-    ap.add_argument("--methods", default="shared,model-1,model-3,model-5,model-0,q-1")
+    ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--rollout-length", type=int, default=16)
     ap.add_argument("--iterations", type=int, default=4, help="iterations per timed chunk")
     ap.add_argument("--model-minibatch-size", type=int, default=2048)
     ap.add_argument("--credit-chunk", type=int, default=0)
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
-    card = jax.devices()[0].device_kind
     out = args.out or f"benchmarks/results/trainer_throughput_{jax.devices()[0].platform}.json"
     records = json.load(open(out)) if os.path.exists(out) else []
     for env in args.envs.split(","):
         for n in (int(x) for x in args.n_envs.split(",")):
-            base = TrainConfig(
-                env=env,
-                partition=args.partition,
-                num_envs=n,
-                rollout_length=args.rollout_length,
-                iterations_per_chunk=args.iterations,
-                model_minibatch_size=args.model_minibatch_size,
-                credit_chunk=args.credit_chunk,
-                total_steps=1,
+            base = base_config(
+                env,
+                n,
+                args.partition,
+                args.rollout_length,
+                args.iterations,
+                args.model_minibatch_size,
+                args.credit_chunk,
             )
-            raw = raw_rate(base, args.rollout_length * args.iterations)
+            raw = env_throughput.measure(
+                env,
+                n,
+                args.rollout_length * args.iterations,
+                base.solver_iterations,
+                base.ls_iterations,
+            )["steps_per_sec"]
             print(f"{env} {n} envs: raw MJX stepping {raw:,.0f} steps/s", flush=True)
             for method in args.methods.split(","):
                 cfg = method_config(base, method)
-                r = measure(cfg)
-                rec = {
-                    "card": card,
-                    "jax": jax.__version__,
-                    "date": time.strftime("%Y-%m-%d"),
-                    "env": env,
-                    "partition": args.partition or DEFAULT_PARTITION[env],
-                    "n_envs": n,
-                    "method": method,
-                    "rollout_length": args.rollout_length,
-                    "model_minibatch_size": args.model_minibatch_size,
-                    **r,
-                    "raw_steps_per_sec": raw,
-                    "ratio_to_raw": r["steps_per_sec"] / raw,
-                    "brax_ppo_steps_per_sec": None,
-                }
-                records.append(rec)
-                print(
-                    f"  {method:8s} {r['steps_per_sec']:>12,.0f} steps/s  {rec['ratio_to_raw']:.2f} x raw"
-                    f"  compile {r['compile_s']:.1f}s  iter {r['seconds_per_iteration'] * 1e3:.1f} ms"
-                    f"  mem {r['peak_mem_gb']}",
-                    flush=True,
+                rec = record(cfg, method, measure(cfg))
+                rec.update(
+                    raw_steps_per_sec=raw,
+                    ratio_to_raw=rec["steps_per_sec"] / raw,
+                    brax_ppo_steps_per_sec=None,
                 )
+                records.append(rec)
+                print(f"{fmt(rec)}  {rec['ratio_to_raw']:.2f} x raw", flush=True)
                 with open(out, "w") as f:
                     json.dump(records, f, indent=1)
 
