@@ -29,7 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mbca_jax.runs import OneLineParser, ViewError, check_out
+from mbca_jax.runs import OneLineParser, ViewError, check_out, save_figure
 
 __all__ = ["CreditView", "compute_credit", "plot_credit", "credit_view", "main"]
 
@@ -179,14 +179,7 @@ def plot_credit(view: CreditView, out: str, title: str = "", dpi: int = 100) -> 
     ax_r.grid(alpha=0.3)
     # Keep the reward axis as wide as the heatmaps (they have colorbars).
     fig.colorbar(im, ax=ax_r, pad=0.01).ax.set_visible(False)
-    fig.tight_layout()
-    try:
-        fig.savefig(out, dpi=dpi)
-    except OSError as e:
-        raise ViewError(f"--out {out}: cannot write ({e.strerror})") from None
-    finally:
-        plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi)
 
 
 def save_npz(view: CreditView, path: str) -> str:

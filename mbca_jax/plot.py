@@ -31,6 +31,7 @@ from mbca_jax.runs import (  # noqa: E402
     read_config,
     read_metrics,
     run_label,
+    save_figure,
 )
 
 __all__ = ["plot_runs", "seed_curves", "smooth", "main", "FIGSIZE", "DPI"]
@@ -164,14 +165,7 @@ def plot_runs(
     axes.flat[0].legend(loc="best", fontsize="small")
     if smooth_k > 1:
         fig.suptitle(f"trailing mean over {smooth_k} chunks")
-    fig.tight_layout()
-    try:
-        fig.savefig(out, dpi=dpi)
-    except OSError as e:
-        raise ViewError(f"--out {out}: cannot write ({e.strerror})") from None
-    finally:
-        plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -30,6 +30,7 @@ __all__ = [
     "read_metrics",
     "run_label",
     "check_out",
+    "save_figure",
     "Rollout",
     "rollout",
     "seed_slice",
@@ -109,6 +110,20 @@ def run_label(cfg: dict[str, Any]) -> str:
         return f"Q-{name}"
     samples = int(cfg.get("samples", 1))
     return f"MB-{name} ({'exact' if samples == 0 else f'm{samples}'})"
+
+
+def save_figure(fig: Any, out: str, dpi: int) -> str:
+    """Lays out and writes a matplotlib figure to `out` (ViewError if it cannot), closes it."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    try:
+        fig.savefig(out, dpi=dpi)
+    except OSError as e:
+        raise ViewError(f"--out {out}: cannot write ({e.strerror})") from None
+    finally:
+        plt.close(fig)
+    return out
 
 
 def check_out(out: str, suffixes: tuple[str, ...]) -> str:

@@ -5,6 +5,7 @@ One tiny CPU training run (Ant, MB-Shapley, 2 seeds, tests/test_train.py's TINY 
 persistent compilation cache of conftest.py serves its chunk) is shared by every test.
 """
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -15,30 +16,12 @@ import jax
 import numpy as np
 import pytest
 from PIL import Image
+from test_train import TINY
 
 from mbca_jax import credit_view, plot, render, runs, train
-from mbca_jax.config import TrainConfig
 
 # tests/test_train.py's TINY configuration with credit=model, 2 chunks.
-CFG = TrainConfig(
-    env="ant",
-    credit="model",
-    seeds=2,
-    num_envs=4,
-    rollout_length=8,
-    episode_length=10,
-    iterations_per_chunk=2,
-    total_steps=2 * 2 * 4 * 8,
-    num_minibatches=2,
-    ppo_epochs=1,
-    critic_epochs=1,
-    model_minibatch_size=16,
-    actor_hidden=(8,),
-    critic_hidden=(8,),
-    dynamics_hidden=(16,),
-    reward_hidden=(16,),
-    q_hidden=(16,),
-)
+CFG = dataclasses.replace(TINY, credit="model", total_steps=2 * 2 * 4 * 8)
 STEPS, WIDTH, HEIGHT = 8, 96, 64
 
 
