@@ -29,6 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from mbca_jax.cache import enable_compile_cache
 from mbca_jax.runs import OneLineParser, ViewError, check_out, save_figure
 
 __all__ = ["CreditView", "compute_credit", "plot_credit", "credit_view", "main"]
@@ -237,6 +238,7 @@ def build_parser() -> OneLineParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    enable_compile_cache()
     p = build_parser()
     a = p.parse_args(argv)
     try:

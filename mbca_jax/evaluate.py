@@ -22,6 +22,7 @@ from flax import serialization
 
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
+from mbca_jax.cache import enable_compile_cache
 from mbca_jax.config import TrainConfig
 
 __all__ = ["load_actors", "evaluate", "main"]
@@ -84,6 +85,7 @@ def evaluate(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    enable_compile_cache()
     ap = argparse.ArgumentParser(
         prog="python -m mbca_jax.evaluate",
         description=__doc__,

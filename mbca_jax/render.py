@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from mbca_jax.cache import enable_compile_cache
 from mbca_jax.runs import OneLineParser, ViewError, check_out
 
 __all__ = ["render_run", "open_renderer", "render_frames", "caption", "write_video", "main"]
@@ -334,6 +335,7 @@ def build_parser() -> OneLineParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    enable_compile_cache()
     p = build_parser()
     a = p.parse_args(argv)
     try:

@@ -768,7 +768,10 @@ def run(
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    from mbca_jax.cache import enable_compile_cache
     from mbca_jax.config import build_parser
+
+    enable_compile_cache()
 
     parser = build_parser()
     if "--distributed" in argv:  # before anything touches a JAX backend (config checks do)
