@@ -106,7 +106,7 @@ def main() -> None:
             summarise(r, result["figure"], result["env"], result.get("card", ""))
             for r in result["runs"]
         ]
-        keyf = lambda r: (r["figure"], r["env"], r["method"])
+        keyf = lambda r: (r["figure"], r["env"], r["method"], r["card"], r["env_steps"])
         new = {keyf(r) for r in rows}
         summary = [r for r in summary if keyf(r) not in new] + rows
         print(f"\n{png}\n")
