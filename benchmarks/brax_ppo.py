@@ -205,6 +205,10 @@ def ppo_kwargs(name: str, **overrides: int | None) -> dict[str, Any]:
     return kw
 
 
+def _maybe_float(x: Any) -> float | None:
+    return None if x is None else float(x)
+
+
 def summarise(calls: list[tuple[float, int, dict]], t0: float, kw: dict) -> dict[str, Any]:
     """Throughput and compile time from the (time, step, metrics) of each progress_fn call.
 
@@ -235,7 +239,7 @@ def summarise(calls: list[tuple[float, int, dict]], t0: float, kw: dict) -> dict
         * kw["unroll_length"]
         * kw["num_minibatches"]
         * kw["action_repeat"],
-        "eval_episode_reward": float(calls[-1][2].get("eval/episode_reward", float("nan"))),
+        "eval_episode_reward": _maybe_float(calls[-1][2].get("eval/episode_reward")),
     }
 
 
