@@ -1,0 +1,191 @@
+"""How the cost of mbca_jax's model credit grows: seconds per training iteration (collect, model
+fit, credit, PPO, critic; `trainer_throughput.measure`) against the number of agents (Ant
+2x4, 4x2, 8x1: 2, 4, 8 agents), against the samples M per agent (1, 3, 5) and exact (M = 0,
+all 2^n coalitions), with `shared` (MAPPO, no credit) as the floor. Writes JSON and a PNG.
+
+    python benchmarks/cost_growth.py --reuse benchmarks/results/trainer_throughput.json  # GPU
+    python benchmarks/cost_growth.py --n-envs 16 \\
+        --reuse benchmarks/results/trainer_throughput_cpu.json                         # CPU
+
+Coalition values per state: 2·n·M sampled, 2^n exact (Ant 2x4: 4, 4x2: 16, 8x1: 256).
+`--reuse FILE` takes points that FILE already holds (compare.py's Ant 8x1 records: same card,
+env, partition, env count, method, rollout length, iterations per chunk and model minibatch
+size) instead of measuring them again; `--deadline-s` skips points that would not finish in
+time, as in compare.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from typing import Any
+
+import jax
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.dirname(HERE))
+
+import compare  # noqa: E402
+import trainer_throughput as tt  # noqa: E402
+
+PARTITIONS = ("2x4", "4x2", "8x1")
+METHODS = ("shared", "model-1", "model-3", "model-5", "model-0")
+MATCH = ("card", "env", "partition", "n_envs", "method", "rollout_length")
+MATCH_CFG = ("iterations_per_chunk", "model_minibatch_size")
+
+
+def coalitions_per_state(n_agents: int, method: str) -> int:
+    """Coalition values the credit of `method` evaluates per state (0 for shared)."""
+    if method == "shared":
+        return 0
+    m = int(method.split("-")[1])
+    return 2**n_agents if m == 0 else 2 * n_agents * m
+
+
+def reusable(records: list[dict[str, Any]], want: dict[str, Any]) -> dict[str, Any] | None:
+    """The last record of `records` measuring the same point as `want`."""
+    keys = MATCH + MATCH_CFG
+    hits = [
+        r
+        for r in records
+        if all(r.get(k) == want[k] for k in keys) and r.get("steps_per_sec") and "error" not in r
+    ]
+    return hits[-1] if hits else None
+
+
+def point(
+    env: str,
+    partition: str,
+    n_envs: int,
+    method: str,
+    args: argparse.Namespace,
+    old: list[dict[str, Any]],
+) -> dict[str, Any]:
+    """One point: reused from `old` when it holds it, else measured."""
+    base = tt.base_config(
+        env, n_envs, partition, args.rollout_length, args.iterations, args.model_minibatch_size
+    )
+    cfg = tt.method_config(base, method)
+    n_agents = cfg.make_env().n_agents
+    want = tt.record(cfg, method, {})
+    hit = reusable(old, want)
+    if hit:
+        rec = {**hit, "reused_from": os.path.basename(args.reuse)}
+    else:
+        try:
+            rec = {**want, **tt.measure(cfg, args.warmup, args.repeats), "reused_from": None}
+        except Exception as e:  # noqa: BLE001 - record the failure and go on
+            rec = {**want, "steps_per_sec": None, "seconds_per_iteration": None}
+            rec.update(error=repr(e), reused_from=None)
+    rec.update(n_agents=n_agents, coalitions_per_state=coalitions_per_state(n_agents, method))
+    return rec
+
+
+def label(method: str) -> str:
+    return {"shared": "shared (no credit)", "model-0": "exact"}.get(method, f"M = {method[6:]}")
+
+
+def ms(r: dict[str, Any]) -> float:
+    return r["seconds_per_iteration"] * 1e3
+
+
+def plot(records: list[dict[str, Any]], path: str, title: str) -> None:
+    """Two panels: ms per iteration against agents (one line per method) and against
+    coalition values per state (one line per partition; exact boxed, shared dotted)."""
+    import matplotlib
+    import matplotlib.ticker
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ok = [r for r in records if r.get("seconds_per_iteration")]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for method in METHODS:
+        pts = sorted((r["n_agents"], ms(r)) for r in ok if r["method"] == method)
+        if pts:
+            ax1.plot(*zip(*pts, strict=True), marker="o", label=label(method))
+    ax1.set(xscale="log", xlabel="agents (Ant 2x4, 4x2, 8x1)", ylabel="ms per iteration")
+    ax1.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
+    ax1.set_xticks([2, 4, 8], ["2", "4", "8"])
+    ax1.legend()
+    for part in PARTITIONS:
+        mine = [r for r in ok if r["partition"] == part]
+        rs = sorted(
+            (r for r in mine if r["method"] != "shared"), key=lambda r: r["coalitions_per_state"]
+        )
+        if not rs:
+            continue
+        xs = [r["coalitions_per_state"] for r in rs]
+        (line,) = ax2.plot(xs, [ms(r) for r in rs], marker="o", label=part)
+        color = line.get_color()
+        for r in rs:
+            if r["method"] == "model-0":
+                ax2.plot(r["coalitions_per_state"], ms(r), "s", ms=11, mfc="none", color=color)
+        for r in mine:
+            if r["method"] == "shared":
+                ax2.axhline(ms(r), ls=":", color=color)
+    ax2.set(xscale="log", xlabel="coalition values per state (2nM sampled; boxed: exact, 2^n)")
+    ax2.set(ylabel="ms per iteration (dotted: shared)")
+    ax2.legend(title="partition")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    on_gpu = jax.devices()[0].platform == "gpu"
+    suffix = "" if on_gpu else f"_{jax.devices()[0].platform}"
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--env", default="ant")
+    ap.add_argument("--partitions", default=",".join(PARTITIONS))
+    ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--n-envs", type=int, default=4096 if on_gpu else 16)
+    ap.add_argument("--rollout-length", type=int, default=16)
+    ap.add_argument("--iterations", type=int, default=4, help="iterations per timed chunk")
+    ap.add_argument("--warmup", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--model-minibatch-size", type=int, default=2048)
+    ap.add_argument("--reuse", default=None, help="records to take matching points from")
+    ap.add_argument("--deadline-s", type=float, default=0.0, help="0: no deadline")
+    ap.add_argument("--out", default=os.path.join(HERE, "results", f"cost_growth{suffix}.json"))
+    args = ap.parse_args()
+    tt.use_compile_cache(tempfile.mkdtemp(prefix="mbca_cc_"))
+    old = compare.load(args.reuse) if args.reuse else []
+    records = compare.load(args.out)
+    deadline = compare.Deadline(args.deadline_s)
+    card = tt.card_name()
+    print(f"{card}, jax {jax.__version__}; {args.env}, {args.n_envs} envs", flush=True)
+    for part in args.partitions.split(","):
+        for method in args.methods.split(","):
+            if not deadline.fits("trainer"):
+                print(f"{part} {method:8s} skipped (deadline): {deadline.left():.0f}s left")
+                continue
+            t = time.perf_counter()
+            rec = point(args.env, part, args.n_envs, method, args, old)
+            if not rec["reused_from"]:
+                deadline.done("trainer", time.perf_counter() - t)
+            compare.upsert(records, rec)
+            compare.save(args.out, records)
+            spi = rec.get("seconds_per_iteration")
+            print(
+                f"{part} {method:8s} {rec['coalitions_per_state']:4d} coalitions/state"
+                f"  {'-' if spi is None else f'{spi * 1e3:9.1f}'} ms/iteration"
+                f"  {rec.get('error') or ''}{'(reused)' if rec['reused_from'] else ''}",
+                flush=True,
+            )
+    mine = [r for r in records if r["card"] == card and r["n_envs"] == args.n_envs]
+    png = os.path.splitext(args.out)[0] + ".png"
+    steps = f"{args.n_envs} envs x {args.rollout_length} steps"
+    plot(mine, png, f"mbca_jax model credit, {args.env}, {steps} per iteration, {card}")
+    print(f"wrote {args.out} and {png}")
+
+
+if __name__ == "__main__":
+    main()
