@@ -15,40 +15,15 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
+import sys
 import time
 
 import jax
 
-from mbca_jax import parallel, train
-from mbca_jax.config import TrainConfig
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from trainer_throughput import card_name, measure  # noqa: E402
 
-
-def card() -> str:
-    d = jax.devices()[0]
-    return d.device_kind if d.platform == "gpu" else f"cpu: {platform.processor() or 'x86_64'}"
-
-
-def time_chunks(cfg: TrainConfig, num_devices: int, repeats: int) -> dict:
-    """Compile time and steady-state env-steps/sec of `cfg` sharded over `num_devices`."""
-    trainer = train.make_trainer(cfg)
-    if num_devices > 1:
-        trainer = parallel.shard_trainer(trainer, parallel.make_mesh(cfg, num_devices))
-    ts = trainer.init_seeds(jax.random.PRNGKey(0))
-    t = time.perf_counter()
-    compiled = trainer.chunk.lower(ts).compile()
-    compile_s = time.perf_counter() - t
-    for _ in range(2):  # warm-up: feed the chunk its own output twice
-        ts, m = compiled(ts)
-    jax.block_until_ready(m)
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        ts, m = compiled(ts)
-        jax.block_until_ready(m)
-        times.append(time.perf_counter() - t)
-    steps = cfg.seeds * cfg.steps_per_iteration * cfg.iterations_per_chunk
-    return {"compile_s": compile_s, "steps_per_sec": steps / min(times)}
+from mbca_jax.config import TrainConfig  # noqa: E402
 
 
 def main() -> None:
@@ -85,11 +60,11 @@ def main() -> None:
     for d in counts:
         n_envs = args.n_envs_per_device * (1 if args.strong else d)
         cfg = dataclasses.replace(base, num_envs=n_envs)
-        res = time_chunks(cfg, d, args.repeats)
+        res = measure(cfg, repeats=args.repeats, devices=d)
         one = one or res["steps_per_sec"] / d
         eff = res["steps_per_sec"] / (d * one)
         rec = {
-            "card": card(),
+            "card": card_name(),
             "jax": jax.__version__,
             "date": time.strftime("%Y-%m-%d"),
             "env": args.env,

@@ -122,9 +122,16 @@ def process_peak_mem_gb() -> float | None:
     return peak / 2**30 if peak else None
 
 
-def measure(cfg: TrainConfig, warmup: int = 2, repeats: int = 2) -> dict[str, Any]:
-    """Compile and time `cfg`'s scanned chunk (see module doc for the fields)."""
+def measure(
+    cfg: TrainConfig, warmup: int = 2, repeats: int = 2, devices: int = 1
+) -> dict[str, Any]:
+    """Compile and time `cfg`'s scanned chunk (see module doc for the fields), sharded over
+    `devices` devices when > 1 (mbca_jax.parallel)."""
     tr = make_trainer(cfg)
+    if devices > 1:
+        from mbca_jax import parallel
+
+        tr = parallel.shard_trainer(tr, parallel.make_mesh(cfg, devices))
     t = time.perf_counter()
     ts = jax.block_until_ready(tr.init_seeds(jax.random.PRNGKey(0)))
     init_s = time.perf_counter() - t
