@@ -20,7 +20,9 @@ class Checkpointer:
     def __init__(self, directory: str, keep: int = 2):
         self.directory = os.path.abspath(directory)
         self._mngr = ocp.CheckpointManager(
-            self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
+            self.directory,
+            options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True),
+            item_handlers=ocp.StandardCheckpointHandler(),  # so metadata reads need no save
         )
 
     def latest(self) -> int | None:
@@ -37,23 +39,44 @@ class Checkpointer:
         self._mngr.wait_until_finished()
 
     def restore(self, step: int, like: Any) -> Any:
-        """Restores checkpoint `step` into the structure, shapes and dtypes of `like`."""
+        """Restores checkpoint `step` into the structure, shapes and dtypes of `like`: a state
+        or its abstract shapes (`jax.eval_shape`, so nothing needs compiling to resume).
+        Raises ValueError when the checkpoint does not fit `like`."""
         leaves, treedef = jax.tree.flatten(like)
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, self._to_saved(like))
+        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        abstract = {
+            k: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device)
+            for k, x in self._to_saved(like).items()
+        }
+        self._check_fits(step, abstract)
         saved = self._mngr.restore(step, args=ocp.args.StandardRestore(abstract))
         # Restored arrays come back committed to a device; hand them over as plain
         # (uncommitted) arrays like the fresh state's, so the chunk lowers to the same program
         # and a resumed run reuses the compilation cache.
-        out = []
-        for i, x in enumerate(leaves):
-            y = np.asarray(saved.get(f"{i:05d}", x))
-            if y.shape != x.shape or y.dtype != x.dtype:
-                raise ValueError(
-                    f"checkpoint {step} leaf {i} is {y.dtype}{list(y.shape)}, "
-                    f"expected {x.dtype}{list(x.shape)}"
-                )
-            out.append(jnp.asarray(y))
+        # Zero-size leaves are not saved; an empty array of the right shape is the same.
+        out = [
+            jnp.asarray(np.asarray(saved[f"{i:05d}"]) if x.size else np.zeros(x.shape, x.dtype))
+            for i, x in enumerate(leaves)
+        ]
         return jax.tree.unflatten(treedef, out)
+
+    def _check_fits(self, step: int, abstract: dict[str, Any]) -> None:
+        """ValueError unless checkpoint `step` holds exactly these leaves (checked on the
+        metadata, before orbax reads anything: a failed orbax read leaves noisy threads)."""
+        meta = self._mngr.item_metadata(step)
+        stored = dict(meta.items()) if hasattr(meta, "items") else {}
+        if set(stored) != set(abstract):
+            raise ValueError(
+                f"checkpoint {step} has {len(stored)} arrays, the state has {len(abstract)}"
+            )
+        for k, x in abstract.items():
+            m = stored[k]
+            canon = jax.dtypes.canonicalize_dtype  # int64 is stored as int32 without x64
+            if tuple(m.shape) != tuple(x.shape) or canon(m.dtype) != canon(x.dtype):
+                raise ValueError(
+                    f"checkpoint {step} leaf {int(k)} is {np.dtype(m.dtype)}{list(m.shape)}, "
+                    f"expected {np.dtype(x.dtype)}{list(x.shape)}"
+                )
 
     def close(self) -> None:
         self._mngr.close()

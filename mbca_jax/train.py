@@ -671,16 +671,20 @@ def run(
     ckpt = Checkpointer(os.path.join(out, "checkpoints"), keep=cfg.keep_checkpoints)
 
     t0 = time.time()
-    ts = trainer.init_seeds(jax.random.PRNGKey(cfg.seed))
+    key = jax.random.PRNGKey(cfg.seed)
     start_chunk = 0
     records: list[str] = []
-    if resume:
+    if not resume:
+        ts = trainer.init_seeds(key)
+    else:
         last = ckpt.latest()
         if last is None:
+            ckpt.close()
             raise RunError(f"--resume {out}: no checkpoint to resume from")
-        try:
-            ts = ckpt.restore(last, ts)
+        try:  # into the abstract state: nothing is compiled before the checkpoint is checked
+            ts = ckpt.restore(last, jax.eval_shape(trainer.init_seeds, key))
         except (ValueError, KeyError, TypeError) as e:
+            ckpt.close()  # orbax's background threads, before the process exits
             raise RunError(
                 f"--resume {out}: checkpoint {last} does not fit its config.json ({e})"
             ) from None

@@ -177,29 +177,34 @@ _SAVER = textwrap.dedent(
 def test_kill_9_while_writing_a_checkpoint_leaves_the_previous_loadable(tmp_path):
     d = str(tmp_path / "ckpts")
     like = {"a": np.zeros((4, 1 << 22), np.float32), "b": np.arange(5)}
-    rng = np.random.default_rng(0)
-    for attempt in range(3):
+    mid_write = 0
+    for _ in range(10):  # until 3 kills landed inside a save
         proc = subprocess.Popen(
             [sys.executable, "-c", _SAVER, d],
             stdout=subprocess.PIPE,
             text=True,
             env={**os.environ, "JAX_PLATFORMS": "cpu"},
         )
-        proc.stdout.readline()  # one more checkpoint written in this process
+        written = int(proc.stdout.readline())  # checkpoint `written` is complete
+        tmp = f"{written + 1}.orbax-checkpoint-tmp"
         t0 = time.time()
-        while not any(name.endswith("tmp") for name in os.listdir(d)):  # the next one begins
-            assert time.time() - t0 < 30 and proc.poll() is None
-            time.sleep(0.005)
-        time.sleep(rng.uniform(0.0, 0.1))  # kill -9 at a random moment while it is written
-        proc.kill()
+        while not any(name.startswith(tmp) for name in os.listdir(d)):  # the next one begins
+            assert time.time() - t0 < 60 and proc.poll() is None
+            time.sleep(0.002)
+        proc.kill()  # kill -9 while checkpoint written + 1 is being written
         proc.wait()
-        assert any(name.endswith("tmp") for name in os.listdir(d)), "killed between saves"
+        names = os.listdir(d)
+        inside = any(n.startswith(tmp) for n in names) and str(written + 1) not in names
+        mid_write += inside
         ckpt = Checkpointer(d, keep=2)
         step = ckpt.latest()
-        assert step is not None and step >= attempt + 1
+        assert step == (written if inside else written + 1), (step, written, names)
         state = ckpt.restore(step, like)
         assert np.all(state["a"] == step) and np.all(state["b"] == np.arange(5) + step)
         ckpt.close()
+        if mid_write == 3:
+            break
+    assert mid_write == 3, f"only {mid_write} of 10 kills landed inside a save"
 
 
 # ------------------------------------------------------------------ reproducibility, memory
