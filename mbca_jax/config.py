@@ -77,6 +77,7 @@ class TrainConfig:
     fixed_std: bool = False
     obs_norm: bool = True
     adv_norm: bool = True
+    actor_warmup_iterations: int = 0  # first iterations fit only model and critic
     # Models (f_s, f_r, Q)
     model_lr: float = 1e-3
     model_epochs: int = (
@@ -183,6 +184,10 @@ class TrainConfig:
         if not isinstance(self.samples, int) or self.samples < 0:
             raise ConfigError(
                 "--samples", f"must be 0 (exact) or a positive integer, got {self.samples!r}"
+            )
+        if self.actor_warmup_iterations < 0:
+            raise ConfigError(
+                "--actor-warmup-iterations", f"must be >= 0, got {self.actor_warmup_iterations}"
             )
         if self.credit_chunk < 0:
             raise ConfigError("--credit-chunk", f"must be >= 0, got {self.credit_chunk}")
@@ -352,6 +357,8 @@ _HELP = {
     "fixed_std": "keep the policies' standard deviation fixed at exp(init_log_std)",
     "obs_norm": "normalise observations with running mean/variance",
     "adv_norm": "normalise each agent's advantages (zero mean, unit std) per iteration",
+    "actor_warmup_iterations": "iterations at the start that fit only the model and critic "
+    "(the actors act but are not updated)",
     "model_lr": "dynamics/reward/Q model Adam learning rate (paper: 1e-3)",
     "model_epochs": "model fitting epochs per iteration",
     "model_minibatch_size": "model fitting minibatch size (paper: 64)",

@@ -367,6 +367,10 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             actor_update,
             (ts.actor, ts.actor_opt),
         )
+        if cfg.actor_warmup_iterations > 0:  # keep the actors while the model/critic warm up
+            hold = ts.iteration < cfg.actor_warmup_iterations
+            keep = lambda old, new: jax.tree.map(lambda a, b: jnp.where(hold, a, b), old, new)
+            actor, actor_opt = keep(ts.actor, actor), keep(ts.actor_opt, actor_opt)
         return ts.replace(actor=actor, actor_opt=actor_opt), info
 
     def update_critic(ts: TrainState, key: Array, d: Derived) -> tuple[TrainState, dict]:

@@ -421,3 +421,17 @@ def test_progress_bar_keeps_the_bar_below_the_log_lines():
     # A log line clears the bar's line, prints, and redraws the bar under it.
     assert "\r\x1b[K[4/10] steps 128\n[###.......]" in text
     assert text.endswith("[####......]  40.0%  chunk 4/10  ETA 0:01:00\n")
+
+
+def test_actor_warmup_holds_the_actors_while_model_and_critic_learn():
+    cfg = dataclasses.replace(TINY, credit="model", seeds=1, actor_warmup_iterations=2)
+    trainer = train.make_trainer(cfg)
+    ts0 = trainer.init_seeds(jax.random.PRNGKey(0))
+    ts1, _ = trainer.chunk(ts0)  # iterations 0, 1: warm-up
+    ts2, _ = trainer.chunk(ts1)  # iterations 2, 3: the actors learn
+    same = lambda a, b: all(
+        np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+    )
+    assert same(ts0.actor, ts1.actor) and same(ts0.actor_opt, ts1.actor_opt)
+    assert not same(ts0.critic, ts1.critic) and not same(ts0.model, ts1.model)
+    assert not same(ts1.actor, ts2.actor)
