@@ -293,10 +293,16 @@ def semivalue_p(semivalue: str, n: int):
 
 
 # -- command line ---------------------------------------------------------------------------
-class _OneLineParser(argparse.ArgumentParser):
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with one-line errors (exit status 2); every command line of the package."""
+
     def error(self, message: str) -> None:  # one clear line, exit status 2
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         raise SystemExit(2)
+
+    def fail(self, err: Exception) -> None:
+        """Exits 2 with `err` as one line."""
+        self.error(str(err))
 
 
 def _partition_arg(s: str):
@@ -375,7 +381,7 @@ _HELP = {
 
 
 def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentParser:
-    p = _OneLineParser(
+    p = OneLineParser(
         prog=prog,
         description="Train decentralised actors on a multi-agent MJX robot with model-based "
         "semivalue credit assignment (MB-Shapley/Banzhaf/Loo), Q-Shapley or MAPPO.",

@@ -93,7 +93,7 @@ def shard_trainer(trainer: Any, mesh: Mesh) -> Any:
     m_sh = jax.tree.map(lambda _: NamedSharding(mesh, P()), m_abstract)
     chunk = jax.jit(trainer.chunk_fn, in_shardings=(ts_sh,), out_shardings=(ts_sh, m_sh))
     init_seeds = jax.jit(trainer.init_seeds_fn, out_shardings=ts_sh)
-    return trainer._replace(chunk=chunk, init_seeds=init_seeds, shardings=ts_sh)
+    return trainer._replace(chunk=chunk, init_seeds=init_seeds)
 
 
 def initialize_distributed(**kwargs: Any) -> None:

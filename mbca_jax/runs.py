@@ -15,13 +15,13 @@ line; the command lines turn it into exit status 2.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import sys
 from typing import Any, NamedTuple
 
 import numpy as np
+
+from mbca_jax.config import OneLineParser  # re-exported: the views' parsers
 
 __all__ = [
     "ViewError",
@@ -42,18 +42,6 @@ __all__ = [
 
 class ViewError(RuntimeError):
     """A problem with the user's input (one line; exit status 2 from the CLIs)."""
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """argparse with one-line errors (exit status 2), like python -m mbca_jax.train."""
-
-    def error(self, message: str) -> None:
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
-        raise SystemExit(2)
-
-    def fail(self, err: Exception) -> None:
-        """Exits 2 with `err` as one line."""
-        self.error(str(err))
 
 
 # -- files ------------------------------------------------------------------------------------
@@ -232,7 +220,6 @@ def restore_train_state(run_dir: str, trainer) -> Any:
     """The final TrainState (leading seed axis) of RUN_DIR/checkpoints, restored as
     `mbca_jax.train.run` does (into the structure of `trainer.init_seeds`)."""
     import jax
-    import jax.numpy as jnp
 
     from mbca_jax.checkpoint import Checkpointer
 
@@ -242,14 +229,13 @@ def restore_train_state(run_dir: str, trainer) -> Any:
     cfg = trainer.config
     # The structure only: shapes/dtypes without running (or compiling) the env resets.
     shapes = jax.eval_shape(trainer.init_seeds, jax.random.PRNGKey(cfg.seed))
-    like = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
     ckpt = Checkpointer(directory, keep=cfg.keep_checkpoints)
     try:
         last = ckpt.latest()
         if last is None:
             raise ViewError(f"{directory}: no checkpoint saved")
         try:
-            return jax.tree.map(jnp.asarray, ckpt.restore(last, like))
+            return ckpt.restore(last, shapes)
         except ValueError as e:  # shapes of the checkpoint differ from config.json's
             raise ViewError(
                 f"{directory}: checkpoint {last} does not match config.json ({e})"

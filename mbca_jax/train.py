@@ -96,7 +96,6 @@ class Trainer(NamedTuple):
     phases: dict[str, Callable]  # the iteration's phases, one seed each (for profiling)
     chunk_fn: Callable[[TrainState], tuple[TrainState, dict]]  # `chunk` before jit
     init_seeds_fn: Callable[[Array], TrainState]  # `init_seeds` before jit
-    shardings: Any = None  # the TrainState's NamedShardings when sharded (mbca_jax.parallel)
 
 
 class Derived(NamedTuple):
@@ -519,18 +518,18 @@ def default_out(cfg: TrainConfig) -> str:
 
 def _num_devices(cfg: TrainConfig, devices: int | None) -> int:
     """`devices` checked against the batch, or (None) the most devices the batch divides into."""
-    try:
-        if devices is not None:
+    if devices is not None:
+        try:
             parallel.plan(cfg, devices)
-            return devices
-        for d in range(jax.device_count(), 0, -1):
-            try:
-                parallel.plan(cfg, d)
-                return d
-            except ConfigError:
-                continue
-    except ConfigError as e:
-        raise RunError(str(e)) from None
+        except ConfigError as e:
+            raise RunError(str(e)) from None
+        return devices
+    for d in range(jax.device_count(), 1, -1):
+        try:
+            parallel.plan(cfg, d)
+            return d
+        except ConfigError:
+            continue
     return 1
 
 
