@@ -28,6 +28,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from mbca_jax.cache import enable_compile_cache
 from mbca_jax.config import TrainConfig
 from mbca_jax.envs import DEFAULT_PARTITION
 from mbca_jax.train import make_trainer
@@ -53,15 +54,7 @@ def use_compile_cache(path: str) -> None:
     """JAX's persistent compilation cache in `path`. Programs that lower to the same HLO are
     compiled once: the init of `model-1`, `model-3`, `model-5` and `model-0` (the chunks of
     different methods differ, so `compile_s` stays a cold compilation in a fresh `path`)."""
-    for name, value in (
-        ("jax_compilation_cache_dir", path),
-        ("jax_persistent_cache_min_compile_time_secs", 0.0),
-        ("jax_persistent_cache_min_entry_size_bytes", 0),
-    ):
-        try:
-            jax.config.update(name, value)
-        except (AttributeError, KeyError, ValueError) as e:  # another jax: run uncached
-            print(f"compilation cache: {name} not set ({e!r})", flush=True)
+    enable_compile_cache(path, min_compile_time_s=0.0, min_entry_size_bytes=0, override=True)
 
 
 def base_config(

@@ -1,7 +1,7 @@
 """Roll out a run's decentralised actors alone (deterministic means) and report return and
 mean |action|.
 
-    python -m mbca_jax.evaluate OUT [--episodes-envs 16] [--steps 1000]
+    python -m mbca_jax.evaluate OUT [--num-envs 16] [--steps 1000] [--seed 0]
 
 Each agent acts on its own local observation only (decentralised execution); no critic,
 model or global state is used.
@@ -23,7 +23,7 @@ from flax import serialization
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
 from mbca_jax.cache import enable_compile_cache
-from mbca_jax.config import TrainConfig
+from mbca_jax.config import OneLineParser, TrainConfig
 
 __all__ = ["load_actors", "evaluate", "main"]
 
@@ -86,7 +86,7 @@ def evaluate(
 
 def main(argv: Sequence[str] | None = None) -> int:
     enable_compile_cache()
-    ap = argparse.ArgumentParser(
+    ap = OneLineParser(
         prog="python -m mbca_jax.evaluate",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -105,7 +105,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         ap.error(f"{args.out}: no actors.msgpack (is it a finished run directory?)")
     if args.num_envs < 1 or (args.steps is not None and args.steps < 1):
         ap.error("--num-envs and --steps must be positive")
-    cfg, actor, stats = load_actors(args.out)
+    try:
+        cfg, actor, stats = load_actors(args.out)
+    except (OSError, ValueError, TypeError, KeyError) as e:  # unreadable or foreign run files
+        ap.error(f"{args.out}: cannot load the run ({type(e).__name__}: {e})")
     res = evaluate(cfg, actor, stats, num_envs=args.num_envs, steps=args.steps, seed=args.seed)
     print(json.dumps(res))
     with open(os.path.join(args.out, "evaluation.json"), "w") as f:

@@ -18,7 +18,7 @@ import pytest
 from PIL import Image
 from test_train import TINY
 
-from mbca_jax import credit_view, plot, render, runs, train
+from mbca_jax import credit_view, evaluate, plot, render, runs, train
 
 # tests/test_train.py's TINY configuration with credit=model, 2 chunks.
 CFG = dataclasses.replace(TINY, credit="model", total_steps=2 * 2 * 4 * 8)
@@ -178,6 +178,43 @@ def test_render_bad_input(run_dir, tmp_path):
         render.render_run(run_dir, str(tmp_path / "r.gif"), camera="nope")
 
 
+# ------------------------------------------------------------------ evaluate
+
+
+def test_evaluate_deterministic_actors(run_dir, capsys):
+    """`python -m mbca_jax.evaluate OUT`: the actors alone, deterministic means; one result per
+    seed, the same twice for the same --seed, written to OUT/evaluation.json."""
+    import json
+
+    args = [run_dir, "--num-envs", "2", "--steps", str(STEPS)]
+    assert evaluate.main(args) == 0
+    first = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    with open(os.path.join(run_dir, "evaluation.json")) as f:
+        assert json.load(f) == first
+    assert len(first["episode_return_per_seed"]) == CFG.seeds
+    assert np.isfinite(first["episode_return_per_seed"]).all()
+    assert 0.0 < first["mean_abs_action"] <= 1.0  # tanh means, padded action slots excluded
+    assert first["steps"] == STEPS and first["num_envs"] == 2
+    assert evaluate.main(args) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == first
+    # the two seeds' actors differ, so their returns do
+    assert first["episode_return_per_seed"][0] != first["episode_return_per_seed"][1]
+
+
+def test_evaluate_bad_input_exits_2(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        evaluate.main([str(tmp_path)])
+    assert e.value.code == 2
+    assert "no actors.msgpack" in capsys.readouterr().err
+    (tmp_path / "actors.msgpack").write_bytes(b"not msgpack")
+    (tmp_path / "config.json").write_text("{}")
+    with pytest.raises(SystemExit) as e:
+        evaluate.main([str(tmp_path)])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot load the run" in err[0]
+
+
 # ------------------------------------------------------------------ credit view
 
 
@@ -242,7 +279,9 @@ def test_credit_view_bad_input_exits_2(tmp_path):
     assert rc == 2 and len(lines) == 1 and missing in lines[0], err
 
 
-@pytest.mark.parametrize("module", ["mbca_jax.plot", "mbca_jax.render", "mbca_jax.credit_view"])
+@pytest.mark.parametrize(
+    "module", ["mbca_jax.plot", "mbca_jax.render", "mbca_jax.credit_view", "mbca_jax.evaluate"]
+)
 def test_help(module):
     rc, out, err = _wait(_cli(module, "--help"), 60)
     assert rc == 0, err
