@@ -20,8 +20,10 @@
 # steps), a raw point ~15 s. Part 1 ~8-9 min, part 2 ~9 min; if compiling is slower than
 # guessed, what is cut is the end of each part (in priority order below) and part 2's first
 # step picks up what part 1 missed.
-#   part 1: semivalue kernels, physics fidelity, compare.py at mbca_jax's 4096 envs (raw,
-#           Brax PPO on mbca_jax's physics and on Brax's own, all six credit methods).
+#   part 1: compare.py at mbca_jax's 4096 envs, first raw, MAPPO and MB-Shapley M=1 on both
+#           robots (issue 4's ratios), then the semivalue kernels, then the rest of compare.py
+#           at 4096 (Brax PPO on mbca_jax's physics and on Brax's own, the other credit
+#           methods), physics fidelity last.
 #   part 2: what part 1 missed; compare.py at 16384 and 1024 envs (shared, model-1, model-0,
 #           q-1); cost_growth.py (Ant 2x4/4x2/8x1 x M at 4096 envs, 8x1 taken from part 1);
 #           model-5 and model-3 at 16384 and 1024; raw stepping at 65536 envs.
@@ -50,10 +52,12 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
     python3 -c "import jax, brax, mujoco; print('jax', jax.__version__, jax.devices(), 'brax', brax.__version__, 'mujoco', mujoco.__version__)"
     case "$PART" in
     1)
-        step 420 python3 benchmarks/semivalue_kernels.py --out "$OUT/semivalue_kernels_gpu.json"
-        step 360 python3 benchmarks/physics_fidelity.py --steps 100 --settings 2:4,1:4 \
+        step 380 python3 $CMP --n-envs 4096 --no-brax --methods shared,model-1 \
+            --deadline-s "$(left 390)"
+        step 330 python3 benchmarks/semivalue_kernels.py --out "$OUT/semivalue_kernels_gpu.json"
+        step 40 python3 $CMP --n-envs 4096 --deadline-s "$(left 50)"
+        step 5 python3 benchmarks/physics_fidelity.py --steps 100 --settings 2:4,1:4 \
             --out "$OUT/physics_fidelity_gpu.json"
-        step 10 python3 $CMP --n-envs 4096 --deadline-s "$(left 20)"
         ;;
     2)
         step 10 python3 $CMP --n-envs 4096 --deadline-s "$(left 420)"
