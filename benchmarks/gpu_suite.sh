@@ -52,9 +52,9 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
     python3 -c "import jax, brax, mujoco; print('jax', jax.__version__, jax.devices(), 'brax', brax.__version__, 'mujoco', mujoco.__version__)"
     case "$PART" in
     1)
-        step 380 python3 $CMP --n-envs 4096 --no-brax --methods shared,model-1 \
-            --deadline-s "$(left 390)"
-        step 330 python3 benchmarks/semivalue_kernels.py --out "$OUT/semivalue_kernels_gpu.json"
+        step 250 python3 $CMP --n-envs 4096 --no-brax --methods shared,model-1 \
+            --deadline-s "$(left 260)"
+        step 200 python3 benchmarks/semivalue_kernels.py --out "$OUT/semivalue_kernels_gpu.json"
         step 40 python3 $CMP --n-envs 4096 --deadline-s "$(left 50)"
         step 5 python3 benchmarks/physics_fidelity.py --steps 100 --settings 2:4,1:4 \
             --out "$OUT/physics_fidelity_gpu.json"
