@@ -17,6 +17,7 @@ from typing import Any
 __all__ = ["TrainConfig", "ConfigError", "parse_args", "build_parser", "semivalue_p"]
 
 CREDITS = ("model", "q", "shared")
+DEFAULT_ACTIONS = ("zeros", "mean")
 _SEMIVALUE_RE = re.compile(r"^(shapley|banzhaf|loo|size-(\d+))$")
 _NUMBER = r"\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*"
 _P_VECTOR_RE = re.compile(rf"^{_NUMBER}(,{_NUMBER})*$")  # a user's own p: "0.5,0,0,0,0,0.5"
@@ -55,6 +56,7 @@ class TrainConfig:
     semivalue: str = "shapley"  # shapley | banzhaf | loo | size-K
     samples: int = 1  # coalitions sampled per agent per state; 0 = exact enumeration
     credit_chunk: int = 0  # states per credit pass (0 = all at once); bounds memory
+    default_action: str = "zeros"  # actions of agents outside a coalition: zeros | mean
     # Scale
     seeds: int = 1
     seed: int = 0
@@ -188,6 +190,12 @@ class TrainConfig:
         if self.actor_warmup_iterations < 0:
             raise ConfigError(
                 "--actor-warmup-iterations", f"must be >= 0, got {self.actor_warmup_iterations}"
+            )
+        if self.default_action not in DEFAULT_ACTIONS:
+            raise ConfigError(
+                "--default-action",
+                f"unknown default action {self.default_action!r}; allowed: "
+                + ", ".join(DEFAULT_ACTIONS),
             )
         if self.credit_chunk < 0:
             raise ConfigError("--credit-chunk", f"must be >= 0, got {self.credit_chunk}")
@@ -342,6 +350,9 @@ _HELP = {
     "semivalue": "shapley | banzhaf | loo | size-K (all weight on coalitions of size K) | "
     "p_0,...,p_(n-1): your own coalition-size distribution (n numbers >= 0 summing to 1)",
     "samples": "coalitions sampled per agent and state; 0 = exact (all 2^n coalitions)",
+    "default_action": "what agents outside a coalition do in v(C): zeros (the paper) or mean "
+    "(each policy's mean action at that state, so credit measures a deviation from the "
+    "policy rather than from standing still; model and q credit only)",
     "credit_chunk": "evaluate coalition values this many states at a time (0 = all; bounds memory)",
     "seeds": "independent seeds trained together (vmapped) in one program",
     "seed": "base random seed",

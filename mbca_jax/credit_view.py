@@ -65,6 +65,7 @@ def _batch(roll, b_cls):
         state=e(roll.state),
         next_state=e(roll.next_state),
         action=e(roll.action),
+        mean=e(roll.action),  # the view acts with the means
         log_prob=jnp.zeros((t, 1, roll.action.shape[1])),
         reward=e(roll.reward),
         terminated=e(roll.terminated),

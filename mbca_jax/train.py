@@ -75,6 +75,7 @@ class Batch(NamedTuple):
     state: Array  # (T, E, S) global state s_t
     next_state: Array  # (T, E, S) s_{t+1} before auto-reset
     action: Array  # (T, E, N, A) sampled (unclipped) actions
+    mean: Array  # (T, E, N, A) the policies' mean actions
     log_prob: Array  # (T, E, N)
     reward: Array  # (T, E)
     terminated: Array  # (T, E)
@@ -108,6 +109,7 @@ class Derived(NamedTuple):
     ret: Array  # (B,) λ-returns (critic and Q targets)
     gae_adv: Array  # (B,) GAE advantages (MAPPO)
     not_terminal: Array  # (B,) 1 - terminated
+    a_default: Array  # (B, N, A) actions of agents outside a coalition (zeros or policy means)
 
 
 def _finite(tree: Any) -> Array:
@@ -211,6 +213,7 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
                 state=env_state.global_obs,
                 next_state=new.next_global_obs,
                 action=action,
+                mean=mean,
                 log_prob=logp,
                 reward=new.reward,
                 terminated=new.terminated,
@@ -259,11 +262,11 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             f_r = lambda s, a: nets.reward_apply(ts.model["reward"], s, a, rstats)
             f_s = lambda s, a: nets.dynamics_apply(ts.model["dynamics"], s, a, dstats)
             v = lambda s: value(ts, ts.critic, s)
-            return lambda s, a, nt, masks: credit_lib.model_coalition_values(
-                f_r, f_s, v, s, a, masks, cfg.gamma, nt
+            return lambda s, a, x, masks: credit_lib.model_coalition_values(
+                f_r, f_s, v, s, a, masks, cfg.gamma, x["not_terminal"], x["default"]
             )
         q = lambda s, a: nets.q_apply(ts.model["q"], s, a, None)
-        return lambda s, a, nt, masks: credit_lib.q_coalition_values(q, s, a, masks)
+        return lambda s, a, x, masks: credit_lib.q_coalition_values(q, s, a, masks, x["default"])
 
     # -- the phases of one iteration --------------------------------------------------------
     def prepare(ts: TrainState, batch: Batch) -> tuple[TrainState, Derived]:
@@ -298,6 +301,11 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             ret=_flat(returns),
             gae_adv=_flat(gae_adv),
             not_terminal=1.0 - _flat(batch.terminated).astype(jnp.float32),
+            a_default=(
+                jnp.clip(_flat(batch.mean), -1.0, 1.0) * act_mask
+                if cfg.default_action == "mean"
+                else jnp.zeros_like(a_env)
+            ),
         )
         return ts, d
 
@@ -316,7 +324,10 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
                 key,
                 d.s,
                 d.a_env,
-                d.not_terminal,
+                {
+                    "not_terminal": d.not_terminal,
+                    "default": d.a_default if cfg.default_action == "mean" else None,
+                },
                 p,
                 cfg.samples,
                 cfg.credit_chunk,

@@ -312,3 +312,48 @@ def test_q_credit_on_additive_q_is_each_agents_term():
             cv, jax.random.PRNGKey(1), states, actions, jnp.ones(B), _p("shapley"), samples
         )
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+# ------------------------------------------------------------------ default action
+
+
+def test_mask_actions_default_fills_agents_outside_the_coalition():
+    states, actions = _data(15)
+    default = jnp.asarray(np.random.default_rng(3).uniform(-1, 1, size=(B, N, A)), jnp.float32)
+    masks = np.random.default_rng(4).random((5, B, N)) < 0.5
+    got = np.asarray(credit.mask_actions(actions, jnp.asarray(masks), default))
+    want = np.where(masks[..., None], np.asarray(actions)[None], np.asarray(default)[None])
+    np.testing.assert_array_equal(got, want)
+    with pytest.raises(AssertionError):  # chex: a default of another shape
+        credit.mask_actions(actions, jnp.asarray(masks), default[:, :1])
+
+
+@pytest.mark.parametrize("semivalue", SEMIVALUES)
+@pytest.mark.parametrize("samples,chunk", [(0, 0), (2, 3)])
+def test_default_action_mean_credits_the_deviation(semivalue, samples, chunk):
+    """With default action d (e.g. the policy's mean) an additive reward credits each agent
+    w_i · (a_i - d_i): its deviation from the default, not its action's size. Extra per-state
+    data is a pytree (not-terminal flags and defaults), split by `chunk` as the states are."""
+    states, actions = _data(16)
+    default = jnp.asarray(np.random.default_rng(5).uniform(-1, 1, size=(B, N, A)), jnp.float32)
+
+    def cv(s, a, x, masks):
+        return credit.model_coalition_values(
+            _additive_reward, _zero_dynamics, _const_value, s, a, masks, GAMMA,
+            x["not_terminal"], x["default"],
+        )  # fmt: skip
+
+    extra = {"not_terminal": jnp.ones(B), "default": default}
+    got = jax.jit(
+        lambda k: credit.semivalue_credit(
+            cv, k, states, actions, extra, _p(semivalue), samples, chunk
+        )
+    )(jax.random.PRNGKey(2))
+    want = np.sum(W * (np.asarray(actions) - np.asarray(default)), -1)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    # the default at the agents' own actions gives every agent zero credit
+    same = {"not_terminal": jnp.ones(B), "default": actions}
+    zero = credit.semivalue_credit(
+        cv, jax.random.PRNGKey(2), states, actions, same, _p(semivalue), 0
+    )
+    np.testing.assert_allclose(zero, 0.0, atol=1e-5)

@@ -310,6 +310,7 @@ BAD_VALUES = [
     (("--partition", "bthigh;nope"), "--partition"),
     (("--num-envs", "x"), "--num-envs"),
     (("--rollout-length", "50"), "--model-minibatch-size"),  # 800 // 64 = 12 does not divide 800
+    (("--default-action", "ones"), "--default-action"),
 ]
 
 
@@ -435,3 +436,25 @@ def test_actor_warmup_holds_the_actors_while_model_and_critic_learn():
     assert same(ts0.actor, ts1.actor) and same(ts0.actor_opt, ts1.actor_opt)
     assert not same(ts0.critic, ts1.critic) and not same(ts0.model, ts1.model)
     assert not same(ts1.actor, ts2.actor)
+
+
+@pytest.mark.parametrize("credit", ["model", "q"])
+def test_default_action_mean_changes_the_credit_not_the_data(credit):
+    """--default-action mean: same init and same collected data as zeros (the first chunk's
+    rollouts are made before any credit), finite metrics, but other credit: agents outside a
+    coalition act at their policy's mean instead of standing still."""
+    cfg0 = dataclasses.replace(TINY, credit=credit, seeds=1, iterations_per_chunk=1)
+    cfg1 = dataclasses.replace(cfg0, default_action="mean")
+    runs = []
+    for cfg in (cfg0, cfg1):
+        trainer = train.make_trainer(cfg)
+        ts = trainer.init_seeds(jax.random.PRNGKey(0))
+        _, m = trainer.chunk(ts)
+        runs.append(jax.device_get(m))
+    m0, m1 = runs
+    for phase in train.PHASES:
+        assert np.all(m1[f"finite_{phase}"]), phase
+    np.testing.assert_array_equal(m0["mean_reward"], m1["mean_reward"])  # same rollout
+    np.testing.assert_array_equal(m0["mean_abs_action"], m1["mean_abs_action"])
+    assert np.all(m1["credit_abs_mean"] > 0)
+    assert not np.allclose(m0["credit_abs_mean"], m1["credit_abs_mean"])
