@@ -29,7 +29,7 @@
 #           model-5 and model-3 at 16384 and 1024; raw stepping at 65536 envs.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
-PART=${1:?usage: bash benchmarks/gpu_suite.sh 1|2}
+PART=${1:?usage: bash benchmarks/gpu_suite.sh 0|1|2}
 OUT=${OUT:-benchmarks/results}
 PART_S=${PART_S:-540}
 mkdir -p "$OUT"
@@ -51,6 +51,11 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
     nvidia-smi --query-gpu=name,memory.total --format=csv
     python3 -c "import jax, brax, mujoco; print('jax', jax.__version__, jax.devices(), 'brax', brax.__version__, 'mujoco', mujoco.__version__)"
     case "$PART" in
+    0)  # the short version of part 1 (PART_S=300) for machines that may be taken back
+        step 120 python3 $CMP --n-envs 4096 --no-brax --methods shared,model-1 \
+            --deadline-s "$(left 130)"
+        step 5 python3 benchmarks/semivalue_kernels.py --out "$OUT/semivalue_kernels_gpu.json"
+        ;;
     1)
         step 250 python3 $CMP --n-envs 4096 --no-brax --methods shared,model-1 \
             --deadline-s "$(left 260)"
@@ -70,7 +75,7 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
         step 5 python3 benchmarks/env_throughput.py --batch 65536 --steps 100 --solver 2:4 \
             --out "$OUT/env_throughput_gpu.json"
         ;;
-    *) echo "part must be 1 or 2" >&2; exit 2 ;;
+    *) echo "part must be 0, 1 or 2" >&2; exit 2 ;;
     esac
     python3 benchmarks/compare.py --table "$TT"
     echo "part $PART done in $((SECONDS - START))s"
