@@ -5,7 +5,9 @@ f_r: 3x128 ReLU -> 1, V: 3x32 tanh -> 1. n=6 uses state_dim 17 (HalfCheetah), n=
 (Ant), act_dim = n. For each (n, samples) the whole jitted credit computation
 (``credit_per_state``: sampling + one batched value_fn call + reduction; samples=0 = exact
 over all 2**n coalitions) is timed and compared with the "floor": the MLP FLOPs divided by the
-f32 matmul rate measured here with one large jnp.dot.
+f32 matmul rate measured here with one large jnp.dot. A last row per n, M = "plain", times the
+same MLPs on all 2**n coalitions with nothing else (no sampling, no semivalue): the same-card
+baseline of issue 3's "plain flax version" reference.
 
     python benchmarks/semivalue_kernels.py --quick            # tiny CPU run
     python benchmarks/semivalue_kernels.py                    # full run (GPU), 65536 states
@@ -124,6 +126,11 @@ def main() -> None:
     ap.add_argument("--matmul-size", type=int, default=None, help="default 4096 (1024 on CPU)")
     ap.add_argument("--semivalue", default="shapley")
     ap.add_argument("--quick", action="store_true", help="tiny run: 4096 states, 3 repeats")
+    ap.add_argument(
+        "--no-plain",
+        action="store_true",
+        help="skip the baseline: the same MLPs on all 2^n coalitions without the semivalue",
+    )
     args = ap.parse_args()
 
     plat = jax.default_backend()
@@ -150,16 +157,25 @@ def main() -> None:
         a = jax.random.uniform(ka, (states, n), minval=-1.0, maxval=1.0)
         params = init_params(kp, sd, n)
         fpv = flops_per_value(sd, n)
-        for m in [int(x) for x in args.samples.split(",")]:
+        runs: list[int | str] = [int(x) for x in args.samples.split(",")]
+        for m in runs + ([] if args.no_plain else ["plain"]):
+            if m == "plain":  # the baseline: the MLPs on all 2^n coalitions, no semivalue
 
-            @jax.jit
-            def credit(params, s, a, key, n=n, m=m):
-                fn = make_value_fn(params, s, a)
-                return sv.credit_per_state(fn, key, n, args.semivalue, m, s.shape[0])
+                @jax.jit
+                def credit(params, s, a, key, n=n):
+                    masks = jnp.broadcast_to(sv.all_coalitions(n)[:, None], (2**n, *a.shape))
+                    return make_value_fn(params, s, a)(masks)
+
+            else:
+
+                @jax.jit
+                def credit(params, s, a, key, n=n, m=m):
+                    fn = make_value_fn(params, s, a)
+                    return sv.credit_per_state(fn, key, n, args.semivalue, m, s.shape[0])
 
             times = timeit(credit, params, s, a, jax.random.key(1), repeats=repeats)
             seconds = statistics.median(times)
-            k = 2**n if m == 0 else 2 * n * m
+            k = 2**n if m in (0, "plain") else 2 * n * m
             values = states * k
             tflops = values * fpv / seconds / 1e12
             rec = {
@@ -172,7 +188,7 @@ def main() -> None:
                 "states": states,
                 "seconds": seconds,
                 "coalition_values_per_sec": values / seconds,
-                "semivalues_per_sec": states * n / seconds,
+                "semivalues_per_sec": None if m == "plain" else states * n / seconds,
                 "tflops": tflops,
                 "matmul_tflops": mm,
                 "ratio_to_floor": mm / tflops,

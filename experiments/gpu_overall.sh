@@ -18,6 +18,6 @@ python3 benchmarks/env_throughput.py --batch 4096,20480 --steps 200 --solver 2:4
     --out "$OUT/env_throughput_gpu.json" 2>&1 | quiet
 for env in halfcheetah ant; do
     python3 experiments/run_figure.py --figure overall --methods MB-Shapley,MAPPO --env $env \
-        --seeds 5 --num-envs 4096 --model-minibatch-size 2048 --total-steps 10000000 \
+        --seeds 5 --num-envs 4096 --model-minibatch-size 8192 --total-steps 10000000 \
         --time-budget-s "$TRAIN_S" --out "$OUT/overall_$env.json" 2>&1 | quiet
 done
