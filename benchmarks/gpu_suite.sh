@@ -20,8 +20,11 @@
 # steps), a raw point ~15 s. Part 1 ~8-9 min, part 2 ~9 min; if compiling is slower than
 # guessed, what is cut is the end of each part (in priority order below) and part 2's first
 # step picks up what part 1 missed.
+#   part 0: the short version (5 min): raw, MAPPO, MB-Shapley M=1 at 4096, the kernels.
 #   part 1: compare.py at mbca_jax's 4096 envs, first raw, MAPPO and MB-Shapley M=1 on both
-#           robots (issue 4's ratios), then the semivalue kernels, then the rest of compare.py
+#           robots (issue 4's ratios), MB-Shapley with 8192-transition model minibatches
+#           (the setting that met issue 4's targets on HalfCheetah), then the semivalue kernels
+#           (with the plain-MLP baseline row), then the rest of compare.py
 #           at 4096 (Brax PPO on mbca_jax's physics and on Brax's own, the other credit
 #           methods), physics fidelity last.
 #   part 2: what part 1 missed; compare.py at 16384 and 1024 envs (shared, model-1, model-0,
@@ -33,7 +36,10 @@ PART=${1:?usage: bash benchmarks/gpu_suite.sh 0|1|2}
 OUT=${OUT:-benchmarks/results}
 PART_S=${PART_S:-540}
 mkdir -p "$OUT"
-[ "$OUT" != benchmarks/results ] && cp -n benchmarks/results/trainer_throughput.json "$OUT/" 2>/dev/null
+if [ "$OUT" != benchmarks/results ]; then
+    cp -n benchmarks/results/trainer_throughput.json benchmarks/results/trainer_throughput_mb8192_gpu.json \
+        "$OUT/" 2>/dev/null
+fi
 START=$SECONDS
 left() { echo $((PART_S - (SECONDS - START) - ${1:-0})); }  # seconds left, minus a reserve
 quiet() { grep -v "warp\|settotalmass\|UserWarning\|warnings.warn\|^$"; }
@@ -46,6 +52,7 @@ step() {  # step RESERVE_S CMD...: run CMD with a hard stop RESERVE_S before the
     timeout "$t" "$@" 2>&1 | quiet
 }
 TT="$OUT/trainer_throughput.json"
+MB8192="$OUT/trainer_throughput_mb8192_gpu.json"  # model-1 with 8192-transition model minibatches
 CMP="benchmarks/compare.py --skip-existing --out $TT"
 {
     nvidia-smi --query-gpu=name,memory.total --format=csv
@@ -57,8 +64,12 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
         step 5 python3 benchmarks/semivalue_kernels.py --out "$OUT/semivalue_kernels_gpu.json"
         ;;
     1)
-        step 250 python3 $CMP --n-envs 4096 --no-brax --methods shared,model-1 \
-            --deadline-s "$(left 260)"
+        # what part 0 measured is skipped (its records are in benchmarks/results/)
+        step 400 python3 $CMP --n-envs 4096 --no-brax --methods shared,model-1 \
+            --deadline-s "$(left 410)"
+        step 300 python3 benchmarks/compare.py --skip-existing --no-raw --no-brax \
+            --methods model-1 --n-envs 4096 --model-minibatch-size 8192 \
+            --out "$MB8192" --deadline-s "$(left 310)"
         step 200 python3 benchmarks/semivalue_kernels.py --out "$OUT/semivalue_kernels_gpu.json"
         step 40 python3 $CMP --n-envs 4096 --deadline-s "$(left 50)"
         step 5 python3 benchmarks/physics_fidelity.py --steps 100 --settings 2:4,1:4 \
