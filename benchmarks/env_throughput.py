@@ -138,23 +138,43 @@ def main() -> None:
     )
     print(header)
     print("-" * len(header))
-    rows = []
+    rows = _load_rows(args.out)  # earlier runs' rows are kept
     for name in args.envs.split(","):
         for setting in args.solver.split(","):
             it, ls = (int(x) for x in setting.split(":"))
             for n_envs in (int(b) for b in args.batch.split(",")):
                 r = measure(name.strip(), n_envs, args.steps, it, ls)
-                rows.append({**meta, **r})
+                rows = [x for x in rows if _key(x) != _key({**meta, **r})] + [{**meta, **r}]
+                _write(args.out, rows)  # after every measurement: a killed run keeps what it has
                 print(
                     f"{r['env']:12s} {r['partition']:9s} {f'{it}:{ls}':>6s} {n_envs:7d}"
                     f" {r['steps_per_sec']:12,.0f} {r['seconds_per_call']:8.3f}"
                     f" {r['compile_s']:9.1f}",
                     flush=True,
                 )
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(rows, f, indent=1)
     print(f"wrote {args.out}")
+
+
+def _key(row: dict) -> tuple:
+    return tuple(
+        row.get(k) for k in ("card", "env", "n_envs", "solver_iterations", "ls_iterations")
+    )
+
+
+def _load_rows(path: str) -> list[dict]:
+    """Rows already in `path` (any card); a row measured again replaces its old one."""
+    try:
+        with open(path) as f:
+            rows = json.load(f)
+    except (OSError, ValueError):
+        return []
+    return rows if isinstance(rows, list) else []
+
+
+def _write(path: str, rows: list[dict]) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(rows, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -29,7 +29,7 @@
 #           methods), physics fidelity last.
 #   part 2: what part 1 missed; compare.py at 16384 and 1024 envs (shared, model-1, model-0,
 #           q-1); cost_growth.py (Ant 2x4/4x2/8x1 x M at 4096 envs, 8x1 taken from part 1);
-#           model-5 and model-3 at 16384 and 1024; raw stepping at 65536 envs.
+#           model-5 and model-3 at 16384 and 1024; raw stepping at 1024, 16384, 65536 envs.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 PART=${1:?usage: bash benchmarks/gpu_suite.sh 0|1|2}
@@ -83,7 +83,7 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
             --out "$OUT/cost_growth.json" --deadline-s "$(left 90)"
         step 10 python3 $CMP --n-envs 16384,1024 --no-brax --no-raw --methods model-5,model-3 \
             --deadline-s "$(left 60)"
-        step 5 python3 benchmarks/env_throughput.py --batch 65536 --steps 100 --solver 2:4 \
+        step 5 python3 benchmarks/env_throughput.py --batch 1024,16384,65536 --steps 100 --solver 2:4 \
             --out "$OUT/env_throughput_gpu.json"
         ;;
     *) echo "part must be 0, 1 or 2" >&2; exit 2 ;;
