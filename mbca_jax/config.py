@@ -115,6 +115,21 @@ class TrainConfig:
     def model_minibatches(self) -> int:
         return max(1, self.steps_per_iteration // self.model_minibatch_size)
 
+    def advice(self) -> list[str]:
+        """Hints about settings that run but are likely slow (printed at the start of a run)."""
+        notes = []
+        steps = self.model_minibatches * self.model_epochs
+        if self.credit != "shared" and self.model_minibatches > 256:
+            good = max(64, self.steps_per_iteration // 8)
+            notes.append(
+                f"the model fit makes {steps:,} sequential optimizer steps per iteration "
+                f"({self.model_minibatches:,} minibatches of {self.model_minibatch_size} x "
+                f"{self.model_epochs} epochs); at this batch --model-minibatch-size {good} "
+                "is much faster (on an H100 at 4096 envs x 16 steps, 8192 ran the whole loop "
+                "1.13x faster than 2048)"
+            )
+        return notes
+
     def env_options(self) -> dict[str, Any]:
         return {
             "obs_depth": self.obs_depth,

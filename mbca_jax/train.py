@@ -721,6 +721,8 @@ def run(
         f" of {cfg.steps_per_iteration} steps -> {cfg.num_iterations * cfg.steps_per_iteration:,}"
         f" env steps per seed; out={out}" + (f"; {num_devices} devices" if num_devices > 1 else "")
     )
+    for note in cfg.advice():
+        say(f"note: {note}")
     tc = time.time()
     compiled = trainer.chunk.lower(ts).compile()
     compile_s = time.time() - tc

@@ -458,3 +458,12 @@ def test_default_action_mean_changes_the_credit_not_the_data(credit):
     np.testing.assert_array_equal(m0["mean_abs_action"], m1["mean_abs_action"])
     assert np.all(m1["credit_abs_mean"] > 0)
     assert not np.allclose(m0["credit_abs_mean"], m1["credit_abs_mean"])
+
+
+def test_advice_flags_a_slow_model_fit_only():
+    assert TrainConfig().advice() == []  # CPU defaults: 16 minibatches of 64
+    big = TrainConfig(num_envs=4096, rollout_length=16)  # 65,536 transitions, minibatches of 64
+    (note,) = big.advice()
+    assert "4,096 sequential optimizer steps" in note and "--model-minibatch-size 8192" in note
+    assert TrainConfig(num_envs=4096, rollout_length=16, credit="shared").advice() == []
+    assert TrainConfig(num_envs=4096, rollout_length=16, model_minibatch_size=8192).advice() == []
