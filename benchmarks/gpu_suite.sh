@@ -71,6 +71,8 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
             --methods model-1 --n-envs 4096 --model-minibatch-size 8192 \
             --out "$MB8192" --deadline-s "$(left 310)"
         step 200 python3 benchmarks/semivalue_kernels.py --out "$OUT/semivalue_kernels_gpu.json"
+        step 170 python3 benchmarks/semivalue_kernels.py --dtype bfloat16 --samples 1,0 \
+            --out "$OUT/semivalue_kernels_bf16_gpu.json"
         step 40 python3 $CMP --n-envs 4096 --deadline-s "$(left 50)"
         step 5 python3 benchmarks/physics_fidelity.py --steps 100 --settings 2:4,1:4 \
             --out "$OUT/physics_fidelity_gpu.json"

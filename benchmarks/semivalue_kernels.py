@@ -127,6 +127,12 @@ def main() -> None:
     ap.add_argument("--semivalue", default="shapley")
     ap.add_argument("--quick", action="store_true", help="tiny run: 4096 states, 3 repeats")
     ap.add_argument(
+        "--dtype",
+        default="float32",
+        choices=["float32", "bfloat16"],
+        help="dtype of the MLPs' parameters and inputs (bfloat16 halves the activation traffic)",
+    )
+    ap.add_argument(
         "--no-plain",
         action="store_true",
         help="skip the baseline: the same MLPs on all 2^n coalitions without the semivalue",
@@ -156,6 +162,9 @@ def main() -> None:
         s = jax.random.normal(ks, (states, sd))
         a = jax.random.uniform(ka, (states, n), minval=-1.0, maxval=1.0)
         params = init_params(kp, sd, n)
+        if args.dtype != "float32":  # params, states and actions in this dtype: half the bytes
+            dt = jnp.dtype(args.dtype)
+            params, s, a = jax.tree.map(lambda x, dt=dt: x.astype(dt), (params, s, a))
         fpv = flops_per_value(sd, n)
         runs: list[int | str] = [int(x) for x in args.samples.split(",")]
         for m in runs + ([] if args.no_plain else ["plain"]):
@@ -197,6 +206,7 @@ def main() -> None:
                 "flops_per_coalition_value": fpv,
                 "state_dim": sd,
                 "semivalue": args.semivalue,
+                "dtype": args.dtype,
                 "matmul_precision": str(jax.config.jax_default_matmul_precision),
             }
             records.append(rec)
