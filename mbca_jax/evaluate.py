@@ -1,7 +1,7 @@
 """Roll out a run's decentralised actors alone (deterministic means) and report return and
 mean |action|.
 
-    python -m mbca_jax.evaluate OUT [--num-envs 16] [--steps 1000] [--seed 0]
+    python -m mbca_jax.evaluate RUN_DIR [--num-envs 16] [--steps 1000] [--seed 0]
 
 Each agent acts on its own local observation only (decentralised execution); no critic,
 model or global state is used.
@@ -91,7 +91,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    ap.add_argument("out", help="a run directory written by python -m mbca_jax.train")
+    ap.add_argument(
+        "out",
+        metavar="RUN_DIR",
+        help="a run directory written by python -m mbca_jax.train (evaluation.json goes there)",
+    )
     ap.add_argument("--num-envs", type=int, default=16, help="episodes (one per env) per seed")
     ap.add_argument(
         "--steps",

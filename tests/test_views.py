@@ -285,4 +285,5 @@ def test_credit_view_bad_input_exits_2(tmp_path):
 def test_help(module):
     rc, out, err = _wait(_cli(module, "--help"), 60)
     assert rc == 0, err
-    assert "--out" in out and "RUN_DIR" in out and "python -m " + module in out
+    flag = "--num-envs" if module == "mbca_jax.evaluate" else "--out"  # evaluate writes in RUN_DIR
+    assert flag in out and "RUN_DIR" in out and "python -m " + module in out
