@@ -36,7 +36,6 @@ import os
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 import argparse  # noqa: E402
-import json  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -53,26 +52,13 @@ sys.path.insert(0, os.path.dirname(HERE))
 import brax_ppo  # noqa: E402
 import env_throughput  # noqa: E402
 import trainer_throughput as tt  # noqa: E402
+from records import load, save  # noqa: E402
 
 from mbca_jax.envs import DEFAULT_PARTITION, SOLVER_DEFAULTS  # noqa: E402
 
 KEY = ("card", "env", "partition", "n_envs", "method")
 SINGLE = "single-agent"
 GUESS_S = {"raw": 30.0, "brax": 90.0, "trainer": 45.0}  # before any measurement of a kind
-
-
-def load(path: str) -> list[dict[str, Any]]:
-    """The records in `path` ([] when it does not exist)."""
-    if not os.path.exists(path):
-        return []
-    with open(path) as f:
-        return json.load(f)
-
-
-def save(path: str, records: list[dict[str, Any]]) -> None:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(records, f, indent=1)
 
 
 def key_of(rec: dict[str, Any]) -> tuple:

@@ -14,13 +14,13 @@ a check that the jitted rollout compiled exactly once, then the median of 3 time
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import time
 
 import jax
 import mujoco
+import records
 
 from mbca_jax.envs import DEFAULT_PARTITION, make
 
@@ -145,7 +145,9 @@ def main() -> None:
             for n_envs in (int(b) for b in args.batch.split(",")):
                 r = measure(name.strip(), n_envs, args.steps, it, ls)
                 rows = [x for x in rows if _key(x) != _key({**meta, **r})] + [{**meta, **r}]
-                _write(args.out, rows)  # after every measurement: a killed run keeps what it has
+                records.save(
+                    args.out, rows
+                )  # after every measurement: a killed run keeps what it has
                 print(
                     f"{r['env']:12s} {r['partition']:9s} {f'{it}:{ls}':>6s} {n_envs:7d}"
                     f" {r['steps_per_sec']:12,.0f} {r['seconds_per_call']:8.3f}"
@@ -162,19 +164,13 @@ def _key(row: dict) -> tuple:
 
 
 def _load_rows(path: str) -> list[dict]:
-    """Rows already in `path` (any card); a row measured again replaces its old one."""
+    """Rows already in `path` (any card; [] when missing or unreadable); a row measured
+    again replaces its old one."""
     try:
-        with open(path) as f:
-            rows = json.load(f)
+        rows = records.load(path)
     except (OSError, ValueError):
         return []
     return rows if isinstance(rows, list) else []
-
-
-def _write(path: str, rows: list[dict]) -> None:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(rows, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import itertools
-import json
 import os
 import platform
 import statistics
@@ -30,6 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from records import save  # noqa: E402
+
 from mbca_jax import semivalues as sv  # noqa: E402
 
 STATE_DIM = {6: 17, 8: 27}
@@ -210,20 +211,14 @@ def main() -> None:
                 "matmul_precision": str(jax.config.jax_default_matmul_precision),
             }
             records.append(rec)
-            _write(out, records)  # after every measurement: a killed run keeps what it has
+            save(out, records)  # after every measurement: a killed run keeps what it has
             print(
                 f"{n:>2} {'exact' if m == 0 else m:>5} {k:>7} {seconds:>9.4f} "
                 f"{values / seconds:>11.3e} {states * n / seconds:>10.3e} {fpv / 1e6:>9.3f} "
                 f"{tflops:>8.3f} {mm / tflops:>7.2f}"
             )
-    _write(out, records)
+    save(out, records)
     print(f"wrote {out}")
-
-
-def _write(out: str, records: list[dict]) -> None:
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    with open(out, "w") as f:
-        json.dump(records, f, indent=1)
 
 
 if __name__ == "__main__":

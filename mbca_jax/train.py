@@ -109,7 +109,7 @@ class Derived(NamedTuple):
     ret: Array  # (B,) λ-returns (critic and Q targets)
     gae_adv: Array  # (B,) GAE advantages (MAPPO)
     not_terminal: Array  # (B,) 1 - terminated
-    a_default: Array  # (B, N, A) actions of agents outside a coalition (zeros or policy means)
+    a_default: Array | None  # (B, N, A) policy means for agents outside a coalition; None: zeros
 
 
 def _finite(tree: Any) -> Array:
@@ -304,7 +304,7 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             a_default=(
                 jnp.clip(_flat(batch.mean), -1.0, 1.0) * act_mask
                 if cfg.default_action == "mean"
-                else jnp.zeros_like(a_env)
+                else None
             ),
         )
         return ts, d
@@ -324,10 +324,7 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
                 key,
                 d.s,
                 d.a_env,
-                {
-                    "not_terminal": d.not_terminal,
-                    "default": d.a_default if cfg.default_action == "mean" else None,
-                },
+                {"not_terminal": d.not_terminal, "default": d.a_default},
                 p,
                 cfg.samples,
                 cfg.credit_chunk,

@@ -1,0 +1,22 @@
+"""The benchmarks' JSON result files: a list of records, rewritten whole after each
+measurement so a killed run keeps what it has."""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any
+
+
+def load(path: str) -> list[dict[str, Any]]:
+    """The records in `path` ([] when it does not exist)."""
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        return json.load(f)
+
+
+def save(path: str, records: list[dict[str, Any]]) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(records, f, indent=1)
