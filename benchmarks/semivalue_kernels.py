@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from records import save  # noqa: E402
+from records import load, save  # noqa: E402
 
 from mbca_jax import semivalues as sv  # noqa: E402
 
@@ -151,7 +151,8 @@ def main() -> None:
     mm = matmul_tflops(mm_size, repeats=max(repeats, 10))
     print(f"device: {device} | jax {jax.__version__} | f32 matmul {mm_size}^2: {mm:.3f} TFLOP/s")
 
-    records = []
+    # rows of other cards stay (one file holds the CPU, H100 and H200 rows); this card's are redone
+    records = [r for r in load(out) if r.get("device") != device]
     header = (
         f"{'n':>2} {'M':>5} {'K/state':>7} {'seconds':>9} {'coal.val/s':>11} {'semival/s':>10} "
         f"{'MFLOP/val':>9} {'TFLOP/s':>8} {'x floor':>7}"
