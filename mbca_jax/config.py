@@ -57,6 +57,7 @@ class TrainConfig:
     samples: int = 1  # coalitions sampled per agent per state; 0 = exact enumeration
     credit_chunk: int = 0  # states per credit pass (0 = all at once); bounds memory
     default_action: str = "zeros"  # actions of agents outside a coalition: zeros | mean
+    credit_horizon: int = 1  # model steps in v(C) (1 = the paper's one-step model)
     # Scale
     seeds: int = 1
     seed: int = 0
@@ -211,6 +212,20 @@ class TrainConfig:
                 "--default-action",
                 f"unknown default action {self.default_action!r}; allowed: "
                 + ", ".join(DEFAULT_ACTIONS),
+            )
+        if not isinstance(self.credit_horizon, int) or self.credit_horizon < 1:
+            raise ConfigError(
+                "--credit-horizon", f"must be a positive integer, got {self.credit_horizon!r}"
+            )
+        if self.credit_horizon > 1 and self.credit != "model":
+            raise ConfigError(
+                "--credit-horizon",
+                f"is for --credit model only (got --credit {self.credit}); leave it at 1",
+            )
+        if self.credit_horizon > self.rollout_length:
+            raise ConfigError(
+                "--credit-horizon",
+                f"{self.credit_horizon} is longer than --rollout-length {self.rollout_length}",
             )
         if self.credit_chunk < 0:
             raise ConfigError("--credit-chunk", f"must be >= 0, got {self.credit_chunk}")
@@ -368,6 +383,9 @@ _HELP = {
     "default_action": "what agents outside a coalition do in v(C): zeros (the paper) or mean "
     "(each policy's mean action at that state, so credit measures a deviation from the "
     "policy rather than from standing still; model and q credit only)",
+    "credit_horizon": "model steps in a coalition's value: 1 is the paper's "
+    "f_r(s, ã) + γ V(s + f_s(s, ã)); H > 1 rolls the model on H-1 more steps with every "
+    "agent's recorded actions, Σ γ^k r̂_k + γ^H V(ŝ_H), cut at episode ends (model credit only)",
     "credit_chunk": "evaluate coalition values this many states at a time (0 = all; bounds memory)",
     "seeds": "independent seeds trained together (vmapped) in one program",
     "seed": "base random seed",

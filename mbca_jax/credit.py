@@ -4,6 +4,8 @@ Coalition C of agents acts, the others take the default action d (the paper's ze
 beyond the paper, e.g. each policy's mean action at that state):
     ã = where(mask, a, d)                                     (K, B, N, A)
     model (MB-*):   v(C) = f_r(s, ã) + γ (1 - term) V(s + f_s(s, ã))
+    model, horizon H > 1 (beyond the paper): the model rolls on H - 1 more steps with the
+        recorded actions of all agents, v(C) = Σ_k γ^k r̂_k + γ^H V(ŝ_H), cut at episode ends
     q (Q-Shapley):  v(C) = Q(s, ã)
 All K coalitions of all B states are evaluated in ONE batched pass (optionally split over the
 states in chunks with `lax.map` to bound memory), then `semivalues.credit_per_state` turns them
@@ -23,7 +25,14 @@ from mbca_jax import semivalues
 
 Array = jax.Array
 
-__all__ = ["mask_actions", "model_coalition_values", "q_coalition_values", "semivalue_credit"]
+__all__ = [
+    "horizon_data",
+    "mask_actions",
+    "model_coalition_values",
+    "model_rollout_coalition_values",
+    "q_coalition_values",
+    "semivalue_credit",
+]
 
 
 def mask_actions(actions: Array, masks: Array, default: Array | None = None) -> Array:
@@ -61,6 +70,80 @@ def model_coalition_values(
     if not_terminal is not None:
         boot = boot * not_terminal
     return r + gamma * boot
+
+
+def horizon_data(
+    actions: Array, terminated: Array, truncated: Array, horizon: int
+) -> tuple[Array, Array, Array]:
+    """What an H-step model rollout from each (t, e) of a rollout needs, from its records.
+
+    actions (T, E, N, A), terminated/truncated (T, E) bool -> future (T, E, H-1, N, A): the
+    recorded actions at t+1..t+H-1; alive (T, E, H): 1 where step t+k is still in the episode
+    of step t and inside the rollout (k = 0 always); not_terminal (T, E, H): 1 - terminated at
+    t+k. Beyond the rollout's end or an episode's end the entries are zeros (alive = 0).
+    """
+    chex.assert_rank(actions, 4)
+    chex.assert_equal_shape([terminated, truncated, actions[..., 0, 0]])
+    t = actions.shape[0]
+    done = jnp.logical_or(terminated, truncated)
+
+    def shift(x: Array, k: int) -> Array:  # x[t + k], zeros past the end
+        pad = jnp.zeros((min(k, t), *x.shape[1:]), x.dtype)
+        return jnp.concatenate([x[k:], pad])[:t]
+
+    ones = jnp.ones(done.shape, jnp.float32)
+    alive = [ones]
+    for k in range(1, horizon):  # t+k continues t's episode iff t+k < T and t+k-1 did not end
+        alive.append(alive[-1] * shift(1.0 - done.astype(jnp.float32), k - 1) * shift(ones, k))
+    future = [shift(actions, k) * alive[k][..., None, None] for k in range(1, horizon)]
+    not_terminal = [
+        shift(1.0 - terminated.astype(jnp.float32), k) * alive[k] for k in range(horizon)
+    ]
+    if future:
+        future = jnp.stack(future, axis=2)
+    else:
+        future = jnp.zeros((*actions.shape[:2], 0, *actions.shape[2:]), actions.dtype)
+    return future, jnp.stack(alive, axis=2), jnp.stack(not_terminal, axis=2)
+
+
+def model_rollout_coalition_values(
+    reward_fn: Callable[[Array, Array], Array],
+    dynamics_fn: Callable[[Array, Array], Array],
+    value_fn: Callable[[Array], Array],
+    states: Array,
+    actions: Array,
+    masks: Array,
+    gamma: float,
+    future: Array,
+    alive: Array,
+    not_terminal: Array,
+    default: Array | None = None,
+) -> Array:
+    """H-step coalition values for masks (K, B, N) -> (K, B) (see `horizon_data`):
+
+        ŝ_0 = s, ŝ_{k+1} = ŝ_k + f_s(ŝ_k, a_k), r̂_k = f_r(ŝ_k, a_k), a_0 = ã (the coalition's
+        actions, the default outside it), a_k = future[k-1] (every agent's recorded action);
+        v(C) = Σ_k γ^k alive_k r̂_k + Σ_k γ^(k+1) (alive_k - alive_(k+1)) nt_k V(ŝ_(k+1)),
+
+    i.e. the model's return until the horizon or the episode's end, then the critic (no
+    bootstrap after a termination). states (B, S), actions (B, N, A), future (B, H-1, N, A),
+    alive and not_terminal (B, H). H = 1 is `model_coalition_values`.
+    """
+    h = alive.shape[-1]
+    chex.assert_shape(future, (actions.shape[0], h - 1, *actions.shape[1:]))
+    chex.assert_equal_shape([alive, not_terminal])
+    k_, b = masks.shape[:2]
+    s = jnp.broadcast_to(states, (k_, *states.shape))
+    a = mask_actions(actions, masks, default)
+    total = jnp.zeros((k_, b), states.dtype)
+    for k in range(h):
+        if k:
+            a = jnp.broadcast_to(future[:, k - 1], (k_, *actions.shape))
+        total = total + gamma**k * alive[:, k] * reward_fn(s, a)
+        s = s + dynamics_fn(s, a)
+        last = alive[:, k] - (alive[:, k + 1] if k + 1 < h else 0.0)
+        total = total + gamma ** (k + 1) * last * not_terminal[:, k] * value_fn(s)
+    return total
 
 
 def q_coalition_values(

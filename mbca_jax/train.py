@@ -110,6 +110,7 @@ class Derived(NamedTuple):
     gae_adv: Array  # (B,) GAE advantages (MAPPO)
     not_terminal: Array  # (B,) 1 - terminated
     a_default: Array | None  # (B, N, A) policy means for agents outside a coalition; None: zeros
+    horizon: tuple[Array, Array, Array] | None  # (B, H-1, N, A), (B, H), (B, H): H-step credit
 
 
 def _finite(tree: Any) -> Array:
@@ -262,6 +263,10 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             f_r = lambda s, a: nets.reward_apply(ts.model["reward"], s, a, rstats)
             f_s = lambda s, a: nets.dynamics_apply(ts.model["dynamics"], s, a, dstats)
             v = lambda s: value(ts, ts.critic, s)
+            if cfg.credit_horizon > 1:
+                return lambda s, a, x, masks: credit_lib.model_rollout_coalition_values(
+                    f_r, f_s, v, s, a, masks, cfg.gamma, *x["horizon"], x["default"]
+                )
             return lambda s, a, x, masks: credit_lib.model_coalition_values(
                 f_r, f_s, v, s, a, masks, cfg.gamma, x["not_terminal"], x["default"]
             )
@@ -306,6 +311,19 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
                 if cfg.default_action == "mean"
                 else None
             ),
+            horizon=(
+                tuple(
+                    x.reshape(b, *x.shape[2:])
+                    for x in credit_lib.horizon_data(
+                        jnp.clip(batch.action, -1.0, 1.0) * act_mask,
+                        batch.terminated,
+                        batch.truncated,
+                        cfg.credit_horizon,
+                    )
+                )
+                if cfg.credit_horizon > 1
+                else None
+            ),
         )
         return ts, d
 
@@ -324,7 +342,7 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
                 key,
                 d.s,
                 d.a_env,
-                {"not_terminal": d.not_terminal, "default": d.a_default},
+                {"not_terminal": d.not_terminal, "default": d.a_default, "horizon": d.horizon},
                 p,
                 cfg.samples,
                 cfg.credit_chunk,

@@ -357,3 +357,135 @@ def test_default_action_mean_credits_the_deviation(semivalue, samples, chunk):
         cv, jax.random.PRNGKey(2), states, actions, same, _p(semivalue), 0
     )
     np.testing.assert_allclose(zero, 0.0, atol=1e-5)
+
+
+# ------------------------------------------------------------------ H-step model credit
+
+
+def _horizon_reference(actions, terminated, truncated, h):
+    """horizon_data by explicit loops."""
+    t_, e_ = terminated.shape
+    future = np.zeros((t_, e_, h - 1, *actions.shape[2:]), np.float32)
+    alive = np.zeros((t_, e_, h), np.float32)
+    nt = np.zeros((t_, e_, h), np.float32)
+    for t in range(t_):
+        for e in range(e_):
+            for k in range(h):
+                if t + k >= t_ or any(
+                    terminated[t + j, e] or truncated[t + j, e] for j in range(k)
+                ):
+                    break
+                alive[t, e, k] = 1.0
+                nt[t, e, k] = 1.0 - terminated[t + k, e]
+                if k:
+                    future[t, e, k - 1] = actions[t + k, e]
+    return future, alive, nt
+
+
+@pytest.mark.parametrize("h", [1, 2, 4, 9])
+def test_horizon_data_matches_loops(h):
+    rng = np.random.default_rng(h)
+    t_, e_ = 7, 3
+    actions = rng.normal(size=(t_, e_, N, A)).astype(np.float32)
+    terminated = rng.random((t_, e_)) < 0.15
+    truncated = rng.random((t_, e_)) < 0.15
+    got = credit.horizon_data(
+        jnp.asarray(actions), jnp.asarray(terminated), jnp.asarray(truncated), h
+    )
+    for g, w in zip(got, _horizon_reference(actions, terminated, truncated, h), strict=True):
+        assert g.shape == w.shape
+        np.testing.assert_array_equal(g, w)
+
+
+def _nonlinear_models(seed=0):
+    rng = np.random.default_rng(seed)
+    wr = jnp.asarray(rng.normal(size=(S + N * A,)), jnp.float32)
+    wd = jnp.asarray(rng.normal(size=(S + N * A, S)) * 0.3, jnp.float32)
+    wv = jnp.asarray(rng.normal(size=(S,)), jnp.float32)
+
+    def inputs(s, a):
+        s = jnp.broadcast_to(s, (*a.shape[:-2], s.shape[-1]))
+        return jnp.concatenate([s, a.reshape(*a.shape[:-2], -1)], -1)
+
+    f_r = lambda s, a: jnp.tanh(inputs(s, a) @ wr)
+    f_s = lambda s, a: jnp.sin(inputs(s, a) @ wd)
+    v = lambda s: jnp.cos(s @ wv)
+    return f_r, f_s, v
+
+
+def test_rollout_coalition_values_match_a_loop_and_h1_is_the_paper():
+    f_r, f_s, v = _nonlinear_models()
+    rng = np.random.default_rng(7)
+    t_, e_, h = 5, 2, 3
+    states = rng.normal(size=(t_ * e_, S)).astype(np.float32)
+    actions = rng.uniform(-1, 1, size=(t_, e_, N, A)).astype(np.float32)
+    terminated, truncated = rng.random((t_, e_)) < 0.2, rng.random((t_, e_)) < 0.2
+    future, alive, nt = (
+        np.asarray(x).reshape(t_ * e_, *x.shape[2:])
+        for x in credit.horizon_data(
+            jnp.asarray(actions), jnp.asarray(terminated), jnp.asarray(truncated), h
+        )
+    )
+    a0 = actions.reshape(t_ * e_, N, A)
+    masks = rng.random((6, t_ * e_, N)) < 0.5
+    got = credit.model_rollout_coalition_values(
+        f_r, f_s, v, jnp.asarray(states), jnp.asarray(a0), jnp.asarray(masks), GAMMA,
+        jnp.asarray(future), jnp.asarray(alive), jnp.asarray(nt),
+    )  # fmt: skip
+    want = np.zeros(masks.shape[:2], np.float32)
+    for c in range(masks.shape[0]):
+        for b in range(masks.shape[1]):
+            s = jnp.asarray(states[b])
+            a = jnp.asarray(np.where(masks[c, b][:, None], a0[b], 0.0))
+            total = 0.0
+            for k in range(h):
+                if not alive[b, k]:
+                    break
+                if k:
+                    a = jnp.asarray(future[b, k - 1])
+                total += GAMMA**k * float(f_r(s, a))
+                s = s + f_s(s, a)
+                if k == h - 1 or not alive[b, k + 1]:
+                    total += GAMMA ** (k + 1) * nt[b, k] * float(v(s))
+            want[c, b] = total
+    np.testing.assert_allclose(got, want, rtol=2e-5, atol=2e-5)
+    one = [x[:, :1] for x in (alive, nt)]
+    h1 = credit.model_rollout_coalition_values(
+        f_r, f_s, v, jnp.asarray(states), jnp.asarray(a0), jnp.asarray(masks), GAMMA,
+        jnp.asarray(future[:, :0]), *map(jnp.asarray, one),
+    )  # fmt: skip
+    paper = credit.model_coalition_values(
+        f_r, f_s, v, jnp.asarray(states), jnp.asarray(a0), jnp.asarray(masks), GAMMA,
+        jnp.asarray(nt[:, 0]),
+    )  # fmt: skip
+    np.testing.assert_allclose(h1, paper, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("semivalue", SEMIVALUES)
+def test_rollout_credit_of_a_linear_model_is_each_agents_own_effect(semivalue):
+    """Additive reward w·a + 0.3 Σs, linear dynamics Δs = D a, linear V = u·s, no episode end:
+    agent i's first action enters r̂_0 as w_i·a_i and every later ŝ_k as D_i a_i, so its credit
+    (any semivalue) is w_i·a_i + (0.3 Σ_(k=1..H-1) γ^k) Σ D_i a_i + γ^H u·D_i a_i."""
+    h = 3
+    states, actions = _data(21)
+    rng = np.random.default_rng(22)
+    d = rng.normal(size=(N, A, S)).astype(np.float32)
+    u = rng.normal(size=(S,)).astype(np.float32)
+    f_s = lambda s, a: jnp.einsum("...na,nas->...s", a, jnp.asarray(d))
+    v = lambda s: s @ jnp.asarray(u)
+    future = jnp.asarray(rng.uniform(-1, 1, size=(B, h - 1, N, A)), jnp.float32)
+    ones = jnp.ones((B, h))
+
+    def cv(s, a, x, masks):
+        return credit.model_rollout_coalition_values(
+            _additive_reward, f_s, v, s, a, masks, GAMMA, x["future"], x["alive"], x["nt"]
+        )
+
+    extra = {"future": future, "alive": ones, "nt": ones}
+    got = credit.semivalue_credit(
+        cv, jax.random.PRNGKey(0), states, actions, extra, _p(semivalue), 0
+    )
+    moved = np.einsum("bna,nas->bns", np.asarray(actions), d)  # D_i a_i per agent
+    later = 0.3 * sum(GAMMA**k for k in range(1, h))
+    want = np.sum(W * np.asarray(actions), -1) + later * moved.sum(-1) + GAMMA**h * moved @ u
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)

@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 
 from mbca_jax import train
-from mbca_jax.config import TrainConfig
+from mbca_jax.config import ConfigError, TrainConfig
 
 CREDITS = ("model", "q", "shared")
 
@@ -467,3 +467,28 @@ def test_advice_flags_a_slow_model_fit_only():
     assert "4,096 sequential optimizer steps" in note and "--model-minibatch-size 8192" in note
     assert TrainConfig(num_envs=4096, rollout_length=16, credit="shared").advice() == []
     assert TrainConfig(num_envs=4096, rollout_length=16, model_minibatch_size=8192).advice() == []
+
+
+def test_credit_horizon_changes_the_credit_not_the_data():
+    """--credit-horizon 3: the model rolls on two more steps in v(C); same first rollout,
+    finite phases, other credit. Bad values are refused with the flag's name."""
+    cfg0 = dataclasses.replace(TINY, credit="model", seeds=1, iterations_per_chunk=1)
+    cfg1 = dataclasses.replace(cfg0, credit_horizon=3)
+    runs = []
+    for cfg in (cfg0, cfg1):
+        trainer = train.make_trainer(cfg)
+        _, m = trainer.chunk(trainer.init_seeds(jax.random.PRNGKey(0)))
+        runs.append(jax.device_get(m))
+    m0, m1 = runs
+    for phase in train.PHASES:
+        assert np.all(m1[f"finite_{phase}"]), phase
+    np.testing.assert_array_equal(m0["mean_reward"], m1["mean_reward"])
+    assert np.all(m1["credit_abs_mean"] > 0)
+    assert not np.allclose(m0["credit_abs_mean"], m1["credit_abs_mean"])
+    for bad in (
+        dict(credit_horizon=0),
+        dict(credit_horizon=2, credit="shared"),
+        dict(credit_horizon=TINY.rollout_length + 1),
+    ):
+        with pytest.raises(ConfigError, match="--credit-horizon"):
+            dataclasses.replace(TINY, **bad).validate()
