@@ -27,12 +27,13 @@
 #           (with the plain-MLP baseline row), then the rest of compare.py
 #           at 4096 (Brax PPO on mbca_jax's physics and on Brax's own, the other credit
 #           methods), physics fidelity last.
+#   part 3: the short set for issues 2-4 (see below), for a session with little device time.
 #   part 2: what part 1 missed; compare.py at 16384 and 1024 envs (shared, model-1, model-0,
 #           q-1); cost_growth.py (Ant 2x4/4x2/8x1 x M at 4096 envs, 8x1 taken from part 1);
 #           model-5 and model-3 at 16384 and 1024; raw stepping at 1024, 16384, 65536 envs.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
-PART=${1:?usage: bash benchmarks/gpu_suite.sh 0|1|2}
+PART=${1:?usage: bash benchmarks/gpu_suite.sh 0|1|2|3}
 OUT=${OUT:-benchmarks/results}
 PART_S=${PART_S:-540}
 mkdir -p "$OUT"
@@ -88,7 +89,22 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
         step 5 python3 benchmarks/env_throughput.py --batch 1024,16384,65536 --steps 100 --solver 2:4 \
             --out "$OUT/env_throughput_gpu.json"
         ;;
-    *) echo "part must be 0, 1 or 2" >&2; exit 2 ;;
+    3)  # the short set for issues 2-4 (~5 min): MAPPO and 8192-minibatch MB-Shapley M=1 at
+        # 4096 envs (what this card lacks of them), the kernels' exact + plain and bf16 rows,
+        # physics fidelity, raw stepping at 1024/16384/65536 envs
+        step 420 python3 $CMP --n-envs 4096 --no-brax --methods shared --deadline-s "$(left 430)"
+        step 330 python3 benchmarks/compare.py --skip-existing --no-raw --no-brax \
+            --methods model-1 --n-envs 4096 --model-minibatch-size 8192 \
+            --out "$MB8192" --deadline-s "$(left 340)"
+        step 250 python3 benchmarks/semivalue_kernels.py --samples 0 --out "$OUT/semivalue_kernels_gpu.json"
+        step 190 python3 benchmarks/semivalue_kernels.py --dtype bfloat16 --samples 1,0 \
+            --out "$OUT/semivalue_kernels_bf16_gpu.json"
+        step 110 python3 benchmarks/physics_fidelity.py --steps 100 --settings 2:4,1:4 \
+            --out "$OUT/physics_fidelity_gpu.json"
+        step 5 python3 benchmarks/env_throughput.py --batch 1024,16384,65536 --steps 100 --solver 2:4 \
+            --out "$OUT/env_throughput_gpu.json"
+        ;;
+    *) echo "part must be 0, 1, 2 or 3" >&2; exit 2 ;;
     esac
     python3 benchmarks/compare.py --table "$TT"
     echo "part $PART done in $((SECONDS - START))s"

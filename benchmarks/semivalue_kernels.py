@@ -151,14 +151,23 @@ def main() -> None:
     mm = matmul_tflops(mm_size, repeats=max(repeats, 10))
     print(f"device: {device} | jax {jax.__version__} | f32 matmul {mm_size}^2: {mm:.3f} TFLOP/s")
 
-    # rows of other cards stay (one file holds the CPU, H100 and H200 rows); this card's are redone
-    records = [r for r in load(out) if r.get("device") != device]
+    # Rows of other cards, dtypes and points stay (one file holds several cards' rows); the
+    # points measured now are replaced.
+    ns = [int(x) for x in args.n.split(",")]
+    runs: list[int | str] = [int(x) for x in args.samples.split(",")]
+    runs += [] if args.no_plain else ["plain"]
+    redo = {(device, args.dtype, n, m) for n in ns for m in runs}
+    records = [
+        r
+        for r in load(out)
+        if (r.get("device"), r.get("dtype", "float32"), r.get("n"), r.get("samples")) not in redo
+    ]
     header = (
         f"{'n':>2} {'M':>5} {'K/state':>7} {'seconds':>9} {'coal.val/s':>11} {'semival/s':>10} "
         f"{'MFLOP/val':>9} {'TFLOP/s':>8} {'x floor':>7}"
     )
     print(header)
-    for n in [int(x) for x in args.n.split(",")]:
+    for n in ns:
         sd = STATE_DIM.get(n, 3 * n)
         ks, ka, kp = jax.random.split(jax.random.key(n), 3)
         s = jax.random.normal(ks, (states, sd))
@@ -168,8 +177,7 @@ def main() -> None:
             dt = jnp.dtype(args.dtype)
             params, s, a = jax.tree.map(lambda x, dt=dt: x.astype(dt), (params, s, a))
         fpv = flops_per_value(sd, n)
-        runs: list[int | str] = [int(x) for x in args.samples.split(",")]
-        for m in runs + ([] if args.no_plain else ["plain"]):
+        for m in runs:
             if m == "plain":  # the baseline: the MLPs on all 2^n coalitions, no semivalue
 
                 @jax.jit
