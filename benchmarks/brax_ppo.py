@@ -35,8 +35,6 @@ module for this process only.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import statistics
 import time
 from collections.abc import Sequence
@@ -45,6 +43,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+import records as results
 
 # Brax's published PPO settings (notebooks/training.ipynb, `train_fn` table).
 PUBLISHED: dict[str, dict[str, Any]] = {
@@ -356,9 +355,7 @@ def main() -> None:
                 flush=True,
             )
             if args.out:
-                old = json.load(open(args.out)) if os.path.exists(args.out) else []
-                with open(args.out, "w") as f:
-                    json.dump(old + [records[-1]], f, indent=1)
+                results.save(args.out, results.load(args.out) + [records[-1]])
 
 
 if __name__ == "__main__":

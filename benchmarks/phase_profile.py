@@ -10,11 +10,10 @@ Prints a table and appends JSON records to --out.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import time
 
 import jax
+import records
 
 from mbca_jax.config import TrainConfig
 from mbca_jax.train import make_trainer
@@ -107,9 +106,7 @@ def main() -> None:
         **r,
     }
     out = args.out or f"benchmarks/results/phase_profile_{jax.devices()[0].platform}.json"
-    records = json.load(open(out)) if os.path.exists(out) else []
-    with open(out, "w") as f:
-        json.dump(records + [rec], f, indent=1)
+    records.save(out, records.load(out) + [rec])
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ trajectory error and the return over the horizon. Prints a table and writes JSON
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import time
 
@@ -21,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+import records
 
 from mbca_jax.envs import load_model, make
 
@@ -133,8 +133,7 @@ def main() -> None:
         "date": time.strftime("%Y-%m-%d"),
     }
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump([{**meta, **r} for r in rows], f, indent=1)
+        records.save(args.out, [{**meta, **r} for r in rows])
 
 
 if __name__ == "__main__":

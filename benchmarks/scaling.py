@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import sys
 import time
@@ -21,6 +20,7 @@ import time
 import jax
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import records as results  # noqa: E402
 from trainer_throughput import card_name, measure  # noqa: E402
 
 from mbca_jax.config import TrainConfig  # noqa: E402
@@ -81,9 +81,7 @@ def main() -> None:
         print(
             f"{d:>7} {n_envs:>8} {res['steps_per_sec']:>12,.0f} {eff:>10.2f} {res['compile_s']:>9.1f}"
         )
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(records, f, indent=1)
+    results.save(args.out, records)
     print(f"wrote {args.out}")
 
 

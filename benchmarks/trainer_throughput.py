@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import platform
 import time
 from typing import Any
@@ -185,6 +184,7 @@ def fmt(rec: dict[str, Any]) -> str:
 
 def main() -> None:
     import env_throughput
+    import records as results
 
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -200,7 +200,7 @@ def main() -> None:
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     out = args.out or f"benchmarks/results/trainer_throughput_{jax.devices()[0].platform}.json"
-    records = json.load(open(out)) if os.path.exists(out) else []
+    records = results.load(out)
     for env in args.envs.split(","):
         for n in (int(x) for x in args.n_envs.split(",")):
             base = base_config(
@@ -230,8 +230,7 @@ def main() -> None:
                 )
                 records.append(rec)
                 print(f"{fmt(rec)}  {rec['ratio_to_raw']:.2f} x raw", flush=True)
-                with open(out, "w") as f:
-                    json.dump(records, f, indent=1)
+                results.save(out, records)
 
 
 if __name__ == "__main__":
