@@ -438,20 +438,21 @@ def test_actor_warmup_holds_the_actors_while_model_and_critic_learn():
     assert not same(ts1.actor, ts2.actor)
 
 
+@functools.cache
+def _first_chunk(cfg: TrainConfig) -> dict:
+    """Metrics of one chunk from seed 0 (cached: tests that compare variants share a base)."""
+    trainer = train.make_trainer(cfg)
+    _, m = trainer.chunk(trainer.init_seeds(jax.random.PRNGKey(0)))
+    return jax.device_get(m)
+
+
 @pytest.mark.parametrize("credit", ["model", "q"])
 def test_default_action_mean_changes_the_credit_not_the_data(credit):
     """--default-action mean: same init and same collected data as zeros (the first chunk's
     rollouts are made before any credit), finite metrics, but other credit: agents outside a
     coalition act at their policy's mean instead of standing still."""
     cfg0 = dataclasses.replace(TINY, credit=credit, seeds=1, iterations_per_chunk=1)
-    cfg1 = dataclasses.replace(cfg0, default_action="mean")
-    runs = []
-    for cfg in (cfg0, cfg1):
-        trainer = train.make_trainer(cfg)
-        ts = trainer.init_seeds(jax.random.PRNGKey(0))
-        _, m = trainer.chunk(ts)
-        runs.append(jax.device_get(m))
-    m0, m1 = runs
+    m0, m1 = _first_chunk(cfg0), _first_chunk(dataclasses.replace(cfg0, default_action="mean"))
     for phase in train.PHASES:
         assert np.all(m1[f"finite_{phase}"]), phase
     np.testing.assert_array_equal(m0["mean_reward"], m1["mean_reward"])  # same rollout
@@ -473,13 +474,7 @@ def test_credit_horizon_changes_the_credit_not_the_data():
     """--credit-horizon 3: the model rolls on two more steps in v(C); same first rollout,
     finite phases, other credit. Bad values are refused with the flag's name."""
     cfg0 = dataclasses.replace(TINY, credit="model", seeds=1, iterations_per_chunk=1)
-    cfg1 = dataclasses.replace(cfg0, credit_horizon=3)
-    runs = []
-    for cfg in (cfg0, cfg1):
-        trainer = train.make_trainer(cfg)
-        _, m = trainer.chunk(trainer.init_seeds(jax.random.PRNGKey(0)))
-        runs.append(jax.device_get(m))
-    m0, m1 = runs
+    m0, m1 = _first_chunk(cfg0), _first_chunk(dataclasses.replace(cfg0, credit_horizon=3))
     for phase in train.PHASES:
         assert np.all(m1[f"finite_{phase}"]), phase
     np.testing.assert_array_equal(m0["mean_reward"], m1["mean_reward"])
