@@ -313,7 +313,7 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             ),
             horizon=(
                 tuple(
-                    x.reshape(b, *x.shape[2:])
+                    _flat(x)
                     for x in credit_lib.horizon_data(
                         jnp.clip(batch.action, -1.0, 1.0) * act_mask,
                         batch.terminated,
