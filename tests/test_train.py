@@ -440,23 +440,27 @@ def test_actor_warmup_holds_the_actors_while_model_and_critic_learn():
 
 @functools.cache
 def _first_chunk(cfg: TrainConfig) -> dict:
-    """Metrics of one chunk from seed 0 (cached: tests that compare variants share a base)."""
+    """Metrics (seeds, K) of the first chunk of `cfg` from the key _trained uses; TINY's own
+    first chunk (any credit) comes from _trained, compiled once for every test."""
+    if dataclasses.replace(cfg, credit=TINY.credit) == TINY:
+        return {k: v[0] for k, v in _trained("ant", cfg.credit)[2].items()}
     trainer = train.make_trainer(cfg)
-    _, m = trainer.chunk(trainer.init_seeds(jax.random.PRNGKey(0)))
+    _, m = trainer.chunk(trainer.init_seeds(jax.random.PRNGKey(cfg.seed)))
     return jax.device_get(m)
 
 
 @pytest.mark.parametrize("credit", ["model", "q"])
 def test_default_action_mean_changes_the_credit_not_the_data(credit):
-    """--default-action mean: same init and same collected data as zeros (the first chunk's
-    rollouts are made before any credit), finite metrics, but other credit: agents outside a
-    coalition act at their policy's mean instead of standing still."""
-    cfg0 = dataclasses.replace(TINY, credit=credit, seeds=1, iterations_per_chunk=1)
+    """--default-action mean: same init and same collected data as zeros (the first
+    iteration's rollout is made before any credit), finite metrics, but other credit: agents
+    outside a coalition act at their policy's mean instead of standing still."""
+    cfg0 = dataclasses.replace(TINY, credit=credit)
     m0, m1 = _first_chunk(cfg0), _first_chunk(dataclasses.replace(cfg0, default_action="mean"))
     for phase in train.PHASES:
         assert np.all(m1[f"finite_{phase}"]), phase
-    np.testing.assert_array_equal(m0["mean_reward"], m1["mean_reward"])  # same rollout
-    np.testing.assert_array_equal(m0["mean_abs_action"], m1["mean_abs_action"])
+    # same first rollout (iteration 0 of every seed)
+    np.testing.assert_array_equal(m0["mean_reward"][:, 0], m1["mean_reward"][:, 0])
+    np.testing.assert_array_equal(m0["mean_abs_action"][:, 0], m1["mean_abs_action"][:, 0])
     assert np.all(m1["credit_abs_mean"] > 0)
     assert not np.allclose(m0["credit_abs_mean"], m1["credit_abs_mean"])
 
@@ -473,11 +477,11 @@ def test_advice_flags_a_slow_model_fit_only():
 def test_credit_horizon_changes_the_credit_not_the_data():
     """--credit-horizon 3: the model rolls on two more steps in v(C); same first rollout,
     finite phases, other credit. Bad values are refused with the flag's name."""
-    cfg0 = dataclasses.replace(TINY, credit="model", seeds=1, iterations_per_chunk=1)
+    cfg0 = dataclasses.replace(TINY, credit="model")
     m0, m1 = _first_chunk(cfg0), _first_chunk(dataclasses.replace(cfg0, credit_horizon=3))
     for phase in train.PHASES:
         assert np.all(m1[f"finite_{phase}"]), phase
-    np.testing.assert_array_equal(m0["mean_reward"], m1["mean_reward"])
+    np.testing.assert_array_equal(m0["mean_reward"][:, 0], m1["mean_reward"][:, 0])
     assert np.all(m1["credit_abs_mean"] > 0)
     assert not np.allclose(m0["credit_abs_mean"], m1["credit_abs_mean"])
     for bad in (
