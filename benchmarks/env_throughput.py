@@ -145,9 +145,8 @@ def main() -> None:
             for n_envs in (int(b) for b in args.batch.split(",")):
                 r = measure(name.strip(), n_envs, args.steps, it, ls)
                 rows = [x for x in rows if _key(x) != _key({**meta, **r})] + [{**meta, **r}]
-                records.save(
-                    args.out, rows
-                )  # after every measurement: a killed run keeps what it has
+                # after every measurement: a killed run keeps what it has
+                records.save(args.out, rows)
                 print(
                     f"{r['env']:12s} {r['partition']:9s} {f'{it}:{ls}':>6s} {n_envs:7d}"
                     f" {r['steps_per_sec']:12,.0f} {r['seconds_per_call']:8.3f}"

@@ -277,7 +277,8 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
     def prepare(ts: TrainState, batch: Batch) -> tuple[TrainState, Derived]:
         """Flattened transitions, normaliser updates, V, GAE and λ-returns (Alg. 1 line 4)."""
         s, s_next = _flat(batch.state), _flat(batch.next_state)
-        a_env = jnp.clip(_flat(batch.action), -1.0, 1.0) * act_mask  # what the env applied
+        applied = jnp.clip(batch.action, -1.0, 1.0) * act_mask  # (T, E, N, A): what the env applied
+        a_env = _flat(applied)
         delta = s_next - s
         r = _flat(batch.reward)
         # Normalisers: updated with this batch before any fit (the actors' inputs were
@@ -315,7 +316,7 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
                 tuple(
                     _flat(x)
                     for x in credit_lib.horizon_data(
-                        jnp.clip(batch.action, -1.0, 1.0) * act_mask,
+                        applied,
                         batch.terminated,
                         batch.truncated,
                         cfg.credit_horizon,
