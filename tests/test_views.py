@@ -1,11 +1,13 @@
 """Tests of the views of a run: learning curves (mbca_jax.plot), rollout videos
-(mbca_jax.render) and per-agent credit (mbca_jax.credit_view).
+(mbca_jax.render), per-agent credit (mbca_jax.credit_view) and its fidelity to the simulator
+(mbca_jax.credit_fidelity).
 
 One tiny CPU training run (Ant, MB-Shapley, 2 seeds, tests/test_train.py's TINY shapes so the
 persistent compilation cache of conftest.py serves its chunk) is shared by every test.
 """
 
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -18,7 +20,7 @@ import pytest
 from PIL import Image
 from test_train import TINY
 
-from mbca_jax import credit_view, evaluate, plot, render, runs, train
+from mbca_jax import credit_fidelity, credit_view, evaluate, plot, render, runs, train
 
 # tests/test_train.py's TINY configuration with credit=model, 2 chunks.
 CFG = dataclasses.replace(TINY, credit="model", total_steps=2 * 2 * 4 * 8)
@@ -280,10 +282,62 @@ def test_credit_view_bad_input_exits_2(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "module", ["mbca_jax.plot", "mbca_jax.render", "mbca_jax.credit_view", "mbca_jax.evaluate"]
+    "module",
+    [
+        "mbca_jax.plot",
+        "mbca_jax.render",
+        "mbca_jax.credit_view",
+        "mbca_jax.evaluate",
+        "mbca_jax.credit_fidelity",
+    ],
 )
 def test_help(module):
     rc, out, err = _wait(_cli(module, "--help"), 60)
     assert rc == 0, err
     flag = "--num-envs" if module == "mbca_jax.evaluate" else "--out"  # evaluate writes in RUN_DIR
     assert flag in out and "RUN_DIR" in out and "python -m " + module in out
+
+
+# ------------------------------------------------------------------ credit fidelity
+
+
+def test_agreement_of_credits():
+    rng = np.random.default_rng(0)
+    truth = rng.normal(size=(50, 3))
+    same = credit_fidelity.agreement(truth, truth)
+    np.testing.assert_allclose(same["corr"], 1.0)
+    np.testing.assert_allclose(same["r2"], 1.0)
+    np.testing.assert_allclose(same["sign_agreement"], 1.0)
+    flipped = credit_fidelity.agreement(-truth, truth)
+    np.testing.assert_allclose(flipped["corr"], -1.0)
+    np.testing.assert_allclose(
+        flipped["r2"], 1.0 - 4.0 * (truth**2).sum(0) / ((truth - truth.mean(0)) ** 2).sum(0)
+    )
+    half = credit_fidelity.agreement(0.5 * truth, truth)  # right direction, half the size
+    np.testing.assert_allclose(half["corr"], 1.0)
+    assert np.all(np.asarray(half["r2"]) < 1.0)
+    np.testing.assert_allclose(half["std_model"], 0.5 * np.asarray(half["std_simulator"]))
+    with pytest.raises(ValueError, match="both be"):
+        credit_fidelity.agreement(truth, truth[:, :2])
+
+
+def test_credit_fidelity_steps_the_simulator_for_every_coalition(run_dir):
+    """The simulator's full coalition reproduces the collected rewards; every agent gets
+    finite agreement numbers for the full value and the reward part."""
+    res = credit_fidelity.credit_fidelity(run_dir)
+    assert res["env"] == "ant" and len(res["agents"]) == 8
+    assert res["states"] == CFG.num_envs * CFG.rollout_length
+    assert res["recorded_reward_max_error"] < 1e-4
+    for part in ("full", "reward_only"):
+        for k, v in res[part].items():
+            assert len(v) == 8, k
+        assert np.all(np.isfinite(res[part]["sign_agreement"]))
+        assert np.all(np.asarray(res[part]["std_simulator"]) > 0)
+    assert "agent" in credit_fidelity.table(res)
+
+
+def test_credit_fidelity_needs_a_model_run(run_dir, tmp_path):
+    cfg = dict(runs.read_config(run_dir), credit="shared")
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(runs.ViewError, match="needs a --credit model run"):
+        credit_fidelity.credit_fidelity(str(tmp_path))

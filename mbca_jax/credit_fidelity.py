@@ -1,0 +1,193 @@
+"""How close the model-based credit of a trained run is to the credit the simulator itself
+would give: a diagnostic of model error (issue 6: why does a method underperform?).
+
+    python -m mbca_jax.credit_fidelity RUN_DIR [--out fidelity.json] [--seed-index 0]
+
+The final TrainState of RUN_DIR (a `--credit model` run) collects one iteration of data as in
+training (its envs, its sampling policy). At every (t, env) every coalition C of agents is
+valued twice, with the run's critic V in both:
+
+* model (what the trainer uses): v̂(C) = f_r(s, ã) + γ (1 - term) V(s + f_s(s, ã)),
+* simulator (the truth the model stands in for): v*(C) = r(s, ã) + γ (1 - term*) V(s'(ã)),
+  by stepping the MJX env itself from the recorded physics state with ã,
+
+where ã keeps C's actions and gives the others the default action zero. Both tables go
+through the EXACT semivalue of the run's --semivalue (all 2^n coalitions, no sampling noise),
+and the same again with γ = 0 (reward part alone). Reported per agent: the correlation of the
+model's credit with the simulator's over all states, R² = 1 - Σ(φ̂ - φ*)² / Σ(φ* - mean φ*)²,
+the fraction of states where the signs agree, and the two credits' standard deviations.
+The simulator's value of the full coalition reproduces the recorded rewards (checked).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from mbca_jax.cache import enable_compile_cache
+from mbca_jax.runs import OneLineParser, ViewError, check_out
+
+__all__ = ["agreement", "credit_fidelity", "main"]
+
+
+def agreement(model: np.ndarray, truth: np.ndarray) -> dict[str, list[float]]:
+    """Per-agent agreement of credits (B, N) with reference credits (B, N)."""
+    model, truth = np.asarray(model, np.float64), np.asarray(truth, np.float64)
+    if model.shape != truth.shape or model.ndim != 2:
+        raise ValueError(f"credits must both be (B, N), got {model.shape} and {truth.shape}")
+    dm, dt = model - model.mean(0), truth - truth.mean(0)
+    denom = np.sqrt((dm**2).sum(0) * (dt**2).sum(0))
+    corr = np.where(denom > 0, (dm * dt).sum(0) / np.where(denom > 0, denom, 1.0), np.nan)
+    ss = (dt**2).sum(0)
+    r2 = np.where(ss > 0, 1.0 - ((model - truth) ** 2).sum(0) / np.where(ss > 0, ss, 1.0), np.nan)
+    return {
+        "corr": corr.tolist(),
+        "r2": r2.tolist(),
+        "sign_agreement": (np.sign(model) == np.sign(truth)).mean(0).tolist(),
+        "std_model": model.std(0).tolist(),
+        "std_simulator": truth.std(0).tolist(),
+    }
+
+
+def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[str, Any]:
+    """Model vs simulator credit of one iteration of RUN_DIR's final TrainState (see module
+    docstring). Returns {env, partition, method, agents, states, gamma, full, reward_only,
+    recorded_reward_max_error}: `full` and `reward_only` are `agreement` dicts."""
+    import jax
+    import jax.numpy as jnp
+
+    from mbca_jax import networks as nets
+    from mbca_jax import normalization as norm
+    from mbca_jax import runs, semivalues, train
+    from mbca_jax.config import semivalue_p
+
+    cfg = runs.train_config(run_dir)
+    if cfg.credit != "model":
+        raise ViewError(f"{run_dir}: --credit {cfg.credit}; fidelity needs a --credit model run")
+    if cfg.default_action != "zeros" or cfg.credit_horizon != 1:
+        raise ViewError(f"{run_dir}: only the paper's credit (default action zeros, horizon 1)")
+    if not 0 <= seed_index < cfg.seeds:
+        raise ViewError(f"--seed-index {seed_index}: the run has {cfg.seeds} seed(s)")
+    exact = dataclasses.replace(cfg, adv_norm=False, credit_chunk=0, samples=0)
+    trainers = {
+        g: train.make_trainer(dataclasses.replace(exact, gamma=g)) for g in (cfg.gamma, 0.0)
+    }
+    trainer = trainers[cfg.gamma]
+    env, n = trainer.env, trainer.env.n_agents
+    ts = runs.seed_slice(runs.restore_train_state(run_dir, trainer), seed_index)
+    p = jnp.asarray(semivalue_p(cfg.semivalue, n))
+    masks = semivalues.all_coalitions(n)  # (K, N)
+    v_step = jax.vmap(env.step)
+
+    @jax.jit
+    def measure(ts, key):
+        k_collect, k_credit = jax.random.split(key)
+        _, batch = trainer.phases["collect"](ts, k_collect)
+
+        def replay(state, a):  # the same steps again, keeping each pre-step physics state
+            new = v_step(state, a)
+            return new, (state, new.reward)
+
+        _, (states, rewards) = jax.lax.scan(replay, ts.env, batch.action)
+        flat = lambda x: x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])  # some leaves are empty
+        states = jax.tree.map(flat, states)
+        out = {"replay_error": jnp.max(jnp.abs(rewards - batch.reward))}
+        ts_p, d = trainer.phases["prepare"](ts, batch)
+
+        def coalitions(state_a):  # every coalition's one step in the simulator, from one state
+            state, a = state_a
+
+            def one(mask):
+                new = env.step(state, jnp.where(mask[:, None], a, 0.0))
+                return new.reward, new.next_global_obs, new.terminated
+
+            return jax.vmap(one)(masks)
+
+        # lax.map over the states, vmap over the coalitions: the doubly vmapped env.step
+        # (32 states x 256 Ant coalitions) ran for over 8 minutes on XLA:CPU, this takes 1 s.
+        r, s2, term = jax.lax.map(coalitions, (states, d.a_env))  # (B, K), (B, K, S), (B, K)
+        s2n = norm.normalize(ts_p.state_stats, s2) if cfg.obs_norm else s2
+        v2 = nets.critic_apply(ts_p.critic, s2n)
+        out["recorded_reward_error"] = jnp.max(jnp.abs(r[:, -1] - d.r))  # mask 2^n-1 = all
+        for name, g in (("full", cfg.gamma), ("reward_only", 0.0)):
+            truth = semivalues.exact(r + g * (1.0 - term.astype(r.dtype)) * v2, p)
+            model, _ = trainers[g].phases["credit"](ts_p, k_credit, d)
+            out[name] = (model, truth)
+        return out
+
+    res = jax.device_get(measure(ts, jax.random.PRNGKey(seed)))
+    if res["replay_error"] > 1e-4 or res["recorded_reward_error"] > 1e-4:
+        raise RuntimeError(
+            "the simulator did not reproduce the collected rewards "
+            f"(replay {res['replay_error']:.3g}, full coalition {res['recorded_reward_error']:.3g})"
+        )
+    return {
+        "env": cfg.env,
+        "partition": cfg.to_json()["partition"],
+        "method": runs.run_label(cfg.to_json()),
+        "agents": runs.agent_labels(env),
+        "states": int(res["full"][0].shape[0]),
+        "gamma": cfg.gamma,
+        "recorded_reward_max_error": float(res["recorded_reward_error"]),
+        "full": agreement(*res["full"]),
+        "reward_only": agreement(*res["reward_only"]),
+    }
+
+
+def table(res: dict[str, Any]) -> str:
+    """Markdown table of a credit_fidelity result."""
+    rows = [
+        f"{res['method']} on {res['env']}, {res['states']} states: model credit vs simulator credit",
+        "| agent | corr | R² | sign agree | std model | std sim | corr (reward only) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    f, r = res["full"], res["reward_only"]
+    for i, name in enumerate(res["agents"]):
+        rows.append(
+            f"| {name} | {f['corr'][i]:.2f} | {f['r2'][i]:.2f} | {f['sign_agreement'][i]:.2f} | "
+            f"{f['std_model'][i]:.3g} | {f['std_simulator'][i]:.3g} | {r['corr'][i]:.2f} |"
+        )
+    return "\n".join(rows)
+
+
+def build_parser() -> OneLineParser:
+    p = OneLineParser(
+        prog="python -m mbca_jax.credit_fidelity",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "run_dir", metavar="RUN_DIR", help="a run of python -m mbca_jax.train --credit model"
+    )
+    p.add_argument("--out", default=None, help="JSON to write (default: print only)")
+    p.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the collection")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    enable_compile_cache()
+    p = build_parser()
+    a = p.parse_args(argv)
+    try:
+        if a.out:
+            check_out(a.out, (".json",))
+        res = credit_fidelity(a.run_dir, a.seed_index, a.seed)
+    except ViewError as e:
+        p.fail(e)
+    print(table(res))
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump(res, f, indent=1)
+        print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
