@@ -1,4 +1,4 @@
-"""How close the model-based credit of a trained run is to the credit the simulator itself
+"""How close the learned credit of a trained run is to the credit the simulator itself
 would give: a diagnostic of model error (issue 6: why does a method underperform?).
 
     python -m mbca_jax.credit_fidelity RUN_DIR [--out fidelity.json] [--seed-index 0]
@@ -7,13 +7,14 @@ The final TrainState of RUN_DIR (a `--credit model` run) collects one iteration 
 training (its envs, its sampling policy). At every (t, env) every coalition C of agents is
 valued twice, with the run's critic V in both:
 
-* model (what the trainer uses): v̂(C) = f_r(s, ã) + γ (1 - term) V(s + f_s(s, ã)),
+* learned (what the trainer uses): v̂(C) = f_r(s, ã) + γ (1 - term) V(s + f_s(s, ã)) for a
+  `--credit model` run, v̂(C) = Q(s, ã) for a `--credit q` run (Q-Shapley),
 * simulator (the truth the model stands in for): v*(C) = r(s, ã) + γ (1 - term*) V(s'(ã)),
   by stepping the MJX env itself from the recorded physics state with ã,
 
 where ã keeps C's actions and gives the others the default action zero. Both tables go
 through the EXACT semivalue of the run's --semivalue (all 2^n coalitions, no sampling noise),
-and the same again with γ = 0 (reward part alone). Reported per agent: the correlation of the
+and for a model run the same again with γ = 0 (the reward model f_r alone). Reported per agent: the correlation of the
 model's credit with the simulator's over all states, R² = 1 - Σ(φ̂ - φ*)² / Σ(φ* - mean φ*)²,
 the fraction of states where the signs agree, and the two credits' standard deviations.
 The simulator's value of the full coalition reproduces the recorded rewards (checked).
@@ -58,7 +59,8 @@ def agreement(model: np.ndarray, truth: np.ndarray) -> dict[str, list[float]]:
 def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[str, Any]:
     """Model vs simulator credit of one iteration of RUN_DIR's final TrainState (see module
     docstring). Returns {env, partition, method, agents, states, gamma, full, reward_only,
-    recorded_reward_max_error}: `full` and `reward_only` are `agreement` dicts."""
+    recorded_reward_max_error}: `full` and `reward_only` are `agreement` dicts (`reward_only`
+    None for a Q run: Q has no reward part of its own)."""
     import jax
     import jax.numpy as jnp
 
@@ -68,16 +70,19 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
     from mbca_jax.config import semivalue_p
 
     cfg = runs.train_config(run_dir)
-    if cfg.credit != "model":
-        raise ViewError(f"{run_dir}: --credit {cfg.credit}; fidelity needs a --credit model run")
+    if cfg.credit not in ("model", "q"):
+        raise ViewError(
+            f"{run_dir}: --credit {cfg.credit}; fidelity needs a --credit model or q run"
+        )
     if cfg.default_action != "zeros" or cfg.credit_horizon != 1:
         raise ViewError(f"{run_dir}: only the paper's credit (default action zeros, horizon 1)")
     if not 0 <= seed_index < cfg.seeds:
         raise ViewError(f"--seed-index {seed_index}: the run has {cfg.seeds} seed(s)")
     exact = dataclasses.replace(cfg, adv_norm=False, credit_chunk=0, samples=0)
-    trainers = {
-        g: train.make_trainer(dataclasses.replace(exact, gamma=g)) for g in (cfg.gamma, 0.0)
-    }
+    parts = (
+        {"full": cfg.gamma, "reward_only": 0.0} if cfg.credit == "model" else {"full": cfg.gamma}
+    )
+    trainers = {g: train.make_trainer(dataclasses.replace(exact, gamma=g)) for g in parts.values()}
     trainer = trainers[cfg.gamma]
     env, n = trainer.env, trainer.env.n_agents
     ts = runs.seed_slice(runs.restore_train_state(run_dir, trainer), seed_index)
@@ -115,7 +120,7 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
         s2n = norm.normalize(ts_p.state_stats, s2) if cfg.obs_norm else s2
         v2 = nets.critic_apply(ts_p.critic, s2n)
         out["recorded_reward_error"] = jnp.max(jnp.abs(r[:, -1] - d.r))  # mask 2^n-1 = all
-        for name, g in (("full", cfg.gamma), ("reward_only", 0.0)):
+        for name, g in parts.items():
             truth = semivalues.exact(r + g * (1.0 - term.astype(r.dtype)) * v2, p)
             model, _ = trainers[g].phases["credit"](ts_p, k_credit, d)
             out[name] = (model, truth)
@@ -136,22 +141,24 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
         "gamma": cfg.gamma,
         "recorded_reward_max_error": float(res["recorded_reward_error"]),
         "full": agreement(*res["full"]),
-        "reward_only": agreement(*res["reward_only"]),
+        "reward_only": agreement(*res["reward_only"]) if "reward_only" in res else None,
     }
 
 
 def table(res: dict[str, Any]) -> str:
     """Markdown table of a credit_fidelity result."""
     rows = [
-        f"{res['method']} on {res['env']}, {res['states']} states: model credit vs simulator credit",
-        "| agent | corr | R² | sign agree | std model | std sim | corr (reward only) |",
+        f"{res['method']} on {res['env']}, {res['states']} states: "
+        "learned credit vs simulator credit",
+        "| agent | corr | R² | sign agree | std learned | std sim | corr (reward only) |",
         "|---|---|---|---|---|---|---|",
     ]
     f, r = res["full"], res["reward_only"]
     for i, name in enumerate(res["agents"]):
+        reward = f"{r['corr'][i]:.2f}" if r else "-"
         rows.append(
             f"| {name} | {f['corr'][i]:.2f} | {f['r2'][i]:.2f} | {f['sign_agreement'][i]:.2f} | "
-            f"{f['std_model'][i]:.3g} | {f['std_simulator'][i]:.3g} | {r['corr'][i]:.2f} |"
+            f"{f['std_model'][i]:.3g} | {f['std_simulator'][i]:.3g} | {reward} |"
         )
     return "\n".join(rows)
 
@@ -163,7 +170,7 @@ def build_parser() -> OneLineParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
-        "run_dir", metavar="RUN_DIR", help="a run of python -m mbca_jax.train --credit model"
+        "run_dir", metavar="RUN_DIR", help="a run of python -m mbca_jax.train --credit model (or q)"
     )
     p.add_argument("--out", default=None, help="JSON to write (default: print only)")
     p.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds (default 0)")

@@ -336,8 +336,21 @@ def test_credit_fidelity_steps_the_simulator_for_every_coalition(run_dir):
     assert "agent" in credit_fidelity.table(res)
 
 
-def test_credit_fidelity_needs_a_model_run(run_dir, tmp_path):
+def test_credit_fidelity_needs_a_model_or_q_run(run_dir, tmp_path):
     cfg = dict(runs.read_config(run_dir), credit="shared")
     (tmp_path / "config.json").write_text(json.dumps(cfg))
-    with pytest.raises(runs.ViewError, match="needs a --credit model run"):
+    with pytest.raises(runs.ViewError, match="needs a --credit model or q run"):
         credit_fidelity.credit_fidelity(str(tmp_path))
+
+
+def test_credit_fidelity_of_a_q_run(tmp_path):
+    """Q-Shapley's credit, v(C) = Q(s, ã), against the simulator's: the full value only."""
+    out = str(tmp_path / "q")
+    cfg = dataclasses.replace(CFG, credit="q")  # test_train's TINY q chunk, from the cache
+    assert train.run(cfg, out, quiet=True)["status"] == "completed"
+    res = credit_fidelity.credit_fidelity(out)
+    assert res["method"] == "Q-Shapley" and res["reward_only"] is None
+    assert res["recorded_reward_max_error"] < 1e-4
+    assert np.all(np.isfinite(res["full"]["sign_agreement"]))
+    assert np.all(np.asarray(res["full"]["std_simulator"]) > 0)
+    assert "| - |" in credit_fidelity.table(res)
