@@ -3,8 +3,8 @@ would give: a diagnostic of model error (issue 6: why does a method underperform
 
     python -m mbca_jax.credit_fidelity RUN_DIR [--out fidelity.json] [--seed-index 0]
 
-The final TrainState of RUN_DIR (a `--credit model` run) collects one iteration of data as in
-training (its envs, its sampling policy). At every (t, env) every coalition C of agents is
+The final TrainState of RUN_DIR (a `--credit model` or `--credit q` run) collects one
+iteration of data as in training (its envs, its sampling policy). At every (t, env) every coalition C of agents is
 valued twice, with the run's critic V in both:
 
 * learned (what the trainer uses): v̂(C) = f_r(s, ã) + γ (1 - term) V(s + f_s(s, ã)) for a
@@ -14,8 +14,8 @@ valued twice, with the run's critic V in both:
 
 where ã keeps C's actions and gives the others the default action zero. Both tables go
 through the EXACT semivalue of the run's --semivalue (all 2^n coalitions, no sampling noise),
-and for a model run the same again with γ = 0 (the reward model f_r alone). Reported per agent: the correlation of the
-model's credit with the simulator's over all states, R² = 1 - Σ(φ̂ - φ*)² / Σ(φ* - mean φ*)²,
+and for a model run the same again with γ = 0 (the reward model f_r alone). Reported per
+agent: the correlation of the learned credit with the simulator's over all states, R² = 1 - Σ(φ̂ - φ*)² / Σ(φ* - mean φ*)²,
 the fraction of states where the signs agree, and the two credits' standard deviations.
 The simulator's value of the full coalition reproduces the recorded rewards (checked).
 """
@@ -57,7 +57,7 @@ def agreement(model: np.ndarray, truth: np.ndarray) -> dict[str, list[float]]:
 
 
 def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[str, Any]:
-    """Model vs simulator credit of one iteration of RUN_DIR's final TrainState (see module
+    """Learned vs simulator credit of one iteration of RUN_DIR's final TrainState (see module
     docstring). Returns {env, partition, method, agents, states, gamma, full, reward_only,
     recorded_reward_max_error}: `full` and `reward_only` are `agreement` dicts (`reward_only`
     None for a Q run: Q has no reward part of its own)."""
