@@ -107,6 +107,13 @@ def main() -> None:
     ap.add_argument("--envs", default="halfcheetah,ant")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    meta = {
+        "device": jax.devices()[0].device_kind,
+        "platform": platform.processor() or platform.machine(),
+        "jax": jax.__version__,
+        "mujoco": mujoco.__version__,
+        "date": time.strftime("%Y-%m-%d"),
+    }
     rows = []
     for name in args.envs.split(","):
         for s in args.settings.split(","):
@@ -125,15 +132,8 @@ def main() -> None:
                 f" MJX {r['forward_velocity_mean_mjx']:.3f}",
                 flush=True,
             )
-    meta = {
-        "device": jax.devices()[0].device_kind,
-        "platform": platform.processor() or platform.machine(),
-        "jax": jax.__version__,
-        "mujoco": mujoco.__version__,
-        "date": time.strftime("%Y-%m-%d"),
-    }
-    if args.out:
-        records.save(args.out, [{**meta, **r} for r in rows])
+            if args.out:  # after every row, so a run stopped by a time limit keeps its rows
+                records.save(args.out, [{**meta, **r} for r in rows])
 
 
 if __name__ == "__main__":
