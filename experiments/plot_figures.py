@@ -3,7 +3,8 @@
     python experiments/plot_figures.py experiments/results/overall_*.json
 
 For every input file (one figure on one robot): a PNG of episode return against env steps
-(mean ± std over seeds), for the overall figure also mean |action| (paper figure 2); appends
+(mean ± std over seeds), for the overall figure also the mean reward per step (seen before
+the first episode ends) and mean |action| (paper figure 2); appends
 records to experiments/results/summary.json and prints a markdown table (final return, AUC).
 """
 
@@ -69,7 +70,7 @@ def summarise(run: dict, figure: str, env: str, card: str) -> dict:
 
 def plot(result: dict, path: str) -> None:
     figure = result["figure"]
-    ncols = 2 if figure == "overall" else 1
+    ncols = 3 if figure == "overall" else 1
     fig, axes = plt.subplots(1, ncols, figsize=(6 * ncols, 4), squeeze=False)
     for run in result["runs"]:
         steps, vals = seed_curves(run["metrics"])
@@ -77,13 +78,18 @@ def plot(result: dict, path: str) -> None:
         mu, sd = np.nanmean(vals, axis=1), np.nanstd(vals, axis=1)
         (line,) = axes[0, 0].plot(steps, mu, label=run["label"])
         axes[0, 0].fill_between(steps, mu - sd, mu + sd, color=line.get_color(), alpha=0.2)
-        if ncols == 2:
+        if ncols == 3:
+            # Reward per step is logged from the first chunk on, also where no episode has
+            # ended yet (1000-step episodes on thousands of envs): mean over seeds.
+            r = [m["mean_reward"] for m in run["metrics"]]
+            axes[0, 1].plot(steps, r, label=run["label"])
             a = [m["mean_abs_action"] for m in run["metrics"]]
-            axes[0, 1].plot(steps, a, label=run["label"])
+            axes[0, 2].plot(steps, a, label=run["label"])
     axes[0, 0].set(xlabel="env steps", ylabel="episode return", title=f"{result['env']}: {figure}")
     axes[0, 0].legend(fontsize=8)
-    if ncols == 2:
-        axes[0, 1].set(xlabel="env steps", ylabel="mean |action|", title="average actions")
+    if ncols == 3:
+        axes[0, 1].set(xlabel="env steps", ylabel="mean reward per step", title="reward")
+        axes[0, 2].set(xlabel="env steps", ylabel="mean |action|", title="average actions")
     fig.suptitle(f"mean ± std over seeds, {result.get('card', '')}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
