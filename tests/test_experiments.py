@@ -1,0 +1,94 @@
+"""experiments/plot_figures.py: the figure PNGs and the summary.json records issue 6 names,
+from a hand-made run_figure.py result whose final returns and AUC are known."""
+
+import importlib.util
+import json
+import os
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_spec = importlib.util.spec_from_file_location(
+    "plot_figures", os.path.join(_ROOT, "experiments", "plot_figures.py")
+)
+plot_figures = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(plot_figures)
+
+FIELDS = {
+    "figure",
+    "env",
+    "partition",
+    "method",
+    "credit",
+    "semivalue",
+    "samples",
+    "seeds",
+    "env_steps",
+    "final_return_mean",
+    "final_return_std",
+    "auc_mean",
+    "mean_abs_action",
+    "card",
+}
+
+
+def _run(label, credit, per_seed):
+    """A run_figure.py run record: one log point per row of per_seed (None = no episode)."""
+    metrics = [
+        {
+            "env_steps": 1000 * (i + 1),
+            "episode_return_per_seed": row,
+            "mean_abs_action": 0.5,
+            "mean_reward": 0.1 * i,
+            "steps_per_sec": 100.0,
+        }
+        for i, row in enumerate(per_seed)
+    ]
+    config = {"credit": credit, "semivalue": "shapley", "samples": 1, "seeds": 2, "partition": None}
+    return {"label": label, "config": config, "metrics": metrics}
+
+
+def test_summary_records_and_figure(tmp_path, monkeypatch, capsys):
+    result = {
+        "figure": "overall",
+        "env": "ant",
+        "card": "test card",
+        "runs": [
+            # seed 1 finishes no episode at the first two points: carried forward from NaN,
+            # then its first value; final = the last point (10 % of 3 points, at least one)
+            _run("MB-Shapley", "model", [[1.0, None], [3.0, None], [5.0, 7.0]]),
+            _run("MAPPO", "shared", [[2.0, 4.0], [2.0, 4.0], [2.0, 4.0]]),
+        ],
+    }
+    path = tmp_path / "overall_ant.json"
+    path.write_text(json.dumps(result))
+    summary = tmp_path / "summary.json"
+    summary.write_text(
+        json.dumps([{"figure": "old", "env": "ant", "method": "x", "card": "c", "env_steps": 1}])
+    )
+    monkeypatch.setattr(sys, "argv", ["plot_figures", str(path), "--summary", str(summary)])
+    plot_figures.main()
+
+    rows = json.loads(summary.read_text())
+    assert rows[0]["figure"] == "old"  # earlier records of other runs are kept
+    new = {r["method"]: r for r in rows[1:]}
+    assert set(new) == {"MB-Shapley", "MAPPO"}
+    for r in new.values():
+        assert FIELDS <= set(r), FIELDS - set(r)
+        assert r["card"] == "test card" and r["env_steps"] == 3000 and r["partition"] == "8x1"
+    mb, mappo = new["MB-Shapley"], new["MAPPO"]
+    assert mb["final_return_mean"] == pytest.approx(6.0)  # seeds 5 and 7
+    assert mb["final_return_std"] == pytest.approx(1.0)
+    # AUC: mean over points per seed (seed 0: 3; seed 1: only its one value, 7), then seeds
+    assert mb["auc_mean"] == pytest.approx(np.mean([3.0, 7.0]))
+    assert mappo["final_return_mean"] == pytest.approx(3.0) and mappo["semivalue"] is None
+    assert "| MB-Shapley | 2 | 3,000 | 6.0 ± 1.0 |" in capsys.readouterr().out
+
+    with Image.open(tmp_path / "overall_ant.png") as im:  # return, reward, |a| panels
+        assert im.size[0] > 2.5 * im.size[1]
+
+    plot_figures.main()  # the same file again replaces its records instead of adding them
+    assert len(json.loads(summary.read_text())) == 3
