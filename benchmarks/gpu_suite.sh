@@ -28,12 +28,13 @@
 #           at 4096 (Brax PPO on mbca_jax's physics and on Brax's own, the other credit
 #           methods), physics fidelity last.
 #   part 3: the short set for issues 2-4 (see below), for a session with little device time.
+#   part 4: what session 5 left of issues 2 and 4 (see below), ~4 min.
 #   part 2: what part 1 missed; compare.py at 16384 and 1024 envs (shared, model-1, model-0,
 #           q-1); cost_growth.py (Ant 2x4/4x2/8x1 x M at 4096 envs, 8x1 taken from part 1);
 #           model-5 and model-3 at 16384 and 1024; raw stepping at 1024, 16384, 65536 envs.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
-PART=${1:?usage: bash benchmarks/gpu_suite.sh 0|1|2|3}
+PART=${1:?usage: bash benchmarks/gpu_suite.sh 0|1|2|3|4}
 OUT=${OUT:-benchmarks/results}
 PART_S=${PART_S:-540}
 mkdir -p "$OUT"
@@ -104,7 +105,20 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
         step 5 python3 benchmarks/env_throughput.py --batch 1024,16384,65536 --steps 100 --solver 2:4 \
             --out "$OUT/env_throughput_gpu.json"
         ;;
-    *) echo "part must be 0, 1, 2 or 3" >&2; exit 2 ;;
+    4)  # what session 5's H100 calls left of issues 2 and 4 (~4 min): Ant's raw stepping at
+        # 1024/16384/65536 envs, HalfCheetah's GPU physics-fidelity rows, Ant's 8192-minibatch
+        # MB-Shapley M=1 point at 4096 envs (with its raw and MAPPO points on the same card)
+        cp -n benchmarks/results/env_throughput_gpu.json benchmarks/results/physics_fidelity_gpu.json \
+            "$OUT/" 2>/dev/null
+        step 200 python3 benchmarks/env_throughput.py --envs ant --batch 1024,16384,65536 --steps 100 \
+            --solver 2:4 --out "$OUT/env_throughput_gpu.json"
+        step 130 python3 benchmarks/physics_fidelity.py --steps 100 --settings 2:4,1:4 \
+            --envs halfcheetah --out "$OUT/physics_fidelity_halfcheetah_gpu.json"
+        step 5 python3 benchmarks/compare.py --skip-existing --no-brax --envs ant \
+            --methods shared,model-1 --n-envs 4096 --model-minibatch-size 8192 \
+            --out "$MB8192" --deadline-s "$(left 15)"
+        ;;
+    *) echo "part must be 0, 1, 2, 3 or 4" >&2; exit 2 ;;
     esac
     python3 benchmarks/compare.py --table "$TT"
     echo "part $PART done in $((SECONDS - START))s"
