@@ -80,9 +80,17 @@ def plot(result: dict, path: str) -> None:
         axes[0, 0].fill_between(steps, mu - sd, mu + sd, color=line.get_color(), alpha=0.2)
         if ncols == 3:
             # Reward per step is logged from the first chunk on, also where no episode has
-            # ended yet (1000-step episodes on thousands of envs): mean over seeds.
-            r = [m["mean_reward"] for m in run["metrics"]]
-            axes[0, 1].plot(steps, r, label=run["label"])
+            # ended yet (1000-step episodes on thousands of envs): mean ± std over seeds.
+            if all("mean_reward_per_seed" in m for m in run["metrics"]):
+                _, rs = seed_curves(run["metrics"], "mean_reward_per_seed")
+                rmu, rsd = rs.mean(axis=1), rs.std(axis=1)
+                axes[0, 1].plot(steps, rmu, color=line.get_color(), label=run["label"])
+                axes[0, 1].fill_between(
+                    steps, rmu - rsd, rmu + rsd, color=line.get_color(), alpha=0.2
+                )
+            else:  # runs logged before the per-seed field: the mean over seeds only
+                r = [m["mean_reward"] for m in run["metrics"]]
+                axes[0, 1].plot(steps, r, color=line.get_color(), label=run["label"])
             a = [m["mean_abs_action"] for m in run["metrics"]]
             axes[0, 2].plot(steps, a, label=run["label"])
     axes[0, 0].set(xlabel="env steps", ylabel="episode return", title=f"{result['env']}: {figure}")

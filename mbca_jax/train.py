@@ -510,6 +510,9 @@ def _chunk_record(cfg: TrainConfig, m: dict, chunk_index: int) -> dict:
             continue
         last = np.asarray(v)[:, -1]
         rec[k] = float(np.nanmean(last)) if np.isfinite(last).any() else None
+    # Mean reward per env step of each seed (logged from the first chunk on, also before any
+    # 1000-step episode has ended): for bands over seeds.
+    rec["mean_reward_per_seed"] = [float(x) for x in np.asarray(m["mean_reward"])[:, -1]]
     return rec
 
 

@@ -35,8 +35,9 @@ FIELDS = {
 }
 
 
-def _run(label, credit, per_seed):
-    """A run_figure.py run record: one log point per row of per_seed (None = no episode)."""
+def _run(label, credit, per_seed, reward_per_seed=False):
+    """A run_figure.py run record: one log point per row of per_seed (None = no episode);
+    reward_per_seed: also the per-seed reward of newer runs' records (a band in the plot)."""
     metrics = [
         {
             "env_steps": 1000 * (i + 1),
@@ -44,6 +45,7 @@ def _run(label, credit, per_seed):
             "mean_abs_action": 0.5,
             "mean_reward": 0.1 * i,
             "steps_per_sec": 100.0,
+            **({"mean_reward_per_seed": [0.05 * i, 0.15 * i]} if reward_per_seed else {}),
         }
         for i, row in enumerate(per_seed)
     ]
@@ -59,7 +61,7 @@ def test_summary_records_and_figure(tmp_path, monkeypatch, capsys):
         "runs": [
             # seed 1 finishes no episode at the first two points: carried forward from NaN,
             # then its first value; final = the last point (10 % of 3 points, at least one)
-            _run("MB-Shapley", "model", [[1.0, None], [3.0, None], [5.0, 7.0]]),
+            _run("MB-Shapley", "model", [[1.0, None], [3.0, None], [5.0, 7.0]], True),
             _run("MAPPO", "shared", [[2.0, 4.0], [2.0, 4.0], [2.0, 4.0]]),
         ],
     }

@@ -198,6 +198,9 @@ def test_run_writes_config_metrics_checkpoints_and_actors(full_run):
         for field in REQUIRED_FIELDS:
             assert field in r, field
         assert len(r["episode_return_per_seed"]) == RUN_CFG.seeds
+        assert len(r["mean_reward_per_seed"]) == RUN_CFG.seeds
+        assert np.mean(r["mean_reward_per_seed"]) == pytest.approx(r["mean_reward"], rel=1e-5)
+        assert r["mean_reward_per_seed"][0] != r["mean_reward_per_seed"][1]
         assert 0 < r["mean_abs_action"] <= 1
         assert math.isfinite(r["critic_loss"]) and r["steps_per_sec"] > 0
         assert r["model_loss_state"] is None and r["model_loss_reward"] is None  # shared
