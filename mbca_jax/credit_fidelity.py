@@ -4,8 +4,8 @@ would give: a diagnostic of model error (issue 6: why does a method underperform
     python -m mbca_jax.credit_fidelity RUN_DIR [--out fidelity.json] [--seed-index 0]
 
 The final TrainState of RUN_DIR (a `--credit model` or `--credit q` run) collects one
-iteration of data as in training (its envs, its sampling policy). At every (t, env) every coalition C of agents is
-valued twice, with the run's critic V in both:
+iteration of data as in training (its envs, its sampling policy). At every (t, env) every
+coalition C of agents is valued twice, with the run's critic V in both:
 
 * learned (what the trainer uses): v̂(C) = f_r(s, ã) + γ (1 - term) V(s + f_s(s, ã)) for a
   `--credit model` run, v̂(C) = Q(s, ã) for a `--credit q` run (Q-Shapley),
@@ -15,8 +15,9 @@ valued twice, with the run's critic V in both:
 where ã keeps C's actions and gives the others the default action zero. Both tables go
 through the EXACT semivalue of the run's --semivalue (all 2^n coalitions, no sampling noise),
 and for a model run the same again with γ = 0 (the reward model f_r alone). Reported per
-agent: the correlation of the learned credit with the simulator's over all states, R² = 1 - Σ(φ̂ - φ*)² / Σ(φ* - mean φ*)²,
-the fraction of states where the signs agree, and the two credits' standard deviations.
+agent: the correlation of the learned credit with the simulator's over all states,
+R² = 1 - Σ(φ̂ - φ*)² / Σ(φ* - mean φ*)², the fraction of states where the signs agree, and
+the two credits' standard deviations.
 The simulator's value of the full coalition reproduces the recorded rewards (checked).
 """
 
@@ -64,8 +65,6 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
     import jax
     import jax.numpy as jnp
 
-    from mbca_jax import networks as nets
-    from mbca_jax import normalization as norm
     from mbca_jax import runs, semivalues, train
     from mbca_jax.config import semivalue_p
 
@@ -117,8 +116,7 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
         # lax.map over the states, vmap over the coalitions: the doubly vmapped env.step
         # (32 states x 256 Ant coalitions) ran for over 8 minutes on XLA:CPU, this takes 1 s.
         r, s2, term = jax.lax.map(coalitions, (states, d.a_env))  # (B, K), (B, K, S), (B, K)
-        s2n = norm.normalize(ts_p.state_stats, s2) if cfg.obs_norm else s2
-        v2 = nets.critic_apply(ts_p.critic, s2n)
+        v2 = trainer.value(ts_p, s2)
         out["recorded_reward_error"] = jnp.max(jnp.abs(r[:, -1] - d.r))  # mask 2^n-1 = all
         for name, g in parts.items():
             truth = semivalues.exact(r + g * (1.0 - term.astype(r.dtype)) * v2, p)

@@ -97,6 +97,7 @@ class Trainer(NamedTuple):
     phases: dict[str, Callable]  # the iteration's phases, one seed each (for profiling)
     chunk_fn: Callable[[TrainState], tuple[TrainState, dict]]  # `chunk` before jit
     init_seeds_fn: Callable[[Array], TrainState]  # `init_seeds` before jit
+    value: Callable[[TrainState, Array], Array]  # V(s) (..., S) -> (...): critic on normalised s
 
 
 class Derived(NamedTuple):
@@ -474,6 +475,7 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
         init_seeds=jax.jit(init_seeds),
         chunk_fn=jax.vmap(chunk),
         init_seeds_fn=init_seeds,
+        value=lambda ts, s: value(ts, ts.critic, s),
         phases={
             "collect": collect,
             "prepare": prepare,
