@@ -75,6 +75,12 @@ def main() -> None:
         help="per method: after this many seconds of training (compile excluded) the run stops "
         "at its next chunk boundary (as on Ctrl-C) and its curve so far is kept",
     )
+    ap.add_argument(
+        "--label-suffix",
+        default="",
+        help="appended to every method's label (e.g. ' mb32' for a --set variant), so variants "
+        "and the library defaults can share one results file and one plot",
+    )
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     base = TrainConfig(
@@ -93,7 +99,11 @@ def main() -> None:
     base = dataclasses.replace(base, **extra)
     methods = figure_methods(args.figure, base.make_env().n_agents)
     if args.methods:
+        unknown = sorted(set(args.methods.split(",")) - set(methods))
+        if unknown:
+            raise SystemExit(f"unknown methods {unknown}; {args.figure} has: {', '.join(methods)}")
         methods = {k: methods[k] for k in args.methods.split(",")}
+    methods = {label + args.label_suffix: fields for label, fields in methods.items()}
     results = json.load(open(args.out)) if os.path.exists(args.out) else {"runs": []}
     results.update(figure=args.figure, env=args.env, card=jax.devices()[0].device_kind)
     for label, fields in methods.items():
