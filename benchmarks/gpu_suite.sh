@@ -106,17 +106,21 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
             --out "$OUT/env_throughput_gpu.json"
         ;;
     4)  # what session 5's H100 calls left of issues 2 and 4 (~4 min): Ant's raw stepping at
-        # 1024/16384/65536 envs, HalfCheetah's GPU physics-fidelity rows, Ant's 8192-minibatch
-        # MB-Shapley M=1 point at 4096 envs (with its raw and MAPPO points on the same card)
+        # 1024/16384/65536 envs, Ant's 8192-minibatch MB-Shapley M=1 point at 4096 envs (with
+        # its raw and MAPPO points on the same card), HalfCheetah's GPU physics-fidelity rows,
+        # then both robots at 2:4 with HIGHEST matmul precision (is TF32 the GPU's extra error?)
         cp -n benchmarks/results/env_throughput_gpu.json benchmarks/results/physics_fidelity_gpu.json \
             "$OUT/" 2>/dev/null
         step 200 python3 benchmarks/env_throughput.py --envs ant --batch 1024,16384,65536 --steps 100 \
             --solver 2:4 --out "$OUT/env_throughput_gpu.json"
-        step 130 python3 benchmarks/physics_fidelity.py --steps 100 --settings 2:4,1:4 \
-            --envs halfcheetah --out "$OUT/physics_fidelity_halfcheetah_gpu.json"
-        step 5 python3 benchmarks/compare.py --skip-existing --no-brax --envs ant \
+        step 110 python3 benchmarks/compare.py --skip-existing --no-brax --envs ant \
             --methods shared,model-1 --n-envs 4096 --model-minibatch-size 8192 \
-            --out "$MB8192" --deadline-s "$(left 15)"
+            --out "$MB8192" --deadline-s "$(left 120)"
+        PF="$OUT/physics_fidelity_precision_gpu.json"
+        step 60 python3 benchmarks/physics_fidelity.py --steps 100 --settings 2:4,1:4 \
+            --envs halfcheetah --out "$PF"
+        step 5 python3 benchmarks/physics_fidelity.py --steps 100 --settings 2:4 \
+            --matmul-precision highest --append --out "$PF"
         ;;
     *) echo "part must be 0, 1, 2, 3 or 4" >&2; exit 2 ;;
     esac

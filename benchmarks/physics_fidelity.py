@@ -105,14 +105,27 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--settings", default="4:50,1:4,2:8", help="iterations:ls_iterations list")
     ap.add_argument("--envs", default="halfcheetah,ant")
+    ap.add_argument(
+        "--matmul-precision",
+        default=None,
+        choices=["default", "high", "highest"],
+        help="jax_default_matmul_precision for MJX (GPUs default to TF32 for f32 matmuls)",
+    )
+    ap.add_argument(
+        "--append", action="store_true", help="keep the rows already in --out (default: replace)"
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    if args.matmul_precision:
+        jax.config.update("jax_default_matmul_precision", args.matmul_precision)
+    kept = records.load(args.out) if args.out and args.append else []
     meta = {
         "device": jax.devices()[0].device_kind,
         "platform": platform.processor() or platform.machine(),
         "jax": jax.__version__,
         "mujoco": mujoco.__version__,
         "date": time.strftime("%Y-%m-%d"),
+        "matmul_precision": args.matmul_precision or "default",
     }
     rows = []
     for name in args.envs.split(","):
@@ -123,7 +136,7 @@ def main() -> None:
             r["seconds"] = time.time() - t
             rows.append(r)
             print(
-                f"{name:12s} it={it} ls={ls:2d}"
+                f"{name:12s} it={it} ls={ls:2d} matmul {meta['matmul_precision']}"
                 f"  one-step |dq| median {r['one_step_qpos_err_median']:.2e}"
                 f" max {r['one_step_qpos_err_max']:.2e}"
                 f"  |dqvel| median {r['one_step_qvel_err_median']:.2e}"
@@ -133,7 +146,7 @@ def main() -> None:
                 flush=True,
             )
             if args.out:  # after every row, so a run stopped by a time limit keeps its rows
-                records.save(args.out, [{**meta, **r} for r in rows])
+                records.save(args.out, kept + [{**meta, **r} for r in rows])
 
 
 if __name__ == "__main__":
