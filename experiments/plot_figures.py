@@ -98,7 +98,8 @@ def plot(result: dict, path: str) -> None:
     if ncols == 3:
         axes[0, 1].set(xlabel="env steps", ylabel="mean reward per step", title="reward")
         axes[0, 2].set(xlabel="env steps", ylabel="mean |action|", title="average actions")
-    fig.suptitle(f"mean ± std over seeds, {result.get('card', '')}", fontsize=9)
+    cards = sorted({r.get("card", result.get("card", "")) for r in result["runs"]})
+    fig.suptitle(f"mean ± std over seeds, {' + '.join(cards)}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -117,7 +118,7 @@ def main() -> None:
         png = os.path.splitext(path)[0] + ".png"
         plot(result, png)
         rows = [
-            summarise(r, result["figure"], result["env"], result.get("card", ""))
+            summarise(r, result["figure"], result["env"], r.get("card", result.get("card", "")))
             for r in result["runs"]
         ]
         keyf = lambda r: (r["figure"], r["env"], r["method"], r["card"], r["env_steps"])

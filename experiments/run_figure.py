@@ -133,6 +133,7 @@ def main() -> None:
         results["runs"].append(
             {
                 "label": label,
+                "card": jax.devices()[0].device_kind,
                 "config": cfg.to_json(),
                 "status": res["status"],
                 "compile_s": res["compile_s"],

@@ -63,6 +63,8 @@ def test_summary_records_and_figure(tmp_path, monkeypatch, capsys):
             # then its first value; final = the last point (10 % of 3 points, at least one)
             _run("MB-Shapley", "model", [[1.0, None], [3.0, None], [5.0, 7.0]], True),
             _run("MAPPO", "shared", [[2.0, 4.0], [2.0, 4.0], [2.0, 4.0]]),
+            # a run merged in from another card names its own (newer run_figure.py records)
+            {**_run("MB-Loo", "model", [[1.0, 1.0]]), "card": "other card"},
         ],
     }
     path = tmp_path / "overall_ant.json"
@@ -77,7 +79,8 @@ def test_summary_records_and_figure(tmp_path, monkeypatch, capsys):
     rows = json.loads(summary.read_text())
     assert rows[0]["figure"] == "old"  # earlier records of other runs are kept
     new = {r["method"]: r for r in rows[1:]}
-    assert set(new) == {"MB-Shapley", "MAPPO"}
+    assert set(new) == {"MB-Shapley", "MAPPO", "MB-Loo"}
+    assert new.pop("MB-Loo")["card"] == "other card"
     for r in new.values():
         assert FIELDS <= set(r), FIELDS - set(r)
         assert r["card"] == "test card" and r["env_steps"] == 3000 and r["partition"] == "8x1"
@@ -93,4 +96,4 @@ def test_summary_records_and_figure(tmp_path, monkeypatch, capsys):
         assert im.size[0] > 2.5 * im.size[1]
 
     plot_figures.main()  # the same file again replaces its records instead of adding them
-    assert len(json.loads(summary.read_text())) == 3
+    assert len(json.loads(summary.read_text())) == 4
