@@ -129,6 +129,16 @@ class TrainConfig:
                 "is much faster (on an H100 at 4096 envs x 16 steps, 8192 ran the whole loop "
                 "1.13x faster than 2048)"
             )
+        ppo_mb = self.steps_per_iteration // self.num_minibatches
+        if ppo_mb > 2048:
+            good = self.steps_per_iteration // 2048
+            notes.append(
+                f"PPO takes {self.ppo_epochs * self.num_minibatches} gradient steps per iteration "
+                f"on minibatches of {ppo_mb:,} transitions; --num-minibatches {good} "
+                "(minibatches of 2,048) likely learns much faster per env step (HalfCheetah, "
+                "256 envs x 16 steps, 0.5 M steps: 32 minibatches instead of 4 raised MAPPO's "
+                "return from 259 to 1582, MB-Shapley's from -5 to 817, for ~5% more time)"
+            )
         return notes
 
     def env_options(self) -> dict[str, Any]:

@@ -468,13 +468,18 @@ def test_default_action_mean_changes_the_credit_not_the_data(credit):
     assert not np.allclose(m0["credit_abs_mean"], m1["credit_abs_mean"])
 
 
-def test_advice_flags_a_slow_model_fit_only():
-    assert TrainConfig().advice() == []  # CPU defaults: 16 minibatches of 64
+def test_advice_flags_a_slow_model_fit_and_huge_ppo_minibatches_only():
+    assert TrainConfig().advice() == []  # CPU defaults: 16 minibatches of 64, PPO's of 256
     big = TrainConfig(num_envs=4096, rollout_length=16)  # 65,536 transitions, minibatches of 64
-    (note,) = big.advice()
-    assert "4,096 sequential optimizer steps" in note and "--model-minibatch-size 8192" in note
-    assert TrainConfig(num_envs=4096, rollout_length=16, credit="shared").advice() == []
-    assert TrainConfig(num_envs=4096, rollout_length=16, model_minibatch_size=8192).advice() == []
+    model_note, ppo_note = big.advice()
+    assert "4,096 sequential optimizer steps" in model_note
+    assert "--model-minibatch-size 8192" in model_note
+    assert "minibatches of 16,384" in ppo_note and "--num-minibatches 32" in ppo_note
+    tuned = {"num_minibatches": 32, "model_minibatch_size": 8192}
+    assert TrainConfig(num_envs=4096, rollout_length=16, **tuned).advice() == []
+    shared = TrainConfig(num_envs=4096, rollout_length=16, credit="shared", num_minibatches=32)
+    assert shared.advice() == []  # MAPPO fits no model
+    assert TrainConfig(num_envs=128, rollout_length=16, num_minibatches=1).advice() == []
 
 
 def test_credit_horizon_changes_the_credit_not_the_data():
