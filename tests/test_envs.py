@@ -604,3 +604,33 @@ def test_shared_functions_compiled_once():
     steps = [r.step for r in _ROBOTS.values()] + [st for _, st in _STEPPERS.values()]
     assert all(f._cache_size() <= 1 for f in steps), [f._cache_size() for f in steps]
     assert all(r.rollout._cache_size() <= 1 for r in _ROBOTS.values())
+
+
+_MANY_ENVS = """
+import jax, jax.numpy as jnp
+from mbca_jax import envs
+env = envs.make("ant")
+s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 512))
+s = jax.jit(jax.vmap(env.step))(s, jnp.zeros((512, env.n_agents, env.act_dim)))
+print("ok", bool(jnp.isfinite(s.reward).all()))
+"""
+
+
+def test_ant_steps_512_envs_on_cpu_without_deadlock(tmp_path):
+    """XLA:CPU's concurrency-optimised scheduler deadlocks on this step at >= ~384 envs (all
+    threads parked, nothing returns); importing mbca_jax turns it off (mbca_jax/__init__.py).
+    In a fresh process because XLA reads its flags once."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "MBCA_JAX_KEEP_XLA_FLAGS")}
+    env["JAX_PLATFORMS"] = "cpu"
+    try:
+        res = subprocess.run(
+            [sys.executable, "-c", _MANY_ENVS], env=env, capture_output=True, text=True, timeout=300
+        )
+    except subprocess.TimeoutExpired:
+        pytest.fail("a vmapped Ant step over 512 envs did not return in 300 s (XLA:CPU deadlock)")
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.split()[-2:] == ["ok", "True"], res.stdout[-500:]
