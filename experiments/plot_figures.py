@@ -70,7 +70,7 @@ def summarise(run: dict, figure: str, env: str, card: str) -> dict:
 
 def plot(result: dict, path: str) -> None:
     figure = result["figure"]
-    ncols = 3 if figure == "overall" else 1
+    ncols = 3 if figure.startswith("overall") else 1
     fig, axes = plt.subplots(1, ncols, figsize=(6 * ncols, 4), squeeze=False)
     for run in result["runs"]:
         steps, vals = seed_curves(run["metrics"])
