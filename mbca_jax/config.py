@@ -130,14 +130,17 @@ class TrainConfig:
                 "1.13x faster than 2048)"
             )
         ppo_mb = self.steps_per_iteration // self.num_minibatches
-        if ppo_mb > 2048:
-            good = self.steps_per_iteration // 2048
+        good = max(32, self.steps_per_iteration // 2048)  # a divisor of the batch, <= this
+        while self.steps_per_iteration % good:
+            good -= 1
+        if ppo_mb > 512 and good > self.num_minibatches:
             notes.append(
                 f"PPO takes {self.ppo_epochs * self.num_minibatches} gradient steps per iteration "
-                f"on minibatches of {ppo_mb:,} transitions; --num-minibatches {good} "
-                "(minibatches of 2,048) likely learns much faster per env step (HalfCheetah, "
-                "256 envs x 16 steps, 0.5 M steps: 32 minibatches instead of 4 raised MAPPO's "
-                "return from 259 to 1582, MB-Shapley's from -5 to 817, for ~5% more time)"
+                f"on minibatches of {ppo_mb:,} transitions; more minibatches "
+                f"(--num-minibatches {good}) likely learn much faster per env step (256 envs x "
+                "16 steps, 0.5 M steps, CPU: 32 minibatches instead of 4 raised the return of "
+                "MAPPO / MB-Shapley from 259 / -5 to 1582 / 817 on HalfCheetah and from 26 / 36 "
+                "to 164 / 732 on Ant, for ~5% more time)"
             )
         return notes
 

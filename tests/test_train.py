@@ -479,7 +479,11 @@ def test_advice_flags_a_slow_model_fit_and_huge_ppo_minibatches_only():
     assert TrainConfig(num_envs=4096, rollout_length=16, **tuned).advice() == []
     shared = TrainConfig(num_envs=4096, rollout_length=16, credit="shared", num_minibatches=32)
     assert shared.advice() == []  # MAPPO fits no model
-    assert TrainConfig(num_envs=128, rollout_length=16, num_minibatches=1).advice() == []
+    assert TrainConfig(num_envs=128, rollout_length=16).advice() == []  # PPO's of 512
+    (proxy,) = TrainConfig(num_envs=256, rollout_length=16).advice()  # the measured setting
+    assert "minibatches of 1,024" in proxy and "--num-minibatches 32" in proxy
+    (odd,) = TrainConfig(num_envs=100, rollout_length=30, num_minibatches=1).advice()
+    assert "--num-minibatches 30" in odd  # 3,000 transitions: the largest divisor <= 32
 
 
 def test_credit_horizon_changes_the_credit_not_the_data():
