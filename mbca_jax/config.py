@@ -117,7 +117,8 @@ class TrainConfig:
         return max(1, self.steps_per_iteration // self.model_minibatch_size)
 
     def advice(self) -> list[str]:
-        """Hints about settings that run but are likely slow (printed at the start of a run)."""
+        """Hints about settings that run but are likely slow or learn slowly (printed at the start
+        of a run)."""
         notes = []
         steps = self.model_minibatches * self.model_epochs
         if self.credit != "shared" and self.model_minibatches > 256:
