@@ -41,6 +41,11 @@ def smooth_ffill(vals: np.ndarray) -> np.ndarray:
     return out
 
 
+def run_card(run: dict, result: dict) -> str:
+    """The card a run ran on: its own (run_figure.py records it), else its file's."""
+    return run.get("card", result.get("card", ""))
+
+
 def summarise(run: dict, figure: str, env: str, card: str) -> dict:
     steps, vals = seed_curves(run["metrics"])
     vals = smooth_ffill(vals)
@@ -98,7 +103,7 @@ def plot(result: dict, path: str) -> None:
     if ncols == 3:
         axes[0, 1].set(xlabel="env steps", ylabel="mean reward per step", title="reward")
         axes[0, 2].set(xlabel="env steps", ylabel="mean |action|", title="average actions")
-    cards = sorted({r.get("card", result.get("card", "")) for r in result["runs"]})
+    cards = sorted({run_card(r, result) for r in result["runs"]})
     fig.suptitle(f"mean ± std over seeds, {' + '.join(cards)}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -118,7 +123,7 @@ def main() -> None:
         png = os.path.splitext(path)[0] + ".png"
         plot(result, png)
         rows = [
-            summarise(r, result["figure"], result["env"], r.get("card", result.get("card", "")))
+            summarise(r, result["figure"], result["env"], run_card(r, result))
             for r in result["runs"]
         ]
         keyf = lambda r: (r["figure"], r["env"], r["method"], r["card"], r["env_steps"])

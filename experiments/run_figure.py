@@ -99,13 +99,15 @@ def main() -> None:
     base = dataclasses.replace(base, **extra)
     methods = figure_methods(args.figure, base.make_env().n_agents)
     if args.methods:
-        unknown = sorted(set(args.methods.split(",")) - set(methods))
+        chosen = args.methods.split(",")
+        unknown = sorted(set(chosen) - set(methods))
         if unknown:
             raise SystemExit(f"unknown methods {unknown}; {args.figure} has: {', '.join(methods)}")
-        methods = {k: methods[k] for k in args.methods.split(",")}
+        methods = {k: methods[k] for k in chosen}
     methods = {label + args.label_suffix: fields for label, fields in methods.items()}
     results = json.load(open(args.out)) if os.path.exists(args.out) else {"runs": []}
-    results.update(figure=args.figure, env=args.env, card=jax.devices()[0].device_kind)
+    card = jax.devices()[0].device_kind
+    results.update(figure=args.figure, env=args.env, card=card)
     for label, fields in methods.items():
         cfg = dataclasses.replace(base, **fields).validate()
         tmp = tempfile.mkdtemp()
@@ -133,7 +135,7 @@ def main() -> None:
         results["runs"].append(
             {
                 "label": label,
-                "card": jax.devices()[0].device_kind,
+                "card": card,
                 "config": cfg.to_json(),
                 "status": res["status"],
                 "compile_s": res["compile_s"],

@@ -10,6 +10,9 @@ called on a batch of exactly `B` envs (`_run` pads smaller batches), so each com
 from __future__ import annotations
 
 import functools
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -616,14 +619,10 @@ print("ok", bool(jnp.isfinite(s.reward).all()))
 """
 
 
-def test_ant_steps_512_envs_on_cpu_without_deadlock(tmp_path):
+def test_ant_steps_512_envs_on_cpu_without_deadlock():
     """XLA:CPU's concurrency-optimised scheduler deadlocks on this step at >= ~384 envs (all
     threads parked, nothing returns); importing mbca_jax turns it off (mbca_jax/__init__.py).
     In a fresh process because XLA reads its flags once."""
-    import os
-    import subprocess
-    import sys
-
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "MBCA_JAX_KEEP_XLA_FLAGS")}
     env["JAX_PLATFORMS"] = "cpu"
     try:
