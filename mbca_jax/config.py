@@ -443,8 +443,7 @@ def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentPar
         prog=prog,
         description="Train decentralised actors on a multi-agent MJX robot with model-based "
         "semivalue credit assignment (MB-Shapley/Banzhaf/Loo), Q-Shapley or MAPPO.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
+    )  # defaults are written into each help text (argparse's own would all read None)
     defaults = TrainConfig()
     for f in dataclasses.fields(TrainConfig):
         flag = "--" + f.name.replace("_", "-")
@@ -464,7 +463,7 @@ def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentPar
         elif isinstance(d, float):
             kw["type"] = float
             kw["help"] += f" (default: {d})"
-        else:
+        elif d is not None:  # (--out says its default in words)
             kw["help"] += f" (default: {d})"
         p.add_argument(flag, **kw)
     p.add_argument(

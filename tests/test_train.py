@@ -303,6 +303,10 @@ def test_cli_help_documents_the_flags():
     ):
         assert flag in out, flag
     assert "shapley" in out and "MAPPO" in out
+    # each flag's default is stated once, as the config's value (not argparse's None)
+    assert "(default: None)" not in out
+    assert "Failed to import" not in out  # mujoco-mjx's warp notice is filtered
+    assert out.count("(default: 16)") == 1 and "(default: 200000)" in out
 
 
 BAD_VALUES = [

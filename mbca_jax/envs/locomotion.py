@@ -14,7 +14,9 @@ fed its own output never compiles again.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 from typing import Any
 
 import jax
@@ -22,9 +24,17 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
-from mbca_jax.envs.partition import Layout
+# mujoco-mjx 3.17 prints "Failed to import warp: ..." to stdout at import whenever its optional
+# Warp backend is absent (always on CPU): noise on every command, and it corrupts stdout that
+# users parse. Keep anything else it prints.
+with contextlib.redirect_stdout(io.StringIO()) as _mjx_stdout:
+    from mujoco import mjx
+for _line in _mjx_stdout.getvalue().splitlines():
+    if not _line.startswith(("Failed to import warp", "Failed to import mujoco_warp")):
+        print(_line)
+
+from mbca_jax.envs.partition import Layout  # noqa: E402
 
 __all__ = ["EnvState", "MultiAgentEnv", "TaskSpec"]
 
