@@ -70,7 +70,7 @@ class TrainConfig:
     gae_lambda: float = 0.95
     clip_eps: float = 0.2
     ppo_epochs: int = 4
-    num_minibatches: int = 4
+    num_minibatches: int = 0  # 0: auto (`ppo_minibatches`)
     entropy_coef: float = 0.0
     actor_lr: float = 3e-4
     critic_lr: float = 1e-3
@@ -116,6 +116,22 @@ class TrainConfig:
     def model_minibatches(self) -> int:
         return max(1, self.steps_per_iteration // self.model_minibatch_size)
 
+    @property
+    def ppo_minibatches(self) -> int:
+        """PPO and critic minibatches per epoch: `num_minibatches`, or for 0 (auto) about 64
+        transitions each, between 4 and 32 minibatches, as the largest divisor of the batch
+        B = num_envs * rollout_length not above that. Measured (HalfCheetah, 2 seeds, MAPPO /
+        MB-Shapley final return): B = 1,024, 16 instead of 4: 372 / 372 against 222 / 50;
+        B = 4,096, 32 instead of 4: 1582 / 817 against 259 / -5; B = 65,536 (H200, 5 seeds,
+        10 M steps), 32 instead of 4: 4712 / 2852 against 610 / 241 (H100)."""
+        if self.num_minibatches:
+            return self.num_minibatches
+        b = self.steps_per_iteration
+        n = min(32, max(4, b // 64))
+        while b % n:
+            n -= 1
+        return n
+
     def advice(self) -> list[str]:
         """Hints about settings that run but are likely slow or learn slowly (printed at the start
         of a run)."""
@@ -130,13 +146,13 @@ class TrainConfig:
                 "is much faster (on an H100 at 4096 envs x 16 steps, 8192 ran the whole loop "
                 "1.13x faster than 2048)"
             )
-        ppo_mb = self.steps_per_iteration // self.num_minibatches
+        ppo_mb = self.steps_per_iteration // self.ppo_minibatches
         good = max(32, self.steps_per_iteration // 2048)  # a divisor of the batch, <= this
         while self.steps_per_iteration % good:
             good -= 1
-        if ppo_mb > 512 and good > self.num_minibatches:
+        if ppo_mb > 512 and good > self.ppo_minibatches:
             notes.append(
-                f"PPO takes {self.ppo_epochs * self.num_minibatches} gradient steps per iteration "
+                f"PPO takes {self.ppo_epochs * self.ppo_minibatches} gradient steps per iteration "
                 f"on minibatches of {ppo_mb:,} transitions; more minibatches "
                 f"(--num-minibatches {good}) likely learn much faster per env step (256 envs x "
                 "16 steps, 0.5 M steps, CPU: 32 minibatches instead of 4 raised the return of "
@@ -200,7 +216,6 @@ class TrainConfig:
             "--seeds": self.seeds,
             "--iterations-per-chunk": self.iterations_per_chunk,
             "--ppo-epochs": self.ppo_epochs,
-            "--num-minibatches": self.num_minibatches,
             "--critic-epochs": self.critic_epochs,
             "--model-epochs": self.model_epochs,
             "--model-minibatch-size": self.model_minibatch_size,
@@ -213,6 +228,11 @@ class TrainConfig:
         for flag, v in positive.items():
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ConfigError(flag, f"must be a positive integer, got {v!r}")
+        m = self.num_minibatches
+        if not isinstance(m, int) or isinstance(m, bool) or m < 0:
+            raise ConfigError(
+                "--num-minibatches", f"must be 0 (auto) or a positive integer, got {m!r}"
+            )
         if not isinstance(self.samples, int) or self.samples < 0:
             raise ConfigError(
                 "--samples", f"must be 0 (exact) or a positive integer, got {self.samples!r}"
@@ -246,7 +266,7 @@ class TrainConfig:
         if self.obs_depth < 0:
             raise ConfigError("--obs-depth", f"must be >= 0, got {self.obs_depth}")
         batch = self.steps_per_iteration
-        if batch % self.num_minibatches:
+        if batch % self.ppo_minibatches:
             raise ConfigError(
                 "--num-minibatches",
                 f"num_envs * rollout_length = {batch} is not divisible by {self.num_minibatches}",
@@ -411,7 +431,9 @@ _HELP = {
     "gae_lambda": "GAE lambda (MAPPO advantages and critic targets)",
     "clip_eps": "PPO clipping epsilon",
     "ppo_epochs": "PPO epochs over each iteration's data",
-    "num_minibatches": "PPO and critic minibatches per epoch",
+    "num_minibatches": "PPO and critic minibatches per epoch; 0 = auto: about 64 transitions "
+    "each, 4 to 32 minibatches (a divisor of num_envs x rollout_length): 16 at the CPU "
+    "default, 32 at 4096 envs x 16 steps",
     "entropy_coef": "entropy bonus coefficient",
     "actor_lr": "actor Adam learning rate (paper: 3e-4)",
     "critic_lr": "critic Adam learning rate (paper: 1e-3)",

@@ -390,7 +390,7 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             key,
             ppo_data,
             cfg.ppo_epochs,
-            cfg.num_minibatches,
+            cfg.ppo_minibatches,
             actor_update,
             (ts.actor, ts.actor_opt),
         )
@@ -415,7 +415,7 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             key,
             {"s": d.s, "ret": d.ret},
             cfg.critic_epochs,
-            cfg.num_minibatches,
+            cfg.ppo_minibatches,
             critic_update,
             (ts.critic, ts.critic_opt),
         )
@@ -740,7 +740,8 @@ def run(
         + ("" if cfg.credit == "shared" else f" semivalue={cfg.semivalue} samples={cfg.samples}")
         + f", {cfg.seeds} seed(s) x {cfg.num_envs} envs, {cfg.num_iterations} iterations"
         f" of {cfg.steps_per_iteration} steps -> {cfg.num_iterations * cfg.steps_per_iteration:,}"
-        f" env steps per seed; out={out}" + (f"; {num_devices} devices" if num_devices > 1 else "")
+        f" env steps per seed, PPO {cfg.ppo_minibatches} minibatches x {cfg.ppo_epochs} epochs"
+        f"; out={out}" + (f"; {num_devices} devices" if num_devices > 1 else "")
     )
     for note in cfg.advice():
         say(f"note: {note}")

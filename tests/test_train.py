@@ -472,9 +472,25 @@ def test_default_action_mean_changes_the_credit_not_the_data(credit):
     assert not np.allclose(m0["credit_abs_mean"], m1["credit_abs_mean"])
 
 
+def test_auto_ppo_minibatches_are_about_64_transitions_4_to_32_dividing_the_batch():
+    assert TrainConfig().num_minibatches == 0  # auto is the default
+    assert TrainConfig().ppo_minibatches == 16  # 1,024 transitions
+    assert TrainConfig(num_envs=256, rollout_length=16).ppo_minibatches == 32  # the CPU proxy
+    assert TrainConfig(num_envs=4096, rollout_length=16).ppo_minibatches == 32  # the GPU runs
+    assert TrainConfig(num_envs=4, rollout_length=8).ppo_minibatches == 4  # at least 4
+    assert TrainConfig(num_envs=100, rollout_length=30).ppo_minibatches == 30  # 3,000: divisor
+    assert TrainConfig(num_envs=3, rollout_length=1).ppo_minibatches == 3
+    assert TrainConfig(num_minibatches=2).ppo_minibatches == 2  # an explicit count is kept
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ConfigError, match="--num-minibatches"):
+            TrainConfig(num_minibatches=bad).validate()
+
+
 def test_advice_flags_a_slow_model_fit_and_huge_ppo_minibatches_only():
-    assert TrainConfig().advice() == []  # CPU defaults: 16 minibatches of 64, PPO's of 256
-    big = TrainConfig(num_envs=4096, rollout_length=16)  # 65,536 transitions, minibatches of 64
+    assert TrainConfig().advice() == []  # CPU defaults: 16 minibatches of 64, PPO's of 64
+    assert TrainConfig(num_envs=4096, rollout_length=16, model_minibatch_size=8192).advice() == []
+    # 65,536 transitions, model minibatches of 64, 4 PPO minibatches (the default before auto)
+    big = TrainConfig(num_envs=4096, rollout_length=16, num_minibatches=4)
     model_note, ppo_note = big.advice()
     assert "4,096 sequential optimizer steps" in model_note
     assert "--model-minibatch-size 8192" in model_note
@@ -483,8 +499,8 @@ def test_advice_flags_a_slow_model_fit_and_huge_ppo_minibatches_only():
     assert TrainConfig(num_envs=4096, rollout_length=16, **tuned).advice() == []
     shared = TrainConfig(num_envs=4096, rollout_length=16, credit="shared", num_minibatches=32)
     assert shared.advice() == []  # MAPPO fits no model
-    assert TrainConfig(num_envs=128, rollout_length=16).advice() == []  # PPO's of 512
-    (proxy,) = TrainConfig(num_envs=256, rollout_length=16).advice()  # the measured setting
+    assert TrainConfig(num_envs=128, rollout_length=16, num_minibatches=4).advice() == []  # 512
+    (proxy,) = TrainConfig(num_envs=256, rollout_length=16, num_minibatches=4).advice()
     assert "minibatches of 1,024" in proxy and "--num-minibatches 32" in proxy
     (odd,) = TrainConfig(num_envs=100, rollout_length=30, num_minibatches=1).advice()
     assert "--num-minibatches 30" in odd  # 3,000 transitions: the largest divisor <= 32
