@@ -64,11 +64,10 @@ def base_config(
     iterations: int = 4,
     model_minibatch_size: int = 2048,
     credit_chunk: int = 0,
-    num_minibatches: int = 4,
 ) -> TrainConfig:
     """The benchmark's training config (model minibatches capped at one iteration's batch).
     PPO minibatches stay at 4, the trainer's default when every recorded row was measured
-    (its auto default since session 7 gives 32 at 4096 envs x 16 steps; 0 = that)."""
+    (its auto default since session 7 gives 32 at 4096 envs x 16 steps)."""
     return TrainConfig(
         env=env,
         partition=partition,
@@ -77,7 +76,7 @@ def base_config(
         iterations_per_chunk=iterations,
         model_minibatch_size=min(model_minibatch_size, n_envs * rollout_length),
         credit_chunk=credit_chunk,
-        num_minibatches=num_minibatches,
+        num_minibatches=4,
         total_steps=1,
     )
 

@@ -127,10 +127,7 @@ class TrainConfig:
         if self.num_minibatches:
             return self.num_minibatches
         b = self.steps_per_iteration
-        n = min(32, max(4, b // 64))
-        while b % n:
-            n -= 1
-        return n
+        return _largest_divisor_at_most(b, min(32, max(4, b // 64)))
 
     def advice(self) -> list[str]:
         """Hints about settings that run but are likely slow or learn slowly (printed at the start
@@ -147,9 +144,9 @@ class TrainConfig:
                 "1.13x faster than 2048)"
             )
         ppo_mb = self.steps_per_iteration // self.ppo_minibatches
-        good = max(32, self.steps_per_iteration // 2048)  # a divisor of the batch, <= this
-        while self.steps_per_iteration % good:
-            good -= 1
+        good = _largest_divisor_at_most(
+            self.steps_per_iteration, max(32, self.steps_per_iteration // 2048)
+        )
         if ppo_mb > 512 and good > self.ppo_minibatches:
             notes.append(
                 f"PPO takes {self.ppo_epochs * self.ppo_minibatches} gradient steps per iteration "
@@ -458,6 +455,13 @@ _HELP = {
     "checkpoint_every": "chunks between checkpoints",
     "keep_checkpoints": "checkpoints kept on disk",
 }
+
+
+def _largest_divisor_at_most(b: int, n: int) -> int:
+    """The largest divisor of `b` that is <= `n` (n >= 1)."""
+    while b % n:
+        n -= 1
+    return n
 
 
 def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentParser:
