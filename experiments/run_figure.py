@@ -7,6 +7,16 @@ collect every run's metrics into ONE JSON file (easy to bring back from a GPU ma
 Figures (paper §5): overall (MB-Shapley, MB-Banzhaf, MB-Loo, Q-Shapley, MAPPO; its mean |a|
 is figure 2), sizes (p_c = 1_{c=x} for each x, Shapley, Banzhaf), samples (MB-Shapley and
 MB-Banzhaf with M = 1, 3, 5 and exact). Plot with experiments/plot_figures.py.
+
+Sizes come from --scale (default: gpu when JAX runs on a GPU, else cpu); any size flag given
+overrides its preset:
+    gpu    4096 envs x 16 steps, 10 M steps per seed, 5 seeds (the paper's figure 1)
+    proxy  256 envs x 16 steps, 0.5 M steps, 2 seeds: the GPU batch's shape on a CPU (~3-10 min
+           per method on 2 cores)
+    cpu    16 envs x 64 steps, 0.2 M steps, 3 seeds (~2-6 min per method on 2 cores)
+--set field=value changes a TrainConfig field for every method, after the method's own fields
+(so `--methods MB-Shapley --set semivalue=0,0.2,0.2,0.2,0.2,0.2 --label-suffix " no c0"` runs a
+semivalue variant); it says so when it overrides one.
 """
 
 from __future__ import annotations
@@ -35,6 +45,29 @@ METHODS = {
 }
 
 
+def parse_sets(pairs: list[str]) -> dict:
+    """`--set field=value` pairs → {field: value}; a value is JSON where it parses, else a string
+    (so `--set semivalue=banzhaf` and `--set semivalue=0,0.5,0.5` both work)."""
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    out = {}
+    for kv in pairs:
+        k, sep, v = kv.partition("=")
+        if not sep or k not in fields:
+            raise SystemExit(f"--set {kv!r}: expected field=value with a TrainConfig field")
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+def method_config(base: TrainConfig, fields: dict, extra: dict) -> tuple[TrainConfig, list[str]]:
+    """One method's validated config: `base`, then the method's `fields`, then the `--set`
+    fields `extra`; also the method fields that `extra` changed."""
+    overridden = sorted(k for k in extra if k in fields and extra[k] != fields[k])
+    return dataclasses.replace(base, **{**fields, **extra}).validate(), overridden
+
+
 def figure_methods(figure: str, n_agents: int) -> dict[str, dict]:
     if figure == "overall":
         return METHODS
@@ -50,6 +83,34 @@ def figure_methods(figure: str, n_agents: int) -> dict[str, dict]:
     raise SystemExit(f"unknown figure {figure!r}; allowed: overall, sizes, samples")
 
 
+SCALES = {
+    "gpu": dict(
+        seeds=5,
+        total_steps=10_000_000,
+        num_envs=4096,
+        rollout_length=16,
+        iterations_per_chunk=10,
+        model_minibatch_size=2048,
+    ),
+    "proxy": dict(
+        seeds=2,
+        total_steps=500_000,
+        num_envs=256,
+        rollout_length=16,
+        iterations_per_chunk=10,
+        model_minibatch_size=512,
+    ),
+    "cpu": dict(
+        seeds=3,
+        total_steps=200_000,
+        num_envs=16,
+        rollout_length=64,
+        iterations_per_chunk=5,
+        model_minibatch_size=64,
+    ),
+}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -59,12 +120,14 @@ def main() -> None:
     ap.add_argument(
         "--methods", default=None, help="comma-separated subset of the figure's methods"
     )
-    ap.add_argument("--seeds", type=int, default=5)
-    ap.add_argument("--total-steps", type=int, default=10_000_000)
-    ap.add_argument("--num-envs", type=int, default=4096)
-    ap.add_argument("--rollout-length", type=int, default=16)
-    ap.add_argument("--iterations-per-chunk", type=int, default=10)
-    ap.add_argument("--model-minibatch-size", type=int, default=2048)
+    ap.add_argument(
+        "--scale",
+        choices=sorted(SCALES),
+        default=None,
+        help="size preset (see above); default gpu on a GPU, else cpu",
+    )
+    for flag in SCALES["gpu"]:
+        ap.add_argument("--" + flag.replace("_", "-"), type=int, default=None)
     ap.add_argument(
         "--set", action="append", default=[], help="extra TrainConfig field=value (JSON value)"
     )
@@ -83,20 +146,13 @@ def main() -> None:
     )
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
-    base = TrainConfig(
-        env=args.env,
-        seeds=args.seeds,
-        total_steps=args.total_steps,
-        num_envs=args.num_envs,
-        rollout_length=args.rollout_length,
-        iterations_per_chunk=args.iterations_per_chunk,
-        model_minibatch_size=args.model_minibatch_size,
-    )
-    extra = {}
-    for kv in args.set:
-        k, v = kv.split("=", 1)
-        extra[k] = json.loads(v)
-    base = dataclasses.replace(base, **extra)
+    scale = args.scale or ("gpu" if jax.default_backend() == "gpu" else "cpu")
+    sizes = {
+        k: v if getattr(args, k) is None else getattr(args, k) for k, v in SCALES[scale].items()
+    }
+    print(f"scale {scale}: " + ", ".join(f"{k}={v}" for k, v in sizes.items()), flush=True)
+    base = TrainConfig(env=args.env, **sizes)
+    extra = parse_sets(args.set)
     methods = figure_methods(args.figure, base.make_env().n_agents)
     if args.methods:
         chosen = args.methods.split(",")
@@ -109,7 +165,9 @@ def main() -> None:
     card = jax.devices()[0].device_kind
     results.update(figure=args.figure, env=args.env, card=card)
     for label, fields in methods.items():
-        cfg = dataclasses.replace(base, **fields).validate()
+        cfg, overridden = method_config(base, fields, extra)
+        if overridden:
+            print(f"{label}: --set overrides the method's {', '.join(overridden)}", flush=True)
         tmp = tempfile.mkdtemp()
         t = time.time()
         timers: list[threading.Timer] = []

@@ -97,3 +97,29 @@ def test_summary_records_and_figure(tmp_path, monkeypatch, capsys):
 
     plot_figures.main()  # the same file again replaces its records instead of adding them
     assert len(json.loads(summary.read_text())) == 4
+
+
+_rf_spec = importlib.util.spec_from_file_location(
+    "run_figure", os.path.join(_ROOT, "experiments", "run_figure.py")
+)
+run_figure = importlib.util.module_from_spec(_rf_spec)
+_rf_spec.loader.exec_module(run_figure)
+
+
+def test_run_figure_set_overrides_the_method_and_scales_differ():
+    """--set wins over a method's own fields (a semivalue variant of MB-Shapley), says which it
+    changed, and rejects unknown fields; the scale presets are the sizes the docstring states."""
+    extra = run_figure.parse_sets(["semivalue=0,0.2,0.2,0.2,0.2,0.2", "gae_lambda=0"])
+    assert extra == {"semivalue": "0,0.2,0.2,0.2,0.2,0.2", "gae_lambda": 0}
+    base = run_figure.TrainConfig(env="halfcheetah", **run_figure.SCALES["cpu"])
+    cfg, overridden = run_figure.method_config(base, run_figure.METHODS["MB-Shapley"], extra)
+    assert (cfg.credit, cfg.semivalue, cfg.gae_lambda) == ("model", extra["semivalue"], 0)
+    assert overridden == ["semivalue"]
+    cfg, overridden = run_figure.method_config(base, run_figure.METHODS["MAPPO"], extra)
+    assert cfg.credit == "shared" and overridden == []
+    with pytest.raises(SystemExit, match="TrainConfig field"):
+        run_figure.parse_sets(["no_such_field=1"])
+    with pytest.raises(SystemExit, match="field=value"):
+        run_figure.parse_sets(["gae_lambda"])
+    sizes = {k: (v["num_envs"], v["rollout_length"]) for k, v in run_figure.SCALES.items()}
+    assert sizes == {"gpu": (4096, 16), "proxy": (256, 16), "cpu": (16, 64)}
