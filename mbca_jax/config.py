@@ -58,6 +58,7 @@ class TrainConfig:
     credit_chunk: int = 0  # states per credit pass (0 = all at once); bounds memory
     default_action: str = "zeros"  # actions of agents outside a coalition: zeros | mean
     credit_horizon: int = 1  # model steps in v(C) (1 = the paper's one-step model)
+    credit_lambda: float = 0.0  # λ of the observed trace added to v(N) (0 = the paper's)
     # Scale
     seeds: int = 1
     seed: int = 0
@@ -258,6 +259,13 @@ class TrainConfig:
                 "--credit-horizon",
                 f"{self.credit_horizon} is longer than --rollout-length {self.rollout_length}",
             )
+        if not 0.0 <= self.credit_lambda <= 1.0:
+            raise ConfigError("--credit-lambda", f"must be in [0, 1], got {self.credit_lambda!r}")
+        if self.credit_lambda > 0 and self.credit == "shared":
+            raise ConfigError(
+                "--credit-lambda",
+                "is for --credit model|q (MAPPO's trace is --gae-lambda); leave it at 0",
+            )
         if self.credit_chunk < 0:
             raise ConfigError("--credit-chunk", f"must be >= 0, got {self.credit_chunk}")
         if self.obs_depth < 0:
@@ -417,6 +425,10 @@ _HELP = {
     "credit_horizon": "model steps in a coalition's value: 1 is the paper's "
     "f_r(s, ã) + γ V(s + f_s(s, ã)); H > 1 rolls the model on H-1 more steps with every "
     "agent's recorded actions, Σ γ^k r̂_k + γ^H V(ŝ_H), cut at episode ends (model credit only)",
+    "credit_lambda": "beyond the paper: add the observed λ-trace γλ A^λ_{t+1} (GAE with this "
+    "λ, cut at episode ends) to the grand coalition's value v(N), so v(N) becomes a λ-return "
+    "while other coalitions keep the model's value; each agent's credit gains p_(n-1) times "
+    "the trace (Shapley: 1/n of it). 0 = the paper's one-step value (model and q credit)",
     "credit_chunk": "evaluate coalition values this many states at a time (0 = all; bounds memory)",
     "seeds": "independent seeds trained together (vmapped) in one program",
     "seed": "base random seed",

@@ -109,6 +109,7 @@ class Derived(NamedTuple):
     r: Array  # (B,) rewards
     ret: Array  # (B,) λ-returns (critic and Q targets)
     gae_adv: Array  # (B,) GAE advantages (MAPPO)
+    trace: Array | None  # (B,) γλ A^λ_{t+1}, added to v(N) (credit_lambda > 0)
     not_terminal: Array  # (B,) 1 - terminated
     a_default: Array | None  # (B, N, A) policy means for agents outside a coalition; None: zeros
     horizon: tuple[Array, Array, Array] | None  # (B, H-1, N, A), (B, H), (B, H): H-step credit
@@ -300,6 +301,19 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             cfg.gamma,
             cfg.gae_lambda,
         )
+        if cfg.credit_lambda > 0:
+            # γλ(1 - cut_t) A^λ_{t+1} = A^λ_t - δ_t: the trace beyond the one-step value.
+            lam_adv, _ = ppo.gae(
+                batch.reward, values, next_values, batch.terminated, batch.truncated,
+                cfg.gamma, cfg.credit_lambda,
+            )  # fmt: skip
+            one_step, _ = ppo.gae(
+                batch.reward, values, next_values, batch.terminated, batch.truncated,
+                cfg.gamma, 0.0,
+            )  # fmt: skip
+            trace = _flat(lam_adv - one_step)
+        else:
+            trace = None
         d = Derived(
             s=s,
             a_env=a_env,
@@ -307,6 +321,7 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             r=r,
             ret=_flat(returns),
             gae_adv=_flat(gae_adv),
+            trace=trace,
             not_terminal=1.0 - _flat(batch.terminated).astype(jnp.float32),
             a_default=(
                 jnp.clip(_flat(batch.mean), -1.0, 1.0) * act_mask
@@ -349,6 +364,10 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
                 cfg.samples,
                 cfg.credit_chunk,
             )
+            if d.trace is not None:
+                # v(N) += trace: v(N) enters agent i's semivalue only as v((N \ i) ∪ i),
+                # with weight p_(n-1), so the change is exact (also for sampled credit).
+                adv = adv + p[n - 1] * d.trace[:, None]
         credit_abs = jnp.mean(jnp.abs(adv))
         if cfg.adv_norm:
             adv = ppo.normalize_advantages(adv, axis=0)

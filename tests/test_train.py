@@ -523,3 +523,57 @@ def test_credit_horizon_changes_the_credit_not_the_data():
     ):
         with pytest.raises(ConfigError, match="--credit-horizon"):
             dataclasses.replace(TINY, **bad).validate()
+
+
+def test_credit_lambda_adds_the_observed_trace_to_the_grand_coalition():
+    """--credit-lambda λ: each agent's credit gains p_(n-1) · γλ A^λ_{t+1}, the λ-trace of
+    the observed TD errors after step t (cut at episode ends), checked against a loop over
+    the rollout; Shapley gets 1/n of it, size-0 credit none. Bad values are refused."""
+    lam = 0.9
+    cfg = dataclasses.replace(TINY, credit="model", credit_lambda=lam, adv_norm=False)
+    tr = train.make_trainer(cfg)
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(3))
+    # A random batch of collect's shapes (no physics to compile), with episode ends inside it.
+    _, shapes = jax.eval_shape(tr.phases["collect"], ts, jax.random.PRNGKey(4))
+    keys = iter(jax.random.split(jax.random.PRNGKey(4), len(shapes)))
+    batch = jax.tree.map(lambda x: jax.random.normal(next(keys), x.shape).astype(x.dtype), shapes)
+    ends = np.zeros(batch.reward.shape, bool)
+    ends[2, 0] = ends[5, 1] = ends[0, 3] = True
+    batch = batch._replace(
+        terminated=np.asarray(ends & (np.arange(ends.shape[1]) == 1)),
+        truncated=np.asarray(ends & (np.arange(ends.shape[1]) != 1)),
+    )
+    ts, d = jax.jit(tr.phases["prepare"])(ts, batch)
+    credit = jax.jit(tr.phases["credit"])
+    key = jax.random.PRNGKey(5)
+    with_trace, _ = credit(ts, key, d)
+    without, _ = credit(ts, key, d._replace(trace=None))
+
+    # The trace by brute force: sum_k>=1 (γλ)^k δ_{t+k}, stopped after an episode's last step.
+    v = np.asarray(tr.value(ts, batch.state), np.float64)
+    v_next = np.asarray(tr.value(ts, batch.next_state), np.float64)
+    term = np.asarray(batch.terminated, np.float64)
+    cut = np.maximum(term, np.asarray(batch.truncated, np.float64))
+    delta = np.asarray(batch.reward) + cfg.gamma * (1 - term) * v_next - v
+    t_len, n_envs = delta.shape
+    want = np.zeros_like(delta)
+    for e in range(n_envs):
+        for t in range(t_len):
+            w = 1.0
+            for k in range(1, t_len - t):
+                if cut[t + k - 1, e]:
+                    break
+                w *= cfg.gamma * lam
+                want[t, e] += w * delta[t + k, e]
+    n = tr.env.n_agents
+    np.testing.assert_allclose(np.asarray(d.trace), want.reshape(-1), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(
+        np.asarray(with_trace - without), np.repeat(want.reshape(-1, 1) / n, n, 1), atol=1e-4
+    )
+    assert np.abs(want).max() > 1e-3
+
+    size0 = dataclasses.replace(cfg, semivalue="size-0")
+    assert train.semivalue_p(size0.semivalue, n)[n - 1] == 0.0  # its credit ignores v(N)
+    for bad in (dict(credit_lambda=-0.1), dict(credit_lambda=1.5), dict(credit="shared")):
+        with pytest.raises(ConfigError, match="--credit-lambda"):
+            dataclasses.replace(cfg, **bad).validate()
