@@ -65,7 +65,8 @@ def method_config(base: TrainConfig, fields: dict, extra: dict) -> tuple[TrainCo
     """One method's validated config: `base`, then the method's `fields`, then the `--set`
     fields `extra`; also the method fields that `extra` changed."""
     overridden = sorted(k for k in extra if k in fields and extra[k] != fields[k])
-    return dataclasses.replace(base, **{**fields, **extra}).validate(), overridden
+    cfg = TrainConfig.from_json({**base.to_json(), **fields, **extra})  # lists → tuples
+    return cfg.validate(), overridden
 
 
 def figure_methods(figure: str, n_agents: int) -> dict[str, dict]:

@@ -73,8 +73,10 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
         raise ViewError(
             f"{run_dir}: --credit {cfg.credit}; fidelity needs a --credit model or q run"
         )
-    if cfg.default_action != "zeros" or cfg.credit_horizon != 1:
-        raise ViewError(f"{run_dir}: only the paper's credit (default action zeros, horizon 1)")
+    if cfg.default_action != "zeros" or cfg.credit_horizon != 1 or cfg.credit_lambda != 0:
+        raise ViewError(
+            f"{run_dir}: only the paper's credit (default action zeros, horizon 1, credit lambda 0)"
+        )
     if not 0 <= seed_index < cfg.seeds:
         raise ViewError(f"--seed-index {seed_index}: the run has {cfg.seeds} seed(s)")
     exact = dataclasses.replace(cfg, adv_norm=False, credit_chunk=0, samples=0)

@@ -366,7 +366,8 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             )
             if d.trace is not None:
                 # v(N) += trace: v(N) enters agent i's semivalue only as v((N \ i) ∪ i),
-                # with weight p_(n-1), so the change is exact (also for sampled credit).
+                # with weight p_(n-1): the exact semivalue's change, added in full also
+                # when coalitions are sampled (its expectation there).
                 adv = adv + p[n - 1] * d.trace[:, None]
         credit_abs = jnp.mean(jnp.abs(adv))
         if cfg.adv_norm:

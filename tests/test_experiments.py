@@ -109,11 +109,18 @@ _rf_spec.loader.exec_module(run_figure)
 def test_run_figure_set_overrides_the_method_and_scales_differ():
     """--set wins over a method's own fields (a semivalue variant of MB-Shapley), says which it
     changed, and rejects unknown fields; the scale presets are the sizes the docstring states."""
-    extra = run_figure.parse_sets(["semivalue=0,0.2,0.2,0.2,0.2,0.2", "gae_lambda=0"])
-    assert extra == {"semivalue": "0,0.2,0.2,0.2,0.2,0.2", "gae_lambda": 0}
+    extra = run_figure.parse_sets(
+        ["semivalue=0,0.2,0.2,0.2,0.2,0.2", "gae_lambda=0", "actor_hidden=[16,16]"]
+    )
+    assert extra == {
+        "semivalue": "0,0.2,0.2,0.2,0.2,0.2",
+        "gae_lambda": 0,
+        "actor_hidden": [16, 16],
+    }
     base = run_figure.TrainConfig(env="halfcheetah", **run_figure.SCALES["cpu"])
     cfg, overridden = run_figure.method_config(base, run_figure.METHODS["MB-Shapley"], extra)
     assert (cfg.credit, cfg.semivalue, cfg.gae_lambda) == ("model", extra["semivalue"], 0)
+    assert cfg.actor_hidden == (16, 16)
     assert overridden == ["semivalue"]
     cfg, overridden = run_figure.method_config(base, run_figure.METHODS["MAPPO"], extra)
     assert cfg.credit == "shared" and overridden == []
