@@ -55,6 +55,14 @@ def gaussian_entropy(log_std: Array, act_mask: Array | None = None) -> Array:
     return jnp.sum(ent, axis=-1)
 
 
+def td_errors(
+    rewards: Array, values: Array, next_values: Array, dones: Array, gamma: float
+) -> Array:
+    """One-step TD errors delta_t = r_t + gamma * (1 - done_t) * next_values_t - values_t,
+    all (T, E, ...) (the arguments as in `gae`)."""
+    return rewards + gamma * (1.0 - dones.astype(values.dtype)) * next_values - values
+
+
 def gae(
     rewards: Array,
     values: Array,
@@ -89,7 +97,7 @@ def gae(
     dtype = values.dtype
     term = dones.astype(dtype)
     cut = jnp.maximum(term, truncations.astype(dtype))
-    deltas = rewards + gamma * (1.0 - term) * next_values - values
+    deltas = td_errors(rewards, values, next_values, dones, gamma)
 
     def step(next_adv: Array, xs: tuple[Array, Array]) -> tuple[Array, Array]:
         delta, c = xs

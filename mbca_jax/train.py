@@ -307,10 +307,7 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
                 batch.reward, values, next_values, batch.terminated, batch.truncated,
                 cfg.gamma, cfg.credit_lambda,
             )  # fmt: skip
-            one_step, _ = ppo.gae(
-                batch.reward, values, next_values, batch.terminated, batch.truncated,
-                cfg.gamma, 0.0,
-            )  # fmt: skip
+            one_step = ppo.td_errors(batch.reward, values, next_values, batch.terminated, cfg.gamma)
             trace = _flat(lam_adv - one_step)
         else:
             trace = None
