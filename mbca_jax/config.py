@@ -18,6 +18,7 @@ __all__ = ["TrainConfig", "ConfigError", "parse_args", "build_parser", "semivalu
 
 CREDITS = ("model", "q", "shared")
 DEFAULT_ACTIONS = ("zeros", "mean")
+CREDIT_TRACES = ("grand", "shared")
 _SEMIVALUE_RE = re.compile(r"^(shapley|banzhaf|loo|size-(\d+))$")
 _NUMBER = r"\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*"
 _P_VECTOR_RE = re.compile(rf"^{_NUMBER}(,{_NUMBER})*$")  # a user's own p: "0.5,0,0,0,0,0.5"
@@ -59,6 +60,7 @@ class TrainConfig:
     default_action: str = "zeros"  # actions of agents outside a coalition: zeros | mean
     credit_horizon: int = 1  # model steps in v(C) (1 = the paper's one-step model)
     credit_lambda: float = 0.0  # λ of the observed trace added to v(N) (0 = the paper's)
+    credit_trace: str = "grand"  # who gets that trace: grand (p_(n-1) of it) | shared (all)
     # Scale
     seeds: int = 1
     seed: int = 0
@@ -266,6 +268,13 @@ class TrainConfig:
                 "--credit-lambda",
                 "is for --credit model|q (MAPPO's trace is --gae-lambda); leave it at 0",
             )
+        if self.credit_trace not in CREDIT_TRACES:
+            raise ConfigError(
+                "--credit-trace",
+                f"unknown {self.credit_trace!r}; allowed: {', '.join(CREDIT_TRACES)}",
+            )
+        if self.credit_trace != "grand" and self.credit_lambda == 0:
+            raise ConfigError("--credit-trace", "only means something with --credit-lambda > 0")
         if self.credit_chunk < 0:
             raise ConfigError("--credit-chunk", f"must be >= 0, got {self.credit_chunk}")
         if self.obs_depth < 0:
@@ -429,6 +438,10 @@ _HELP = {
     "λ, cut at episode ends) to the grand coalition's value v(N), so v(N) becomes a λ-return "
     "while other coalitions keep the model's value; each agent's credit gains p_(n-1) times "
     "the trace (Shapley: 1/n of it). 0 = the paper's one-step value (model and q credit)",
+    "credit_trace": "with --credit-lambda > 0, how the trace is shared out: grand (it is part "
+    "of v(N), so agent i gets p_(n-1) of it: all of it under leave-one-out, 1/n under Shapley, "
+    "1/2^(n-1) under Banzhaf) or shared (every agent gets all of it, as MAPPO shares its "
+    "advantage: semivalue credit for step t, shared credit for what follows)",
     "credit_chunk": "evaluate coalition values this many states at a time (0 = all; bounds memory)",
     "seeds": "independent seeds trained together (vmapped) in one program",
     "seed": "base random seed",

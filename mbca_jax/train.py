@@ -362,10 +362,12 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
                 cfg.credit_chunk,
             )
             if d.trace is not None:
-                # v(N) += trace: v(N) enters agent i's semivalue only as v((N \ i) ∪ i),
-                # with weight p_(n-1): the exact semivalue's change, added in full also
-                # when coalitions are sampled (its expectation there).
-                adv = adv + p[n - 1] * d.trace[:, None]
+                # grand: v(N) += trace; v(N) enters agent i's semivalue only as
+                # v((N \ i) ∪ i), with weight p_(n-1): the exact semivalue's change, added in
+                # full also when coalitions are sampled (its expectation there).
+                # shared: every agent gets the whole trace.
+                weight = p[n - 1] if cfg.credit_trace == "grand" else 1.0
+                adv = adv + weight * d.trace[:, None]
         credit_abs = jnp.mean(jnp.abs(adv))
         if cfg.adv_norm:
             adv = ppo.normalize_advantages(adv, axis=0)

@@ -528,7 +528,8 @@ def test_credit_horizon_changes_the_credit_not_the_data():
 def test_credit_lambda_adds_the_observed_trace_to_the_grand_coalition():
     """--credit-lambda λ: each agent's credit gains p_(n-1) · γλ A^λ_{t+1}, the λ-trace of
     the observed TD errors after step t (cut at episode ends), checked against a loop over
-    the rollout; Shapley gets 1/n of it, size-0 credit none. Bad values are refused."""
+    the rollout; Shapley gets 1/n of it, size-0 credit none; --credit-trace shared gives every
+    agent all of it. Bad values are refused."""
     lam = 0.9
     cfg = dataclasses.replace(TINY, credit="model", credit_lambda=lam, adv_norm=False)
     tr = train.make_trainer(cfg)
@@ -571,9 +572,18 @@ def test_credit_lambda_adds_the_observed_trace_to_the_grand_coalition():
         np.asarray(with_trace - without), np.repeat(want.reshape(-1, 1) / n, n, 1), atol=1e-4
     )
     assert np.abs(want).max() > 1e-3
+    # --credit-trace shared: every agent gets the whole trace, whatever the semivalue.
+    shared = train.make_trainer(dataclasses.replace(cfg, credit_trace="shared"))
+    with_shared, _ = jax.jit(shared.phases["credit"])(ts, key, d)
+    np.testing.assert_allclose(
+        np.asarray(with_shared - without), np.repeat(want.reshape(-1, 1), n, 1), atol=1e-4
+    )
 
     size0 = dataclasses.replace(cfg, semivalue="size-0")
     assert train.semivalue_p(size0.semivalue, n)[n - 1] == 0.0  # its credit ignores v(N)
     for bad in (dict(credit_lambda=-0.1), dict(credit_lambda=1.5), dict(credit="shared")):
         with pytest.raises(ConfigError, match="--credit-lambda"):
+            dataclasses.replace(cfg, **bad).validate()
+    for bad in (dict(credit_trace="all"), dict(credit_trace="shared", credit_lambda=0.0)):
+        with pytest.raises(ConfigError, match="--credit-trace"):
             dataclasses.replace(cfg, **bad).validate()
