@@ -461,6 +461,9 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             "episode_return_sum": jnp.sum(batch.episode_return * done),
             "episodes": jnp.sum(done),
             "mean_reward": jnp.mean(batch.reward),
+            # Ant's healthy reward alone earns ~1 per step standing still: forward motion
+            # on its own says whether the robot walks.
+            "mean_forward_reward": jnp.mean(env.forward_reward(batch.reward, batch.action)),
             "mean_abs_action": jnp.sum(a_real) / (jnp.sum(act_mask) * b),
             "credit_abs_mean": credit_abs,
             "policy_std": jnp.mean(jnp.exp(ts.actor.log_std)),

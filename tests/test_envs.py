@@ -576,6 +576,8 @@ def test_rewards(robot):
     else:
         want = velocity + 1.0 - 0.5 * ctrl
     np.testing.assert_allclose(np.asarray(out.reward)[keep], want[keep], rtol=1e-4, atol=1e-4)
+    forward = np.asarray(env.forward_reward(out.reward, jnp.asarray(acts)))
+    np.testing.assert_allclose(forward[keep], velocity[keep], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(out.episode_return, out.reward + start.episode_return, rtol=1e-6)
 
 

@@ -70,6 +70,7 @@ REQUIRED_FIELDS = (
     "episode_return",
     "episode_return_per_seed",
     "mean_abs_action",
+    "mean_forward_reward",
     "critic_loss",
     "model_loss_state",
     "model_loss_reward",
@@ -116,6 +117,12 @@ def test_every_credit_mode_runs_with_finite_metrics(env, credit):
         else:  # not fitted in this mode: logged as NaN -> null in metrics.jsonl
             assert np.all(np.isnan(m[key])), key
     assert np.all((m["mean_abs_action"] > 0) & (m["mean_abs_action"] <= 1))
+    # Forward reward = reward - healthy reward + control cost, and by Jensen the mean control
+    # cost is at least w * (active slots) * mean|a|^2.
+    task = trainer.env.task
+    ctrl = m["mean_forward_reward"] - m["mean_reward"] + task.healthy_reward
+    floor = task.ctrl_cost_weight * trainer.env.action_mask.sum() * m["mean_abs_action"] ** 2
+    assert np.all(ctrl >= floor * (1 - 1e-4) - 1e-5)
     assert np.all(np.isfinite(m["credit_abs_mean"]) & (m["credit_abs_mean"] > 0))
     assert np.all(m["episodes"].sum(axis=(0, 2)) > 0), "no episode finished"
     assert np.all(np.isfinite(m["episode_return_sum"]))

@@ -188,6 +188,16 @@ class MultiAgentEnv:
         a = jnp.clip(actions, -1.0, 1.0).reshape(-1)[self.layout.ctrl_source]
         return self._ctrl_lo + 0.5 * (a + 1.0) * (self._ctrl_hi - self._ctrl_lo)
 
+    def forward_reward(self, reward: jax.Array, actions: jax.Array) -> jax.Array:
+        """forward_reward_weight · x-velocity, recovered from step rewards (...,) and the
+        actions (..., N, A) given to `step`: reward − healthy reward + control cost. Exact for
+        every finite step of these tasks (a terminating task pays its healthy reward also on
+        the step that ends it; a non-terminating one is taken as healthy)."""
+        t = self.task
+        a_real = jnp.where(self._act_mask > 0, jnp.clip(actions, -1.0, 1.0), 0.0)
+        ctrl_cost = t.ctrl_cost_weight * jnp.sum(jnp.square(a_real), axis=(-2, -1))
+        return reward - t.healthy_reward + ctrl_cost
+
     def step(self, state: EnvState, actions: jax.Array) -> EnvState:
         """One control step (`n_frames` physics steps) with actions (N, A); auto-resets."""
         self.check_actions(actions)
