@@ -112,6 +112,26 @@ SCALES = {
 }
 
 
+def load_results(path: str, figure: str, env: str) -> dict:
+    """The results file that new runs join: `{"runs": []}` if there is none yet. An existing
+    file of another figure or robot is refused (its runs would be relabelled); one of the same
+    figure and robot is kept, and the runs already in it are named (a new run replaces the one
+    with its label)."""
+    if not os.path.exists(path):
+        return {"runs": []}
+    with open(path) as f:
+        results = json.load(f)
+    for key, want in (("figure", figure), ("env", env)):
+        have = results.get(key)
+        if have is not None and have != want:
+            raise SystemExit(f"--out {path} holds {key} {have!r}, not {want!r}: pass another --out")
+    labels = [r["label"] for r in results.get("runs", [])]
+    if labels:
+        print(f"--out {path} already holds {', '.join(labels)}; new runs join them", flush=True)
+    results.setdefault("runs", [])
+    return results
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -162,7 +182,7 @@ def main() -> None:
             raise SystemExit(f"unknown methods {unknown}; {args.figure} has: {', '.join(methods)}")
         methods = {k: methods[k] for k in chosen}
     methods = {label + args.label_suffix: fields for label, fields in methods.items()}
-    results = json.load(open(args.out)) if os.path.exists(args.out) else {"runs": []}
+    results = load_results(args.out, args.figure, args.env)
     card = jax.devices()[0].device_kind
     results.update(figure=args.figure, env=args.env, card=card)
     for label, fields in methods.items():

@@ -130,3 +130,15 @@ def test_run_figure_set_overrides_the_method_and_scales_differ():
         run_figure.parse_sets(["gae_lambda"])
     sizes = {k: (v["num_envs"], v["rollout_length"]) for k, v in run_figure.SCALES.items()}
     assert sizes == {"gpu": (4096, 16), "proxy": (256, 16), "cpu": (16, 64)}
+
+
+def test_run_figure_out_joins_only_a_file_of_its_own_figure_and_robot(tmp_path, capsys):
+    path = str(tmp_path / "overall_ant.json")
+    assert run_figure.load_results(path, "overall", "ant") == {"runs": []}
+    with open(path, "w") as f:
+        json.dump({"figure": "overall", "env": "ant", "runs": [{"label": "MAPPO"}]}, f)
+    assert run_figure.load_results(path, "overall", "ant")["runs"] == [{"label": "MAPPO"}]
+    assert "already holds MAPPO" in capsys.readouterr().out
+    for figure, env in (("overall", "halfcheetah"), ("sizes", "ant")):
+        with pytest.raises(SystemExit, match="pass another --out"):
+            run_figure.load_results(path, figure, env)
