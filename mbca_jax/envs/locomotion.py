@@ -188,15 +188,18 @@ class MultiAgentEnv:
         a = jnp.clip(actions, -1.0, 1.0).reshape(-1)[self.layout.ctrl_source]
         return self._ctrl_lo + 0.5 * (a + 1.0) * (self._ctrl_hi - self._ctrl_lo)
 
+    def ctrl_cost(self, actions: jax.Array) -> jax.Array:
+        """The reward's control cost (...,) of actions (..., N, A): ctrl_cost_weight · Σ a²
+        over the actuated slots, actions clipped to [-1, 1] as `step` applies them."""
+        a_real = jnp.where(self._act_mask > 0, jnp.clip(actions, -1.0, 1.0), 0.0)
+        return self.task.ctrl_cost_weight * jnp.sum(jnp.square(a_real), axis=(-2, -1))
+
     def forward_reward(self, reward: jax.Array, actions: jax.Array) -> jax.Array:
         """forward_reward_weight · x-velocity, recovered from step rewards (...,) and the
         actions (..., N, A) given to `step`: reward − healthy reward + control cost. Exact for
         every finite step of these tasks (a terminating task pays its healthy reward also on
         the step that ends it; a non-terminating one is taken as healthy)."""
-        t = self.task
-        a_real = jnp.where(self._act_mask > 0, jnp.clip(actions, -1.0, 1.0), 0.0)
-        ctrl_cost = t.ctrl_cost_weight * jnp.sum(jnp.square(a_real), axis=(-2, -1))
-        return reward - t.healthy_reward + ctrl_cost
+        return reward - self.task.healthy_reward + self.ctrl_cost(actions)
 
     def step(self, state: EnvState, actions: jax.Array) -> EnvState:
         """One control step (`n_frames` physics steps) with actions (N, A); auto-resets."""
@@ -212,8 +215,7 @@ class MultiAgentEnv:
 
         data, _ = jax.lax.scan(physics, data0, None, length=self.n_frames)
         x_velocity = (data.qpos[lay.x_qpos] - data0.qpos[lay.x_qpos]) / self.dt
-        a_real = jnp.where(self._act_mask > 0, jnp.clip(actions, -1.0, 1.0), 0.0)
-        ctrl_cost = t.ctrl_cost_weight * jnp.sum(jnp.square(a_real))
+        ctrl_cost = self.ctrl_cost(actions)
         finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
         healthy = finite
         if t.healthy_z_range is not None and lay.z_qpos >= 0:
