@@ -4,7 +4,8 @@
 
 For every input file (one figure on one robot): a PNG of episode return against env steps
 (mean ± std over seeds), for the overall figure also the mean reward per step (seen before
-the first episode ends) and mean |action| (paper figure 2); appends
+the first episode ends), mean |action| (paper figure 2) and, where a file's runs logged it
+(session 9 on), the forward-velocity part of the reward per step; appends
 records to experiments/results/summary.json and prints a markdown table (final return, AUC).
 """
 
@@ -68,14 +69,25 @@ def summarise(run: dict, figure: str, env: str, card: str) -> dict:
         "final_return_std": float(np.nanstd(final)),
         "auc_mean": float(np.nanmean(auc)),
         "mean_abs_action": float(np.mean(abs_a[-tail:])),
+        # forward-velocity part of the reward per step (None for runs logged before it)
+        "mean_forward_reward": forward_reward(run["metrics"], tail),
         "steps_per_sec": float(np.median([m["steps_per_sec"] for m in run["metrics"]])),
         "card": card,
     }
 
 
+def forward_reward(metrics: list[dict], tail: int) -> float | None:
+    """Mean `mean_forward_reward` over the last `tail` log points; None if any lacks it."""
+    vals = [m.get("mean_forward_reward") for m in metrics[-tail:]]
+    return None if any(v is None for v in vals) else float(np.mean(vals))
+
+
 def plot(result: dict, path: str) -> None:
     figure = result["figure"]
-    ncols = 3 if figure.startswith("overall") else 1
+    has_fwd = any(
+        all(m.get("mean_forward_reward") is not None for m in r["metrics"]) for r in result["runs"]
+    )
+    ncols = (4 if has_fwd else 3) if figure.startswith("overall") else 1
     fig, axes = plt.subplots(1, ncols, figsize=(6 * ncols, 4), squeeze=False)
     for run in result["runs"]:
         steps, vals = seed_curves(run["metrics"])
@@ -83,7 +95,7 @@ def plot(result: dict, path: str) -> None:
         mu, sd = np.nanmean(vals, axis=1), np.nanstd(vals, axis=1)
         (line,) = axes[0, 0].plot(steps, mu, label=run["label"])
         axes[0, 0].fill_between(steps, mu - sd, mu + sd, color=line.get_color(), alpha=0.2)
-        if ncols == 3:
+        if ncols >= 3:
             # Reward per step is logged from the first chunk on, also where no episode has
             # ended yet (1000-step episodes on thousands of envs): mean ± std over seeds.
             if all("mean_reward_per_seed" in m for m in run["metrics"]):
@@ -98,11 +110,18 @@ def plot(result: dict, path: str) -> None:
                 axes[0, 1].plot(steps, r, color=line.get_color(), label=run["label"])
             a = [m["mean_abs_action"] for m in run["metrics"]]
             axes[0, 2].plot(steps, a, label=run["label"])
+            fwd = [m.get("mean_forward_reward") for m in run["metrics"]]
+            if ncols == 4 and all(v is not None for v in fwd):
+                axes[0, 3].plot(steps, fwd, color=line.get_color(), label=run["label"])
     axes[0, 0].set(xlabel="env steps", ylabel="episode return", title=f"{result['env']}: {figure}")
     axes[0, 0].legend(fontsize=8)
-    if ncols == 3:
+    if ncols >= 3:
         axes[0, 1].set(xlabel="env steps", ylabel="mean reward per step", title="reward")
         axes[0, 2].set(xlabel="env steps", ylabel="mean |action|", title="average actions")
+    if ncols == 4:
+        axes[0, 3].set(
+            xlabel="env steps", ylabel="forward reward per step", title="forward velocity part"
+        )
     cards = sorted({run_card(r, result) for r in result["runs"]})
     fig.suptitle(f"mean ± std over seeds, {' + '.join(cards)}", fontsize=9)
     fig.tight_layout()

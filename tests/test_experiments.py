@@ -37,7 +37,8 @@ FIELDS = {
 
 def _run(label, credit, per_seed, reward_per_seed=False):
     """A run_figure.py run record: one log point per row of per_seed (None = no episode);
-    reward_per_seed: also the per-seed reward of newer runs' records (a band in the plot)."""
+    reward_per_seed: also the per-seed reward and the forward reward of newer runs' records
+    (a band in the plot, and a fourth panel)."""
     metrics = [
         {
             "env_steps": 1000 * (i + 1),
@@ -45,7 +46,11 @@ def _run(label, credit, per_seed, reward_per_seed=False):
             "mean_abs_action": 0.5,
             "mean_reward": 0.1 * i,
             "steps_per_sec": 100.0,
-            **({"mean_reward_per_seed": [0.05 * i, 0.15 * i]} if reward_per_seed else {}),
+            **(
+                {"mean_reward_per_seed": [0.05 * i, 0.15 * i], "mean_forward_reward": 0.2 * i}
+                if reward_per_seed
+                else {}
+            ),
         }
         for i, row in enumerate(per_seed)
     ]
@@ -90,10 +95,13 @@ def test_summary_records_and_figure(tmp_path, monkeypatch, capsys):
     # AUC: mean over points per seed (seed 0: 3; seed 1: only its one value, 7), then seeds
     assert mb["auc_mean"] == pytest.approx(np.mean([3.0, 7.0]))
     assert mappo["final_return_mean"] == pytest.approx(3.0) and mappo["semivalue"] is None
+    assert mb["mean_forward_reward"] == pytest.approx(0.4)  # the last point's, as final
+    assert mappo["mean_forward_reward"] is None  # an older run that did not log it
     assert "| MB-Shapley | 2 | 3,000 | 6.0 ± 1.0 |" in capsys.readouterr().out
 
-    with Image.open(tmp_path / "overall_ant.png") as im:  # return, reward, |a| panels
-        assert im.size[0] > 2.5 * im.size[1]
+    # return, reward, |a| panels, and forward reward as one run logged it (24 x 4 inches)
+    with Image.open(tmp_path / "overall_ant.png") as im:
+        assert im.size[0] > 5 * im.size[1]
 
     plot_figures.main()  # the same file again replaces its records instead of adding them
     assert len(json.loads(summary.read_text())) == 4
