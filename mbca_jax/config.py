@@ -132,10 +132,40 @@ class TrainConfig:
         b = self.steps_per_iteration
         return _largest_divisor_at_most(b, min(32, max(4, b // 64)))
 
-    def advice(self) -> list[str]:
-        """Hints about settings that run but are likely slow or learn slowly (printed at the start
-        of a run)."""
+    def coalition_values_per_state(self, n_agents: int) -> int:
+        """Coalitions valued per state by the credit pass: 2^n exact, 2·n·M sampled, 0 shared."""
+        if self.credit == "shared":
+            return 0
+        return 2**n_agents if self.samples == 0 else 2 * n_agents * self.samples
+
+    def credit_layer_gb(self, n_agents: int) -> float:
+        """GB of one hidden layer's activations in one credit pass: every seed's states of a pass
+        (`credit_chunk`, or the whole batch) x coalitions per state x the widest hidden layer of
+        f_s, f_r (or Q), float32. The compiled program holds about two such layers (H100: Ant
+        8x1 exact at 4096 envs, 8.6 GB a layer, 18.4 GB program; at 16384 envs, 34.4 GB a
+        layer, it ran out of memory allocating 32.02 GiB)."""
+        states = (self.credit_chunk or self.steps_per_iteration) * self.seeds
+        hidden = self.q_hidden if self.credit == "q" else self.dynamics_hidden + self.reward_hidden
+        return states * self.coalition_values_per_state(n_agents) * max(hidden) * 4 / 1e9
+
+    def advice(self, n_agents: int | None = None) -> list[str]:
+        """Hints about settings that run but are likely slow, learn slowly, or may run out of
+        accelerator memory (printed at the start of a run; `n_agents` enables the memory one)."""
         notes = []
+        gb = 0.0 if n_agents is None else self.credit_layer_gb(n_agents)
+        if gb > CREDIT_LAYER_GB_ADVICE:
+            states = self.credit_chunk or self.steps_per_iteration  # per seed and pass
+            per_state = gb / states
+            chunk = _largest_divisor_at_most(
+                self.steps_per_iteration, max(1, int(CREDIT_LAYER_GB_TARGET / per_state))
+            )
+            notes.append(
+                f"one credit pass values {self.coalition_values_per_state(n_agents):,} "
+                f"coalitions for each of {states * self.seeds:,} states at once (~{gb:.0f} GB "
+                "per hidden layer, about twice that in all), which may exhaust the accelerator's "
+                f"memory; --credit-chunk {chunk} evaluates {chunk:,} states per seed at a time "
+                f"(~{per_state * chunk:.1f} GB per layer)"
+            )
         steps = self.model_minibatches * self.model_epochs
         if self.credit != "shared" and self.model_minibatches > 256:
             good = max(64, self.steps_per_iteration // 8)
@@ -480,6 +510,11 @@ _HELP = {
     "checkpoint_every": "chunks between checkpoints",
     "keep_checkpoints": "checkpoints kept on disk",
 }
+
+
+# advice(): flag credit passes above this many GB per hidden layer, suggest a chunk below TARGET
+CREDIT_LAYER_GB_ADVICE = 16.0
+CREDIT_LAYER_GB_TARGET = 4.0
 
 
 def _largest_divisor_at_most(b: int, n: int) -> int:

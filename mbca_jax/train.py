@@ -765,7 +765,7 @@ def run(
         f" env steps per seed, PPO {cfg.ppo_minibatches} minibatches x {cfg.ppo_epochs} epochs"
         f"; out={out}" + (f"; {num_devices} devices" if num_devices > 1 else "")
     )
-    for note in cfg.advice():
+    for note in cfg.advice(env.n_agents):
         say(f"note: {note}")
     tc = time.time()
     compiled = trainer.chunk.lower(ts).compile()

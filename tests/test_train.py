@@ -513,6 +513,30 @@ def test_advice_flags_a_slow_model_fit_and_huge_ppo_minibatches_only():
     assert "--num-minibatches 30" in odd  # 3,000 transitions: the largest divisor <= 32
 
 
+def test_advice_flags_a_credit_pass_that_may_exhaust_memory():
+    """The H100 case: Ant 8x1 exact credit at 16384 envs x 16 steps (256 coalitions x 262,144
+    states x 128 units x 4 B = 34.4 GB a layer) ran out of memory; 4096 envs (8.6 GB) ran."""
+    tuned = {"num_minibatches": 128, "model_minibatch_size": 8192, "samples": 0}
+    big = TrainConfig(env="ant", num_envs=16384, rollout_length=16, **tuned)
+    assert big.coalition_values_per_state(8) == 256
+    assert big.credit_layer_gb(8) == pytest.approx(256 * 262144 * 128 * 4 / 1e9)
+    (note,) = big.advice(8)
+    assert "256 coalitions for each of 262,144 states" in note
+    assert "--credit-chunk 16384" in note  # 2.1 GB a layer: largest divisor under 4 GB
+    chunked = dataclasses.replace(big, credit_chunk=16384)
+    assert chunked.credit_layer_gb(8) == pytest.approx(big.credit_layer_gb(8) / 16)
+    assert chunked.advice(8) == [] and big.advice() == []  # no agent count: no memory check
+    assert dataclasses.replace(big, num_envs=4096).advice(8) == []
+    # seeds multiply the pass (vmapped): 5 seeds x 4096 envs exact on Ant is flagged
+    (seeds,) = dataclasses.replace(big, num_envs=4096, seeds=5).advice(8)
+    assert "327,680 states" in seeds and "--credit-chunk 4096" in seeds
+    sampled = dataclasses.replace(big, samples=1)  # 2 n M = 16 coalitions: 2.1 GB
+    assert sampled.coalition_values_per_state(8) == 16 and sampled.advice(8) == []
+    assert dataclasses.replace(big, credit="shared").advice(8) == []  # MAPPO values none
+    q = dataclasses.replace(big, credit="q", q_hidden=(64,))  # Q's width, not the model's
+    assert q.credit_layer_gb(8) == pytest.approx(big.credit_layer_gb(8) / 2)
+
+
 def test_credit_horizon_changes_the_credit_not_the_data():
     """--credit-horizon 3: the model rolls on two more steps in v(C); same first rollout,
     finite phases, other credit. Bad values are refused with the flag's name."""
