@@ -29,12 +29,13 @@
 #           methods), physics fidelity last.
 #   part 3: the short set for issues 2-4 (see below), for a session with little device time.
 #   part 4: what session 5 left of issues 2 and 4 (see below), ~4 min.
+#   part 5: what session 10 left of issue 5 (see below), ~9 min.
 #   part 2: what part 1 missed; compare.py at 16384 and 1024 envs (shared, model-1, model-0,
 #           q-1); cost_growth.py (Ant 2x4/4x2/8x1 x M at 4096 envs, 8x1 taken from part 1);
 #           model-5 and model-3 at 16384 and 1024; raw stepping at 1024, 16384, 65536 envs.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
-PART=${1:?usage: bash benchmarks/gpu_suite.sh 0|1|2|3|4}
+PART=${1:?usage: bash benchmarks/gpu_suite.sh 0|1|2|3|4|5}
 OUT=${OUT:-benchmarks/results}
 PART_S=${PART_S:-540}
 mkdir -p "$OUT"
@@ -122,7 +123,24 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
         step 5 python3 benchmarks/physics_fidelity.py --steps 100 --settings 2:4 \
             --matmul-precision highest --append --out "$PF"
         ;;
-    *) echo "part must be 0, 1, 2, 3 or 4" >&2; exit 2 ;;
+    5)  # what session 10's H100 calls left of issue 5 (~9 min): Ant at 4096 envs back to back
+        # on one card (raw, Brax PPO on both physics settings, MAPPO, MB-Shapley with 8192-
+        # transition model minibatches: is it >= Brax PPO?), Ant's q-1 at 4096 and its model
+        # and q rows at 1024, exact Ant credit at 16384 envs in chunks of 16384 states (whole,
+        # it ran out of memory), then model-3/5 at 1024 and on Ant at 16384
+        B2B="$OUT/trainer_throughput_ant_b2b_gpu.json"
+        step 330 python3 benchmarks/compare.py --skip-existing --envs ant --n-envs 4096 \
+            --methods shared,model-1 --model-minibatch-size 8192 --out "$B2B" \
+            --deadline-s "$(left 340)"
+        step 250 python3 $CMP --envs ant --n-envs 4096,1024 --no-brax --no-raw \
+            --methods q-1,model-1,model-0 --deadline-s "$(left 260)"
+        step 150 python3 benchmarks/compare.py --skip-existing --envs ant --n-envs 16384 \
+            --no-raw --no-brax --methods model-0 --credit-chunk 16384 \
+            --out "$OUT/trainer_throughput_chunked_gpu.json" --deadline-s "$(left 160)"
+        step 5 python3 $CMP --n-envs 1024,16384 --no-brax --no-raw --methods model-3,model-5 \
+            --deadline-s "$(left 15)"
+        ;;
+    *) echo "part must be 0, 1, 2, 3, 4 or 5" >&2; exit 2 ;;
     esac
     python3 benchmarks/compare.py --table "$TT"
     echo "part $PART done in $((SECONDS - START))s"
