@@ -98,8 +98,10 @@ def _trained(env: str, credit: str):
 # ------------------------------------------------------------------ every mode runs
 
 
+# ant first: its TINY programs are the ones test_views.py and test_robust.py train again,
+# which, run on the other xdist worker, then find them in the compilation cache
 @pytest.mark.parametrize("credit", CREDITS)
-@pytest.mark.parametrize("env", ["halfcheetah", "ant"])
+@pytest.mark.parametrize("env", ["ant", "halfcheetah"])
 def test_every_credit_mode_runs_with_finite_metrics(env, credit):
     trainer, ts, m = _trained(env, credit)
     cfg = trainer.config
