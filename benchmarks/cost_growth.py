@@ -38,14 +38,6 @@ MATCH = ("card", "env", "partition", "n_envs", "method", "rollout_length")
 MATCH_CFG = ("iterations_per_chunk", "model_minibatch_size")
 
 
-def coalitions_per_state(n_agents: int, method: str) -> int:
-    """Coalition values the credit of `method` evaluates per state (0 for shared)."""
-    if method == "shared":
-        return 0
-    m = int(method.split("-")[1])
-    return 2**n_agents if m == 0 else 2 * n_agents * m
-
-
 def reusable(records: list[dict[str, Any]], want: dict[str, Any]) -> dict[str, Any] | None:
     """The last record of `records` measuring the same point as `want`."""
     keys = MATCH + MATCH_CFG
@@ -81,7 +73,7 @@ def point(
         except Exception as e:  # noqa: BLE001 - record the failure and go on
             rec = {**want, "steps_per_sec": None, "seconds_per_iteration": None}
             rec.update(error=repr(e), reused_from=None)
-    rec.update(n_agents=n_agents, coalitions_per_state=coalitions_per_state(n_agents, method))
+    rec.update(n_agents=n_agents, coalitions_per_state=cfg.coalition_values_per_state(n_agents))
     return rec
 
 
