@@ -76,17 +76,23 @@ def summarise(run: dict, figure: str, env: str, card: str) -> dict:
     }
 
 
+FWD = "mean_forward_reward"
+
+
+def logged(metrics: list[dict], key: str) -> bool:
+    """Whether every log point holds `key` (runs logged before a metric existed lack it)."""
+    return all(m.get(key) is not None for m in metrics)
+
+
 def forward_reward(metrics: list[dict], tail: int) -> float | None:
     """Mean `mean_forward_reward` over the last `tail` log points; None if any lacks it."""
-    vals = [m.get("mean_forward_reward") for m in metrics[-tail:]]
-    return None if any(v is None for v in vals) else float(np.mean(vals))
+    last = metrics[-tail:]
+    return float(np.mean([m[FWD] for m in last])) if logged(last, FWD) else None
 
 
 def plot(result: dict, path: str) -> None:
     figure = result["figure"]
-    has_fwd = any(
-        all(m.get("mean_forward_reward") is not None for m in r["metrics"]) for r in result["runs"]
-    )
+    has_fwd = any(logged(r["metrics"], FWD) for r in result["runs"])
     ncols = (4 if has_fwd else 3) if figure.startswith("overall") else 1
     fig, axes = plt.subplots(1, ncols, figsize=(6 * ncols, 4), squeeze=False)
     for run in result["runs"]:
@@ -110,8 +116,8 @@ def plot(result: dict, path: str) -> None:
                 axes[0, 1].plot(steps, r, color=line.get_color(), label=run["label"])
             a = [m["mean_abs_action"] for m in run["metrics"]]
             axes[0, 2].plot(steps, a, label=run["label"])
-            fwd = [m.get("mean_forward_reward") for m in run["metrics"]]
-            if ncols == 4 and all(v is not None for v in fwd):
+            if ncols == 4 and logged(run["metrics"], FWD):
+                fwd = [m[FWD] for m in run["metrics"]]
                 axes[0, 3].plot(steps, fwd, color=line.get_color(), label=run["label"])
     axes[0, 0].set(xlabel="env steps", ylabel="episode return", title=f"{result['env']}: {figure}")
     axes[0, 0].legend(fontsize=8)
