@@ -127,7 +127,8 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
         # on one card (raw, Brax PPO on both physics settings, MAPPO, MB-Shapley with 8192-
         # transition model minibatches: is it >= Brax PPO?), Ant's q-1 at 4096 and its model
         # and q rows at 1024, exact Ant credit at 16384 envs in chunks of 16384 states (whole,
-        # it ran out of memory), then model-3/5 at 1024 and on Ant at 16384
+        # it ran out of memory), then model-3/5 at 1024 and on Ant at 16384, and model-1
+        # at 16384 envs with 32768-transition model minibatches
         B2B="$OUT/trainer_throughput_ant_b2b_gpu.json"
         step 330 python3 benchmarks/compare.py --skip-existing --envs ant --n-envs 4096 \
             --methods shared,model-1 --model-minibatch-size 8192 --out "$B2B" \
@@ -137,8 +138,13 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
         step 150 python3 benchmarks/compare.py --skip-existing --envs ant --n-envs 16384 \
             --no-raw --no-brax --methods model-0 --credit-chunk 16384 \
             --out "$OUT/trainer_throughput_chunked_gpu.json" --deadline-s "$(left 160)"
-        step 5 python3 $CMP --n-envs 1024,16384 --no-brax --no-raw --methods model-3,model-5 \
-            --deadline-s "$(left 15)"
+        step 75 python3 $CMP --n-envs 1024,16384 --no-brax --no-raw --methods model-3,model-5 \
+            --deadline-s "$(left 85)"
+        # at 16384 envs MB-Shapley fell to 0.57 x raw with 2048-transition model minibatches:
+        # do 32768-transition ones (8 sequential Adam steps an epoch, as 8192 at 4096) win it back?
+        step 5 python3 benchmarks/compare.py --skip-existing --envs halfcheetah,ant --n-envs 16384 \
+            --no-brax --methods model-1 --model-minibatch-size 32768 \
+            --out "$OUT/trainer_throughput_mb32768_gpu.json" --deadline-s "$(left 15)"
         ;;
     *) echo "part must be 0, 1, 2, 3, 4 or 5" >&2; exit 2 ;;
     esac
