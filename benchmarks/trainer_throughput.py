@@ -170,6 +170,7 @@ def record(cfg: TrainConfig, method: str, r: dict[str, Any]) -> dict[str, Any]:
         "rollout_length": cfg.rollout_length,
         "iterations_per_chunk": cfg.iterations_per_chunk,
         "model_minibatch_size": cfg.model_minibatch_size,
+        "credit_chunk": cfg.credit_chunk,  # states per credit pass (0: all at once)
         **r,
     }
 

@@ -174,7 +174,8 @@ class TrainConfig:
                 f"({self.model_minibatches:,} minibatches of {self.model_minibatch_size} x "
                 f"{self.model_epochs} epochs); at this batch --model-minibatch-size {good} "
                 "is much faster (on an H100 at 4096 envs x 16 steps, 8192 ran the whole loop "
-                "1.13x faster than 2048)"
+                "1.13x faster than 2048; at 16384 envs, 32768 ran MB-Shapley at 0.74x raw "
+                "stepping on an H200, 2048 at 0.57x on an H100)"
             )
         ppo_mb = self.steps_per_iteration // self.ppo_minibatches
         good = _largest_divisor_at_most(
