@@ -30,12 +30,13 @@
 #   part 3: the short set for issues 2-4 (see below), for a session with little device time.
 #   part 4: what session 5 left of issues 2 and 4 (see below), ~4 min.
 #   part 5: what session 10 left of issue 5 (see below), ~9 min.
+#   part 6: what session 11 left of issue 5 (see below), ~9 min.
 #   part 2: what part 1 missed; compare.py at 16384 and 1024 envs (shared, model-1, model-0,
 #           q-1); cost_growth.py (Ant 2x4/4x2/8x1 x M at 4096 envs, 8x1 taken from part 1);
 #           model-5 and model-3 at 16384 and 1024; raw stepping at 1024, 16384, 65536 envs.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
-PART=${1:?usage: bash benchmarks/gpu_suite.sh 0|1|2|3|4|5}
+PART=${1:?usage: bash benchmarks/gpu_suite.sh 0|1|2|3|4|5|6}
 OUT=${OUT:-benchmarks/results}
 PART_S=${PART_S:-540}
 mkdir -p "$OUT"
@@ -146,7 +147,18 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
             --no-brax --methods model-1 --model-minibatch-size 32768 \
             --out "$OUT/trainer_throughput_mb32768_gpu.json" --deadline-s "$(left 15)"
         ;;
-    *) echo "part must be 0, 1, 2, 3, 4 or 5" >&2; exit 2 ;;
+    6)  # what session 11 left of issue 5 (~9 min, any card: raw rows come first where the
+        # card lacks them): Brax PPO on mbca_jax's physics at 1024 and 16384 envs (so every
+        # env count has its own (3)/(2)), Ant's model-1/0 and q-1 at 1024, then model-3/5 on
+        # Ant at 1024 and 16384
+        step 250 python3 $CMP --n-envs 1024,16384 --brax-n-envs 1024,16384 --methods "" \
+            --deadline-s "$(left 260)"
+        step 150 python3 $CMP --envs ant --n-envs 1024 --no-brax --methods model-1,model-0,q-1 \
+            --deadline-s "$(left 160)"
+        step 5 python3 $CMP --envs ant --n-envs 1024,16384 --no-brax --methods model-3,model-5 \
+            --deadline-s "$(left 15)"
+        ;;
+    *) echo "part must be 0, 1, 2, 3, 4, 5 or 6" >&2; exit 2 ;;
     esac
     python3 benchmarks/compare.py --table "$TT"
     echo "part $PART done in $((SECONDS - START))s"
