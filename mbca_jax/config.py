@@ -52,6 +52,7 @@ class TrainConfig:
     episode_length: int = 1000
     solver_iterations: int = 2
     ls_iterations: int = 4
+    ctrl_cost_scale: float = 1.0  # times the task's control-cost weight (1 = the task's)
     # Credit assignment
     credit: str = "model"  # model (MB-*), q (Q-Shapley), shared (MAPPO)
     semivalue: str = "shapley"  # shapley | banzhaf | loo | size-K
@@ -193,7 +194,7 @@ class TrainConfig:
         return notes
 
     def env_options(self) -> dict[str, Any]:
-        return {
+        opts: dict[str, Any] = {
             "obs_depth": self.obs_depth,
             "root_obs": self.root_obs,
             "contact_forces": self.contact_forces,
@@ -201,6 +202,11 @@ class TrainConfig:
             "solver_iterations": self.solver_iterations,
             "ls_iterations": self.ls_iterations,
         }
+        if self.ctrl_cost_scale != 1.0:
+            from mbca_jax.envs import task_spec
+
+            opts["ctrl_cost_weight"] = task_spec(self.env).ctrl_cost_weight * self.ctrl_cost_scale
+        return opts
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -259,6 +265,9 @@ class TrainConfig:
         for flag, v in positive.items():
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ConfigError(flag, f"must be a positive integer, got {v!r}")
+        c = self.ctrl_cost_scale
+        if isinstance(c, bool) or not isinstance(c, (int, float)) or not 0 <= c < float("inf"):
+            raise ConfigError("--ctrl-cost-scale", f"must be a finite number >= 0, got {c!r}")
         m = self.num_minibatches
         if not isinstance(m, int) or isinstance(m, bool) or m < 0:
             raise ConfigError(
@@ -454,6 +463,9 @@ _HELP = {
     "episode_length": "steps before an episode is truncated",
     "solver_iterations": "MJX Newton solver iterations (see README, Physics settings)",
     "ls_iterations": "MJX line-search iterations",
+    "ctrl_cost_scale": "multiply the task's control-cost weight (HalfCheetah 0.1, Ant 0.5) by "
+    "this; 1 = the task as published, 0 = no control cost (a diagnostic: it changes the reward, "
+    "so returns are not comparable with published ones)",
     "credit": "model: semivalues of a learned one-step model (MB-*); q: semivalues of a Q critic "
     "(Q-Shapley); shared: one GAE advantage for all agents (MAPPO)",
     "semivalue": "shapley | banzhaf | loo | size-K (all weight on coalitions of size K) | "

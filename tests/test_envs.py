@@ -581,6 +581,27 @@ def test_rewards(robot):
     np.testing.assert_allclose(out.episode_return, out.reward + start.episode_return, rtol=1e-6)
 
 
+def test_ctrl_cost_scale_scales_the_task_control_cost():
+    """--ctrl-cost-scale k multiplies the task's control-cost weight (and so the reward's
+    control term); 1 leaves the task as published; bad values are refused."""
+    from mbca_jax.config import ConfigError, TrainConfig
+    from mbca_jax.envs import task_spec
+
+    acts = jnp.full((3, 8, 1), 0.5)
+    for name, weight in (("halfcheetah", 0.1), ("ant", 0.5)):
+        assert task_spec(name).ctrl_cost_weight == weight
+        assert TrainConfig(env=name).make_env().task.ctrl_cost_weight == weight
+        env = TrainConfig(env=name, ctrl_cost_scale=0.25).make_env()
+        assert env.task.ctrl_cost_weight == pytest.approx(0.25 * weight)
+        base = TrainConfig(env=name).make_env()
+        a = acts[:, : env.n_agents, : env.act_dim]
+        np.testing.assert_allclose(env.ctrl_cost(a), 0.25 * base.ctrl_cost(a), rtol=1e-6)
+        assert TrainConfig(env=name, ctrl_cost_scale=0.0).make_env().task.ctrl_cost_weight == 0
+    for bad in (-0.5, float("nan"), float("inf"), True):
+        with pytest.raises(ConfigError, match="--ctrl-cost-scale"):
+            TrainConfig(ctrl_cost_scale=bad).validate()
+
+
 def test_ant_contact_forces_in_obs():
     robot = _robot("ant")
     env, step = _stepper("ant", contact_forces=True)

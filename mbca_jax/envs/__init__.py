@@ -18,7 +18,16 @@ import mujoco
 from mbca_jax.envs.locomotion import EnvState, MultiAgentEnv, TaskSpec
 from mbca_jax.envs.partition import Layout, derive_layout, preset_partition
 
-__all__ = ["make", "ENVS", "PARTITIONS", "EnvState", "MultiAgentEnv", "Layout", "SOLVER_DEFAULTS"]
+__all__ = [
+    "make",
+    "task_spec",
+    "ENVS",
+    "PARTITIONS",
+    "EnvState",
+    "MultiAgentEnv",
+    "Layout",
+    "SOLVER_DEFAULTS",
+]
 
 # Brax's MuJoCo models and rewards (brax/envs/half_cheetah.py, ant.py).
 _SPECS: dict[str, tuple[str, TaskSpec]] = {
@@ -71,6 +80,11 @@ def canonical_name(name: str) -> str:
     if key not in _SPECS:
         raise ValueError(f"unknown env {name!r}; allowed: {', '.join(ENVS)}")
     return key
+
+
+def task_spec(name: str) -> TaskSpec:
+    """The reward and termination settings of robot `name` before any option changes them."""
+    return _SPECS[canonical_name(name)][1]
 
 
 def make(
