@@ -139,13 +139,18 @@ class TrainConfig:
             return 0
         return 2**n_agents if self.samples == 0 else 2 * n_agents * self.samples
 
+    @property
+    def credit_pass_states(self) -> int:
+        """States of one seed valued in one credit pass: `credit_chunk`, or the whole batch."""
+        return self.credit_chunk or self.steps_per_iteration
+
     def credit_layer_gb(self, n_agents: int) -> float:
         """GB of one hidden layer's activations in one credit pass: every seed's states of a pass
         (`credit_chunk`, or the whole batch) x coalitions per state x the widest hidden layer of
         f_s, f_r (or Q), float32. The compiled program holds about two such layers (H100: Ant
         8x1 exact at 4096 envs, 8.6 GB a layer, 18.4 GB program; at 16384 envs, 34.4 GB a
         layer, it ran out of memory allocating 32.02 GiB)."""
-        states = (self.credit_chunk or self.steps_per_iteration) * self.seeds
+        states = self.credit_pass_states * self.seeds
         hidden = self.q_hidden if self.credit == "q" else self.dynamics_hidden + self.reward_hidden
         return states * self.coalition_values_per_state(n_agents) * max(hidden) * 4 / 1e9
 
@@ -155,7 +160,7 @@ class TrainConfig:
         notes = []
         gb = 0.0 if n_agents is None else self.credit_layer_gb(n_agents)
         if gb > CREDIT_LAYER_GB_ADVICE:
-            states = self.credit_chunk or self.steps_per_iteration  # per seed and pass
+            states = self.credit_pass_states
             per_state = gb / states
             chunk = _largest_divisor_at_most(
                 self.steps_per_iteration, max(1, int(CREDIT_LAYER_GB_TARGET / per_state))
@@ -194,19 +199,17 @@ class TrainConfig:
         return notes
 
     def env_options(self) -> dict[str, Any]:
-        opts: dict[str, Any] = {
+        from mbca_jax.envs import task_spec
+
+        return {
             "obs_depth": self.obs_depth,
             "root_obs": self.root_obs,
             "contact_forces": self.contact_forces,
             "episode_length": self.episode_length,
             "solver_iterations": self.solver_iterations,
             "ls_iterations": self.ls_iterations,
+            "ctrl_cost_weight": task_spec(self.env).ctrl_cost_weight * self.ctrl_cost_scale,
         }
-        if self.ctrl_cost_scale != 1.0:
-            from mbca_jax.envs import task_spec
-
-            opts["ctrl_cost_weight"] = task_spec(self.env).ctrl_cost_weight * self.ctrl_cost_scale
-        return opts
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -590,10 +590,10 @@ def test_ctrl_cost_scale_scales_the_task_control_cost():
     acts = jnp.full((3, 8, 1), 0.5)
     for name, weight in (("halfcheetah", 0.1), ("ant", 0.5)):
         assert task_spec(name).ctrl_cost_weight == weight
-        assert TrainConfig(env=name).make_env().task.ctrl_cost_weight == weight
+        base = TrainConfig(env=name).make_env()
+        assert base.task.ctrl_cost_weight == weight
         env = TrainConfig(env=name, ctrl_cost_scale=0.25).make_env()
         assert env.task.ctrl_cost_weight == pytest.approx(0.25 * weight)
-        base = TrainConfig(env=name).make_env()
         a = acts[:, : env.n_agents, : env.act_dim]
         np.testing.assert_allclose(env.ctrl_cost(a), 0.25 * base.ctrl_cost(a), rtol=1e-6)
         assert TrainConfig(env=name, ctrl_cost_scale=0.0).make_env().task.ctrl_cost_weight == 0
