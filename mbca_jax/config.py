@@ -19,6 +19,7 @@ __all__ = ["TrainConfig", "ConfigError", "parse_args", "build_parser", "semivalu
 CREDITS = ("model", "q", "shared")
 DEFAULT_ACTIONS = ("zeros", "mean")
 CREDIT_TRACES = ("grand", "shared")
+CREDIT_TERMINATIONS = ("observed", "model")
 _SEMIVALUE_RE = re.compile(r"^(shapley|banzhaf|loo|size-(\d+))$")
 _NUMBER = r"\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*"
 _P_VECTOR_RE = re.compile(rf"^{_NUMBER}(,{_NUMBER})*$")  # a user's own p: "0.5,0,0,0,0,0.5"
@@ -62,6 +63,7 @@ class TrainConfig:
     credit_horizon: int = 1  # model steps in v(C) (1 = the paper's one-step model)
     credit_lambda: float = 0.0  # λ of the observed trace added to v(N) (0 = the paper's)
     credit_trace: str = "grand"  # who gets that trace: grand (p_(n-1) of it) | shared (all)
+    credit_termination: str = "observed"  # bootstrap cut in v(C): observed end | model's state
     # Scale
     seeds: int = 1
     seed: int = 0
@@ -318,6 +320,19 @@ class TrainConfig:
             )
         if self.credit_trace != "grand" and self.credit_lambda == 0:
             raise ConfigError("--credit-trace", "only means something with --credit-lambda > 0")
+        if self.credit_termination not in CREDIT_TERMINATIONS:
+            raise ConfigError(
+                "--credit-termination",
+                f"unknown {self.credit_termination!r}; allowed: {', '.join(CREDIT_TERMINATIONS)}",
+            )
+        if self.credit_termination == "model" and (
+            self.credit != "model" or self.credit_horizon != 1
+        ):
+            raise ConfigError(
+                "--credit-termination",
+                "model is for --credit model with --credit-horizon 1 (got --credit "
+                f"{self.credit}, --credit-horizon {self.credit_horizon})",
+            )
         if self.credit_chunk < 0:
             raise ConfigError("--credit-chunk", f"must be >= 0, got {self.credit_chunk}")
         if self.obs_depth < 0:
@@ -488,6 +503,12 @@ _HELP = {
     "of v(N), so agent i gets p_(n-1) of it: all of it under leave-one-out, 1/n under Shapley, "
     "1/2^(n-1) under Banzhaf) or shared (every agent gets all of it, as MAPPO shares its "
     "advantage: semivalue credit for step t, shared credit for what follows)",
+    "credit_termination": "beyond the paper: where v(C)'s bootstrap γ V(s') is cut at an "
+    "episode's end. observed: where the recorded step ended it, the same for every coalition, "
+    "so no agent is credited for a fall; model: where the coalition's own predicted next state "
+    "s + f_s(s, ã) breaks the task's health rule (Ant: torso height out of range), so the "
+    "agents whose actions make the model predict a fall lose its future value (model credit, "
+    "horizon 1; a no-op on tasks that never end early)",
     "credit_chunk": "evaluate coalition values this many states at a time (0 = all; bounds memory)",
     "seeds": "independent seeds trained together (vmapped) in one program",
     "seed": "base random seed",

@@ -56,11 +56,15 @@ def model_coalition_values(
     gamma: float,
     not_terminal: Array | None = None,
     default: Array | None = None,
+    healthy_fn: Callable[[Array], Array] | None = None,
 ) -> Array:
     """v(C) = f_r(s, ã) + γ V(s + f_s(s, ã)) for masks (K, B, N) -> (K, B).
 
     states (B, S), actions (B, N, A); `not_terminal` (B,) zeroes the bootstrap of transitions
-    that terminated; `default` (B, N, A) the actions of agents outside C (None: zeros).
+    that terminated (the observed end, the same for every coalition); `default` (B, N, A) the
+    actions of agents outside C (None: zeros). `healthy_fn` maps predicted next states
+    (K, B, S) to (K, B) bool: with it, each coalition's bootstrap is also zeroed where its own
+    predicted next state ends the episode (the task's termination rule on the model's state).
     reward_fn/dynamics_fn take (s, ã) with broadcastable leading dims.
     """
     a_tilde = mask_actions(actions, masks, default)
@@ -69,6 +73,10 @@ def model_coalition_values(
     boot = value_fn(s_next)
     if not_terminal is not None:
         boot = boot * not_terminal
+    if healthy_fn is not None:
+        healthy = healthy_fn(s_next)
+        chex.assert_equal_shape([healthy, boot])
+        boot = jnp.where(healthy, boot, 0.0)
     return r + gamma * boot
 
 

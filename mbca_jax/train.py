@@ -269,6 +269,10 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
                 return lambda s, a, x, masks: credit_lib.model_rollout_coalition_values(
                     f_r, f_s, v, s, a, masks, cfg.gamma, *x["horizon"], x["default"]
                 )
+            if cfg.credit_termination == "model":
+                return lambda s, a, x, masks: credit_lib.model_coalition_values(
+                    f_r, f_s, v, s, a, masks, cfg.gamma, None, x["default"], env.healthy_state
+                )
             return lambda s, a, x, masks: credit_lib.model_coalition_values(
                 f_r, f_s, v, s, a, masks, cfg.gamma, x["not_terminal"], x["default"]
             )

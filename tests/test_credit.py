@@ -247,6 +247,31 @@ def test_terminal_flags_zero_the_bootstrap():
     assert not np.allclose(live[:, term], reward_only[:, term])
 
 
+def test_predicted_termination_zeroes_each_coalitions_own_bootstrap():
+    """healthy_fn on each coalition's predicted next state: a loop over all 2^N coalitions,
+    with the rule "first state dimension of s + f_s(s, ã) below its median" as the end."""
+    states, actions = _data(11)
+    masks = np.broadcast_to(np.asarray(semivalues.all_coalitions(N))[:, None], (2**N, B, N))
+    a = np.asarray(actions)
+    nexts = [np.asarray(states + _f_s(states, jnp.asarray(a * m[..., None]))) for m in masks]
+    cut = float(np.median(np.stack(nexts)[..., 0]))
+    healthy_fn = lambda s_next: s_next[..., 0] >= cut
+    got = np.asarray(
+        credit.model_coalition_values(
+            _f_r, _f_s, _v, states, actions, jnp.asarray(masks), GAMMA, healthy_fn=healthy_fn
+        )
+    )
+    ended = np.zeros((2**N, B), bool)
+    for k in range(2**N):
+        a_t = jnp.asarray(a * masks[k][..., None])
+        ended[k] = nexts[k][:, 0] < cut
+        boot = np.where(ended[k], 0.0, np.asarray(_v(jnp.asarray(nexts[k]))))
+        want = np.asarray(_f_r(states, a_t)) + GAMMA * boot
+        np.testing.assert_allclose(got[k], want, rtol=1e-5, atol=1e-6)
+    # The cut differs between coalitions of one state (else it would be the observed flag).
+    assert (ended.any(0) & ~ended.all(0)).any()
+
+
 @pytest.mark.parametrize("semivalue", SEMIVALUES)
 @pytest.mark.parametrize("chunk", [2, 4])
 def test_chunked_equals_unchunked_exact(semivalue, chunk):

@@ -534,6 +534,21 @@ def test_ant_terminates_out_of_healthy_range_and_auto_resets():
     gz = env.layout.state_index.tolist().index(z)
     assert abs(float(out.next_global_obs[0, gz]) - 0.1) < 0.05
     assert abs(float(out.global_obs[0, gz]) - qz[0]) < 1e-6
+    # The health rule on global states (what --credit-termination model applies to the
+    # model's predicted states) agrees with the step's own decision, and flags non-finite.
+    assert env.terminates
+    np.testing.assert_array_equal(np.asarray(env.healthy_state(out.next_global_obs)), ~term)
+    s = np.asarray(out.next_global_obs[2])
+    probe = np.stack([s] * 5)
+    probe[:, gz] = [0.2, 1.0, 0.19, 1.01, 0.5]
+    probe[4, -1] = np.nan
+    np.testing.assert_array_equal(
+        np.asarray(env.healthy_state(probe)), [True, True, False, False, False]
+    )
+    cheetah = _robot("halfcheetah")
+    assert not cheetah.env.terminates
+    far = np.asarray(cheetah.reset(jax.random.PRNGKey(0)).global_obs) + 100.0
+    assert bool(cheetah.env.healthy_state(far))  # no height rule: any finite state is healthy
 
 
 def test_truncation_at_episode_length():

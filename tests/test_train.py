@@ -620,3 +620,43 @@ def test_credit_lambda_adds_the_observed_trace_to_the_grand_coalition():
     for bad in (dict(credit_trace="all"), dict(credit_trace="shared", credit_lambda=0.0)):
         with pytest.raises(ConfigError, match="--credit-trace"):
             dataclasses.replace(cfg, **bad).validate()
+
+
+def test_credit_termination_model_cuts_each_coalitions_bootstrap_by_its_predicted_state():
+    """--credit-termination model applies Ant's health rule to s + f_s(s, ã) of every
+    coalition. With the torso height far out of range in a batch (and not changing, so the
+    fitted-delta normaliser keeps the model's predicted height there), every coalition's
+    bootstrap is cut: the credit equals the observed mode's with every step terminated. With
+    it at a healthy 0.55 it equals the observed mode's with no step terminated. Misuse is
+    refused."""
+    cfg = dataclasses.replace(TINY, credit="model", adv_norm=False)
+    observed = train.make_trainer(cfg)
+    model = train.make_trainer(dataclasses.replace(cfg, credit_termination="model"))
+    ts = jax.jit(observed.init)(jax.random.PRNGKey(3))
+    _, shapes = jax.eval_shape(observed.phases["collect"], ts, jax.random.PRNGKey(4))
+    keys = iter(jax.random.split(jax.random.PRNGKey(6), len(shapes)))
+    batch = jax.tree.map(lambda x: jax.random.normal(next(keys), x.shape).astype(x.dtype), shapes)
+    batch = batch._replace(
+        terminated=np.zeros(batch.reward.shape, bool), truncated=np.zeros(batch.reward.shape, bool)
+    )
+    gz = observed.env.layout.state_index.tolist().index(observed.env.layout.z_qpos)
+    prepare = jax.jit(observed.phases["prepare"])
+    credit_obs, credit_model = jax.jit(observed.phases["credit"]), jax.jit(model.phases["credit"])
+    key = jax.random.PRNGKey(5)
+    for height in (5.0, 0.55):
+        b = batch._replace(
+            state=batch.state.at[..., gz].set(height),
+            next_state=batch.next_state.at[..., gz].set(height),
+        )
+        ts_h, d = prepare(ts, b)
+        got = np.asarray(credit_model(ts_h, key, d)[0])
+        live = np.asarray(credit_obs(ts_h, key, d)[0])
+        cut = d._replace(not_terminal=np.zeros_like(d.not_terminal))
+        cut = np.asarray(credit_obs(ts_h, key, cut)[0])
+        assert not np.allclose(live, cut, atol=1e-3)  # the bootstrap matters to the credit
+        np.testing.assert_allclose(got, cut if height > 1 else live, rtol=1e-5, atol=1e-5)
+
+    for bad in (dict(credit_termination="predicted"), dict(credit="q", credit_termination="model"),
+                dict(credit_termination="model", credit_horizon=2)):  # fmt: skip
+        with pytest.raises(ConfigError, match="--credit-termination"):
+            dataclasses.replace(cfg, **bad).validate()

@@ -19,6 +19,7 @@ import dataclasses
 import io
 from typing import Any
 
+import chex
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -112,6 +113,9 @@ class MultiAgentEnv:
         self._obs_index = np.maximum(layout.obs_index, 0)
         self._obs_mask = layout.obs_index >= 0
         self._act_mask = layout.action_mask.astype(np.float32)
+        # Position of the root's height in the global state (-1: none).
+        where_z = np.flatnonzero(np.asarray(layout.state_index) == layout.z_qpos)
+        self._z_state = int(where_z[0]) if layout.z_qpos >= 0 and where_z.size else -1
 
     # -- shapes -----------------------------------------------------------------------------
     n_agents = property(lambda self: self.layout.n_agents)
@@ -200,6 +204,28 @@ class MultiAgentEnv:
         every finite step of these tasks (a terminating task pays its healthy reward also on
         the step that ends it; a non-terminating one is taken as healthy)."""
         return reward - self.task.healthy_reward + self.ctrl_cost(actions)
+
+    @property
+    def terminates(self) -> bool:
+        """Whether an unhealthy state ends the episode (Ant: torso height out of range)."""
+        return bool(
+            self.task.terminate_when_unhealthy
+            and self.task.healthy_z_range is not None
+            and self._z_state >= 0
+        )
+
+    def healthy_state(self, global_state: jax.Array) -> jax.Array:
+        """The task's health rule on global states (..., S) -> (...,) bool: finite and, where
+        the task has a healthy height range, the root's height inside it. On a true step,
+        `healthy_state(next_global_obs)` is `~terminated` (what `step` decides from qpos);
+        on a model's predicted state it is the termination the model predicts."""
+        chex.assert_axis_dimension(global_state, -1, self.state_dim)
+        healthy = jnp.all(jnp.isfinite(global_state), axis=-1)
+        if self.task.healthy_z_range is not None and self._z_state >= 0:
+            z = global_state[..., self._z_state]
+            lo, hi = self.task.healthy_z_range
+            healthy = healthy & (z >= lo) & (z <= hi)
+        return healthy
 
     def step(self, state: EnvState, actions: jax.Array) -> EnvState:
         """One control step (`n_frames` physics steps) with actions (N, A); auto-resets."""
