@@ -120,6 +120,8 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
         r, s2, term = jax.lax.map(coalitions, (states, d.a_env))  # (B, K), (B, K, S), (B, K)
         v2 = trainer.value(ts_p, s2)
         out["recorded_reward_error"] = jnp.max(jnp.abs(r[:, -1] - d.r))  # mask 2^n-1 = all
+        out["ended"] = jnp.mean(term[:, -1])
+        out["split"] = jnp.mean(jnp.any(term, axis=1) & ~jnp.all(term, axis=1))
         for name, g in parts.items():
             truth = semivalues.exact(r + g * (1.0 - term.astype(r.dtype)) * v2, p)
             model, _ = trainers[g].phases["credit"](ts_p, k_credit, d)
@@ -140,6 +142,11 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
         "states": int(res["full"][0].shape[0]),
         "gamma": cfg.gamma,
         "recorded_reward_max_error": float(res["recorded_reward_error"]),
+        # Share of states whose recorded step ended the episode, and share where the
+        # simulator's coalitions disagree on whether it ends (what a per-coalition
+        # termination, --credit-termination model, can credit at all).
+        "ended_fraction": float(res["ended"]),
+        "coalition_split_end_fraction": float(res["split"]),
         "full": agreement(*res["full"]),
         "reward_only": agreement(*res["reward_only"]) if "reward_only" in res else None,
     }
@@ -159,6 +166,11 @@ def table(res: dict[str, Any]) -> str:
         rows.append(
             f"| {name} | {f['corr'][i]:.2f} | {f['r2'][i]:.2f} | {f['sign_agreement'][i]:.2f} | "
             f"{f['std_model'][i]:.3g} | {f['std_simulator'][i]:.3g} | {reward} |"
+        )
+    if "ended_fraction" in res:
+        rows.append(
+            f"\nepisode ended at {res['ended_fraction']:.4f} of the states; the simulator's "
+            f"coalitions disagree on the end at {res['coalition_split_end_fraction']:.4f}"
         )
     return "\n".join(rows)
 

@@ -333,7 +333,9 @@ def test_credit_fidelity_steps_the_simulator_for_every_coalition(run_dir):
             assert len(v) == 8, k
         assert np.all(np.isfinite(res[part]["sign_agreement"]))
         assert np.all(np.asarray(res[part]["std_simulator"]) > 0)
-    assert "agent" in credit_fidelity.table(res)
+    assert 0.0 <= res["coalition_split_end_fraction"] <= 1.0
+    assert 0.0 <= res["ended_fraction"] <= 1.0
+    assert "agent" in credit_fidelity.table(res) and "disagree" in credit_fidelity.table(res)
 
 
 def test_credit_fidelity_needs_a_model_or_q_run(run_dir, tmp_path):
