@@ -19,6 +19,9 @@ agent: the correlation of the learned credit with the simulator's over all state
 R² = 1 - Σ(φ̂ - φ*)² / Σ(φ* - mean φ*)², the fraction of states where the signs agree, and
 the two credits' standard deviations.
 The simulator's value of the full coalition reproduces the recorded rewards (checked).
+A `--credit-lambda` run is compared on its one-step semivalue (its trace is observed returns,
+not modelled). Also reported: the share of states whose step ended the episode and the share
+where the simulator's coalitions disagree on whether it ends.
 """
 
 from __future__ import annotations
@@ -73,13 +76,18 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
         raise ViewError(
             f"{run_dir}: --credit {cfg.credit}; fidelity needs a --credit model or q run"
         )
-    if cfg.default_action != "zeros" or cfg.credit_horizon != 1 or cfg.credit_lambda != 0:
+    if cfg.default_action != "zeros" or cfg.credit_horizon != 1:
         raise ViewError(
-            f"{run_dir}: only the paper's credit (default action zeros, horizon 1, credit lambda 0)"
+            f"{run_dir}: only one-step credit with the zero default action (default action "
+            "zeros, horizon 1)"
         )
     if not 0 <= seed_index < cfg.seeds:
         raise ViewError(f"--seed-index {seed_index}: the run has {cfg.seeds} seed(s)")
-    exact = dataclasses.replace(cfg, adv_norm=False, credit_chunk=0, samples=0)
+    # A --credit-lambda run is measured on its one-step semivalue: its trace is observed
+    # returns, the same for the learned and the simulator's credit.
+    exact = dataclasses.replace(
+        cfg, adv_norm=False, credit_chunk=0, samples=0, credit_lambda=0.0, credit_trace="grand"
+    )
     parts = (
         {"full": cfg.gamma, "reward_only": 0.0} if cfg.credit == "model" else {"full": cfg.gamma}
     )
@@ -141,6 +149,7 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
         "agents": runs.agent_labels(env),
         "states": int(res["full"][0].shape[0]),
         "gamma": cfg.gamma,
+        "credit_lambda": cfg.credit_lambda,  # > 0: the numbers are of the one-step part
         "recorded_reward_max_error": float(res["recorded_reward_error"]),
         # Share of states whose recorded step ended the episode, and share where the
         # simulator's coalitions disagree on whether it ends (what a per-coalition
@@ -156,7 +165,8 @@ def table(res: dict[str, Any]) -> str:
     """Markdown table of a credit_fidelity result."""
     rows = [
         f"{res['method']} on {res['env']}, {res['states']} states: "
-        "learned credit vs simulator credit",
+        "learned credit vs simulator credit"
+        + (" (one-step part; the run adds a λ-trace)" if res.get("credit_lambda") else ""),
         "| agent | corr | R² | sign agree | std learned | std sim | corr (reward only) |",
         "|---|---|---|---|---|---|---|",
     ]
