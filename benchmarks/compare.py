@@ -110,17 +110,7 @@ def fill_derived(records: list[dict[str, Any]], card: str) -> None:
         )
 
 
-def common(env: str, partition: str, n_envs: int, method: str) -> dict[str, Any]:
-    """The key fields and versions of a record made here."""
-    return {
-        "card": tt.card_name(),
-        "jax": jax.__version__,
-        "date": time.strftime("%Y-%m-%d"),
-        "env": env,
-        "partition": partition,
-        "n_envs": n_envs,
-        "method": method,
-    }
+common = tt.key_fields  # the key fields and versions of a record made here
 
 
 def raw_record(env: str, n_envs: int, steps: int) -> dict[str, Any]:

@@ -156,17 +156,25 @@ def measure(
     }
 
 
-def record(cfg: TrainConfig, method: str, r: dict[str, Any]) -> dict[str, Any]:
-    """One JSON record: card, versions, date, the config's scale and `r`."""
-    part = cfg.partition or DEFAULT_PARTITION[cfg.env]
+def key_fields(env: str, partition: str, n_envs: int, method: str) -> dict[str, Any]:
+    """The fields every benchmark record starts with: card, versions, date and what ran."""
     return {
         "card": card_name(),
         "jax": jax.__version__,
         "date": time.strftime("%Y-%m-%d"),
-        "env": cfg.env,
-        "partition": part if isinstance(part, str) else json.dumps(part),
-        "n_envs": cfg.num_envs,
+        "env": env,
+        "partition": partition,
+        "n_envs": n_envs,
         "method": method,
+    }
+
+
+def record(cfg: TrainConfig, method: str, r: dict[str, Any]) -> dict[str, Any]:
+    """One JSON record: card, versions, date, the config's scale and `r`."""
+    part = cfg.partition or DEFAULT_PARTITION[cfg.env]
+    part = part if isinstance(part, str) else json.dumps(part)
+    return {
+        **key_fields(cfg.env, part, cfg.num_envs, method),
         "rollout_length": cfg.rollout_length,
         "iterations_per_chunk": cfg.iterations_per_chunk,
         "model_minibatch_size": cfg.model_minibatch_size,
