@@ -216,9 +216,9 @@ class MultiAgentEnv:
 
     def healthy_state(self, global_state: jax.Array) -> jax.Array:
         """The task's health rule on global states (..., S) -> (...,) bool: finite and, where
-        the task has a healthy height range, the root's height inside it. On a true step,
-        `healthy_state(next_global_obs)` is `~terminated` (what `step` decides from qpos);
-        on a model's predicted state it is the termination the model predicts."""
+        the task has a healthy height range, the root's height inside it. On a true step that
+        stayed finite, `healthy_state(next_global_obs)` is `~terminated` (what `step` decides
+        from qpos); on a model's predicted state it is the termination the model predicts."""
         chex.assert_axis_dimension(global_state, -1, self.state_dim)
         healthy = jnp.all(jnp.isfinite(global_state), axis=-1)
         if self.task.healthy_z_range is not None and self._z_state >= 0:
