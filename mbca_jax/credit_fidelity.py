@@ -137,7 +137,11 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
         return out
 
     res = jax.device_get(measure(ts, jax.random.PRNGKey(seed)))
-    if res["replay_error"] > 1e-4 or res["recorded_reward_error"] > 1e-4:
+    # The replay runs the collection's own batched step again: it must match to rounding.
+    # The full coalition steps each state inside another batch shape (lax.map over states,
+    # vmap over coalitions), whose float rounding differs; Ant's contacts can grow that to
+    # ~3e-3 in a step's reward (seen once in 4,096 states), so it gets 1 % of a unit reward.
+    if res["replay_error"] > 1e-4 or res["recorded_reward_error"] > 1e-2:
         raise RuntimeError(
             "the simulator did not reproduce the collected rewards "
             f"(replay {res['replay_error']:.3g}, full coalition {res['recorded_reward_error']:.3g})"
