@@ -170,7 +170,7 @@ def table(res: dict[str, Any]) -> str:
     rows = [
         f"{res['method']} on {res['env']}, {res['states']} states: "
         "learned credit vs simulator credit"
-        + (" (one-step part; the run adds a λ-trace)" if res.get("credit_lambda") else ""),
+        + (" (one-step part; the run adds a λ-trace)" if res["credit_lambda"] else ""),
         "| agent | corr | R² | sign agree | std learned | std sim | corr (reward only) |",
         "|---|---|---|---|---|---|---|",
     ]
@@ -181,11 +181,10 @@ def table(res: dict[str, Any]) -> str:
             f"| {name} | {f['corr'][i]:.2f} | {f['r2'][i]:.2f} | {f['sign_agreement'][i]:.2f} | "
             f"{f['std_model'][i]:.3g} | {f['std_simulator'][i]:.3g} | {reward} |"
         )
-    if "ended_fraction" in res:
-        rows.append(
-            f"\nepisode ended at {res['ended_fraction']:.4f} of the states; the simulator's "
-            f"coalitions disagree on the end at {res['coalition_split_end_fraction']:.4f}"
-        )
+    rows.append(
+        f"\nepisode ended at {res['ended_fraction']:.4f} of the states; the simulator's "
+        f"coalitions disagree on the end at {res['coalition_split_end_fraction']:.4f}"
+    )
     return "\n".join(rows)
 
 

@@ -269,13 +269,14 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
                 return lambda s, a, x, masks: credit_lib.model_rollout_coalition_values(
                     f_r, f_s, v, s, a, masks, cfg.gamma, *x["horizon"], x["default"]
                 )
-            if cfg.credit_termination == "model":
-                return lambda s, a, x, masks: credit_lib.model_coalition_values(
-                    f_r, f_s, v, s, a, masks, cfg.gamma, None, x["default"], env.healthy_state
-                )
+            # The bootstrap is cut by the recorded end, or by each coalition's predicted state.
+            predicted = cfg.credit_termination == "model"
             return lambda s, a, x, masks: credit_lib.model_coalition_values(
-                f_r, f_s, v, s, a, masks, cfg.gamma, x["not_terminal"], x["default"]
-            )
+                f_r, f_s, v, s, a, masks, cfg.gamma,
+                None if predicted else x["not_terminal"],
+                x["default"],
+                env.healthy_state if predicted else None,
+            )  # fmt: skip
         q = lambda s, a: nets.q_apply(ts.model["q"], s, a, None)
         return lambda s, a, x, masks: credit_lib.q_coalition_values(q, s, a, masks, x["default"])
 

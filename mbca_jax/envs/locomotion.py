@@ -115,7 +115,7 @@ class MultiAgentEnv:
         self._act_mask = layout.action_mask.astype(np.float32)
         # Position of the root's height in the global state (-1: none).
         where_z = np.flatnonzero(np.asarray(layout.state_index) == layout.z_qpos)
-        self._z_state = int(where_z[0]) if layout.z_qpos >= 0 and where_z.size else -1
+        self._z_state = int(where_z[0]) if where_z.size else -1
 
     # -- shapes -----------------------------------------------------------------------------
     n_agents = property(lambda self: self.layout.n_agents)
@@ -222,10 +222,13 @@ class MultiAgentEnv:
         chex.assert_axis_dimension(global_state, -1, self.state_dim)
         healthy = jnp.all(jnp.isfinite(global_state), axis=-1)
         if self.task.healthy_z_range is not None and self._z_state >= 0:
-            z = global_state[..., self._z_state]
-            lo, hi = self.task.healthy_z_range
-            healthy = healthy & (z >= lo) & (z <= hi)
+            healthy = healthy & self._height_ok(global_state[..., self._z_state])
         return healthy
+
+    def _height_ok(self, z: jax.Array) -> jax.Array:
+        """The root's height z (...,) inside the task's healthy range (both ends included)."""
+        lo, hi = self.task.healthy_z_range
+        return (z >= lo) & (z <= hi)
 
     def step(self, state: EnvState, actions: jax.Array) -> EnvState:
         """One control step (`n_frames` physics steps) with actions (N, A); auto-resets."""
@@ -245,8 +248,7 @@ class MultiAgentEnv:
         finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
         healthy = finite
         if t.healthy_z_range is not None and lay.z_qpos >= 0:
-            z = data.qpos[lay.z_qpos]
-            healthy = healthy & (z >= t.healthy_z_range[0]) & (z <= t.healthy_z_range[1])
+            healthy = healthy & self._height_ok(data.qpos[lay.z_qpos])
         healthy_reward = (
             t.healthy_reward if t.terminate_when_unhealthy else t.healthy_reward * healthy
         )
