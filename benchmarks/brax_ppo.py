@@ -35,6 +35,7 @@ module for this process only.
 from __future__ import annotations
 
 import argparse
+import itertools
 import statistics
 import time
 from collections.abc import Sequence
@@ -239,6 +240,11 @@ def summarise(calls: list[tuple[float, int, dict]], t0: float, kw: dict) -> dict
         * kw["num_minibatches"]
         * kw["action_repeat"],
         "eval_episode_reward": _maybe_float(calls[-1][2].get("eval/episode_reward")),
+        "eval_curve": [
+            [step, float(m["eval/episode_reward"])]
+            for _, step, m in calls
+            if "eval/episode_reward" in m
+        ],
     }
 
 
@@ -253,12 +259,14 @@ def run(
     num_eval_envs: int = 128,
     run_evals: bool = True,
     raw_steps: int = 0,
+    seed: int | None = None,
 ) -> dict[str, Any]:
     """Train Brax PPO on `name` with `physics` and return its timing record (see module doc).
 
     `run_evals=False` skips Brax's evaluator (no eval compile or rollouts; progress_fn then
     reports training metrics only). `raw_steps` > 0 also measures raw stepping of the same
-    Brax env at the same env count."""
+    Brax env at the same env count. `seed` replaces the published seed (the record's
+    `eval_curve` is then that seed's [env step, mean eval return] after each epoch)."""
     from brax.training.agents.ppo import train as ppo
 
     shim_jax()
@@ -269,6 +277,7 @@ def run(
         num_evals=num_evals,
         batch_size=batch_size,
         num_minibatches=num_minibatches,
+        seed=seed,
     )
     env = make_env(name, physics)
     calls: list[tuple[float, int, dict]] = []
@@ -287,7 +296,7 @@ def run(
         **solver_of(env.sys),
         "n_envs": kw["num_envs"],
         **{k: kw[k] for k in ("num_timesteps", "num_evals", "batch_size", "num_minibatches")},
-        **{k: kw[k] for k in ("unroll_length", "num_updates_per_batch")},
+        **{k: kw[k] for k in ("unroll_length", "num_updates_per_batch", "seed")},
         "num_eval_envs": num_eval_envs if run_evals else 0,
         **summarise(calls, t0, kw),
         "total_s": total_s,
@@ -325,37 +334,47 @@ def main() -> None:
     ap.add_argument("--num-eval-envs", type=int, default=128)
     ap.add_argument("--no-evals", action="store_true", help="skip Brax's evaluator")
     ap.add_argument("--raw-steps", type=int, default=0, help="also time raw stepping (0: no)")
+    ap.add_argument(
+        "--seeds",
+        default=None,
+        help="comma list of seeds, one run each (default: the published seed); with "
+        "--num-timesteps 10485760 this is figure 1's reference row",
+    )
     ap.add_argument("--out", default=None, help="JSON list of records (appended to)")
     args = ap.parse_args()
     info = meta()
     print(f"{info['card']}, jax {info['jax']}, brax {info['brax']}; shimmed: {shim_jax()}")
     records = []
-    for name in args.envs.split(","):
-        for physics in args.physics.split(","):
-            r = run(
-                name,
-                physics,
-                num_envs=args.num_envs,
-                num_timesteps=args.num_timesteps,
-                num_evals=args.num_evals,
-                batch_size=args.batch_size,
-                num_minibatches=args.num_minibatches,
-                num_eval_envs=args.num_eval_envs,
-                run_evals=not args.no_evals,
-                raw_steps=args.raw_steps,
-            )
-            records.append({**info, **r})
-            raw = f"  raw {r['raw_steps_per_sec']:,.0f}/s" if "raw_steps_per_sec" in r else ""
-            print(
-                f"{name:12s} {physics:5s} {r['solver_iterations']}:{r['ls_iterations']}"
-                f" {r['n_envs']:6d} envs  {r['steps_per_sec']:>11,.0f} steps/s (train)"
-                f"  {r['wall_steps_per_sec']:>11,.0f} (wall, eval incl.)"
-                f"  compile {r['compile_s']:.1f}s  total {r['total_s']:.1f}s"
-                f"  mem {r['peak_mem_gb']}{raw}",
-                flush=True,
-            )
-            if args.out:
-                results.save(args.out, results.load(args.out) + [records[-1]])
+    seeds = [int(x) for x in args.seeds.split(",")] if args.seeds else [None]
+    for name, physics, seed in itertools.product(
+        args.envs.split(","), args.physics.split(","), seeds
+    ):
+        r = run(
+            name,
+            physics,
+            num_envs=args.num_envs,
+            num_timesteps=args.num_timesteps,
+            num_evals=args.num_evals,
+            batch_size=args.batch_size,
+            num_minibatches=args.num_minibatches,
+            num_eval_envs=args.num_eval_envs,
+            run_evals=not args.no_evals,
+            raw_steps=args.raw_steps,
+            seed=seed,
+        )
+        records.append({**info, **r})
+        raw = f"  raw {r['raw_steps_per_sec']:,.0f}/s" if "raw_steps_per_sec" in r else ""
+        print(
+            f"{name:12s} {physics:5s} {r['solver_iterations']}:{r['ls_iterations']}"
+            f" {r['n_envs']:6d} envs  {r['steps_per_sec']:>11,.0f} steps/s (train)"
+            f"  {r['wall_steps_per_sec']:>11,.0f} (wall, eval incl.)"
+            f"  compile {r['compile_s']:.1f}s  total {r['total_s']:.1f}s"
+            f"  mem {r['peak_mem_gb']}{raw}  seed {r['seed']}"
+            f"  eval return {r['eval_episode_reward']}",
+            flush=True,
+        )
+        if args.out:
+            results.save(args.out, results.load(args.out) + [records[-1]])
 
 
 if __name__ == "__main__":
