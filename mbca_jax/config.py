@@ -123,6 +123,16 @@ class TrainConfig:
         return max(1, self.steps_per_iteration // self.model_minibatch_size)
 
     @property
+    def model_fit_schedule(self) -> tuple[int, int]:
+        """(epochs, minibatches per epoch) of the credit's learned function each iteration:
+        f_s and f_r take `model_epochs` passes in minibatches of `model_minibatch_size`; the Q
+        critic of `credit="q"` takes the critic's own schedule (`critic_epochs` x
+        `ppo_minibatches`), so the model-free baseline gets as many optimizer steps as V."""
+        if self.credit == "q":
+            return self.critic_epochs, self.ppo_minibatches
+        return self.model_epochs, self.model_minibatches
+
+    @property
     def ppo_minibatches(self) -> int:
         """PPO and critic minibatches per epoch: `num_minibatches`, or for 0 (auto) about 64
         transitions each, between 4 and 32 minibatches, as the largest divisor of the batch
@@ -175,7 +185,7 @@ class TrainConfig:
                 f"(~{per_state * chunk:.1f} GB per layer)"
             )
         steps = self.model_minibatches * self.model_epochs
-        if self.credit != "shared" and self.model_minibatches > 256:
+        if self.credit == "model" and self.model_minibatches > 256:
             good = max(64, self.steps_per_iteration // 8)
             notes.append(
                 f"the model fit makes {steps:,} sequential optimizer steps per iteration "
@@ -353,7 +363,7 @@ class TrainConfig:
                 "--model-minibatch-size",
                 f"{self.model_minibatch_size} exceeds the batch of {batch} transitions per iteration",
             )
-        if self.credit != "shared" and batch % self.model_minibatches:
+        if self.credit == "model" and batch % self.model_minibatches:
             fits = [s for s in range(1, batch + 1) if batch % s == 0]
             near = min(fits, key=lambda s: (abs(s - self.model_minibatch_size), s))
             raise ConfigError(
@@ -535,8 +545,9 @@ _HELP = {
     "actor_warmup_iterations": "iterations at the start that fit only the model and critic "
     "(the actors act but are not updated)",
     "model_lr": "dynamics/reward/Q model Adam learning rate (paper: 1e-3)",
-    "model_epochs": "model fitting epochs per iteration",
-    "model_minibatch_size": "model fitting minibatch size (paper: 64)",
+    "model_epochs": "f_s/f_r fitting epochs per iteration (the Q critic takes the critic's "
+    "--critic-epochs x --num-minibatches)",
+    "model_minibatch_size": "f_s/f_r fitting minibatch size (paper: 64)",
     "actor_hidden": "actor hidden layer sizes, comma-separated (paper: 32,32,32)",
     "critic_hidden": "critic hidden layer sizes (paper: 32,32,32)",
     "dynamics_hidden": "dynamics model hidden sizes (paper: 128,128,128,128)",

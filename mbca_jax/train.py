@@ -61,6 +61,7 @@ class TrainState:
     state_stats: norm.RunningStats  # global state (S,)
     delta_stats: norm.RunningStats  # s' - s (S,)
     reward_stats: norm.RunningStats  # r ()
+    return_stats: norm.RunningStats  # λ-returns () (the Q critic's targets)
     env: EnvState  # (E,) batched environments
     full_episode: Array  # (E,) bool: the env's current episode started at a reset (not staggered)
     key: Array
@@ -193,6 +194,7 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             state_stats=norm.init_stats((s_dim,)),
             delta_stats=norm.init_stats((s_dim,)),
             reward_stats=norm.init_stats(()),
+            return_stats=norm.init_stats(()),
             env=stagger(v_reset(jax.random.split(k_env, e)), k_stagger),
             full_episode=jnp.zeros((e,), bool),
             key=key,
@@ -234,6 +236,7 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
         if cfg.credit == "shared":
             return ts, {}
         dstats, rstats = model_stats(ts, ts.delta_stats), model_stats(ts, ts.reward_stats)
+        qstats = model_stats(ts, ts.return_stats)
 
         def loss_fn(params, mb):
             if cfg.credit == "model":
@@ -242,8 +245,9 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
                 pr = nets.reward_apply(params["reward"], mb["s"], mb["a"], rstats)
                 l_r = jnp.mean(jnp.square((pr - mb["r"]) / rstats.target.std))
                 return l_s + l_r, {"model_loss_state": l_s, "model_loss_reward": l_r}
-            q = nets.q_apply(params["q"], mb["s"], mb["a"], None)
-            l_q = ppo.value_loss(q, mb["ret"])
+            # Like f_r: normalised state in, normalised λ-return out, loss in those units.
+            q = nets.q_apply(params["q"], mb["s"], mb["a"], qstats)
+            l_q = jnp.mean(jnp.square((q - mb["ret"]) / qstats.target.std))
             return l_q, {"q_loss": l_q}
 
         def update(carry, mb):
@@ -253,8 +257,9 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             return (optax.apply_updates(params, upd), opt), info
 
         data = {"s": s, "a": a, "delta": delta, "r": r, "ret": returns}
+        epochs, minibatches = cfg.model_fit_schedule
         (params, opt), info = ppo.minibatch_epochs(
-            key, data, cfg.model_epochs, cfg.model_minibatches, update, (ts.model, ts.model_opt)
+            key, data, epochs, minibatches, update, (ts.model, ts.model_opt)
         )
         return ts.replace(model=params, model_opt=opt), info
 
@@ -277,7 +282,8 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
                 x["default"],
                 env.healthy_state if predicted else None,
             )  # fmt: skip
-        q = lambda s, a: nets.q_apply(ts.model["q"], s, a, None)
+        qstats = model_stats(ts, ts.return_stats)
+        q = lambda s, a: nets.q_apply(ts.model["q"], s, a, qstats)
         return lambda s, a, x, masks: credit_lib.q_coalition_values(q, s, a, masks, x["default"])
 
     # -- the phases of one iteration --------------------------------------------------------
@@ -306,6 +312,7 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             cfg.gamma,
             cfg.gae_lambda,
         )
+        ts = ts.replace(return_stats=norm.update_stats(ts.return_stats, _flat(returns), axes=(0,)))
         if cfg.credit_lambda > 0:
             # γλ(1 - cut_t) A^λ_{t+1} = A^λ_t - δ_t: the trace beyond the one-step value.
             lam_adv, _ = ppo.gae(

@@ -23,8 +23,11 @@ import sys
 
 import jax
 import numpy as np
+import optax
 import pytest
 
+from mbca_jax import networks as nets
+from mbca_jax import normalization as norm
 from mbca_jax import train
 from mbca_jax.config import ConfigError, TrainConfig
 
@@ -458,6 +461,58 @@ def test_actor_warmup_holds_the_actors_while_model_and_critic_learn():
     assert same(ts0.actor, ts1.actor) and same(ts0.actor_opt, ts1.actor_opt)
     assert not same(ts0.critic, ts1.critic) and not same(ts0.model, ts1.model)
     assert not same(ts1.actor, ts2.actor)
+
+
+def test_q_critic_takes_the_critics_optimizer_steps():
+    """Q-Shapley's Q is fitted on the critic's schedule (critic_epochs x ppo_minibatches Adam
+    steps per iteration), not f_s/f_r's (model_epochs x batch / model_minibatch_size)."""
+    trainer, ts, _ = _trained("ant", "q")
+    cfg = trainer.config
+    assert cfg.model_fit_schedule == (cfg.critic_epochs, cfg.ppo_minibatches) == (1, 2)
+    assert (cfg.model_epochs, cfg.model_minibatches) == (4, 2)  # f_s/f_r's would be 4 x 2
+    count = lambda opt: np.asarray(optax.tree_utils.tree_get(opt, "count"))
+    want = cfg.num_iterations * cfg.critic_epochs * cfg.ppo_minibatches
+    np.testing.assert_array_equal(count(ts.model_opt), want)
+    np.testing.assert_array_equal(count(ts.critic_opt), want)
+    # f_s/f_r keep their own schedule
+    m_trainer, m_ts, _ = _trained("ant", "model")
+    assert m_trainer.config.model_fit_schedule == (4, 2)
+    np.testing.assert_array_equal(count(m_ts.model_opt), cfg.num_iterations * 4 * 2)
+
+
+def test_q_critic_regresses_normalised_returns():
+    """Q sees the normalised state and fits the λ-return normalised by its running stats, so a
+    return far from 0 (Ant's ~1000) is fitted in a few steps, and its values come back in raw
+    return units: Q(s, a) ≈ 500 + 50 s_0 after 300 Adam steps on B = 32 transitions."""
+    trainer, ts, _ = _trained("ant", "q")
+    one = jax.tree.map(lambda x: x[0], ts)
+    n, a_dim, s_dim = trainer.env.n_agents, trainer.env.act_dim, trainer.env.state_dim
+    ks, ka = jax.random.split(jax.random.PRNGKey(3))
+    s = 3.0 + 2.0 * jax.random.normal(ks, (32, s_dim))  # far from the N(0, 1) the net likes
+    a = jax.random.uniform(ka, (32, n, a_dim), minval=-1, maxval=1)
+    ret = 500.0 + 50.0 * (s[:, 0] - 3.0) / 2.0
+    zeros = np.zeros(32, np.float32)
+    d = train.Derived(
+        s=s, a_env=a, delta=np.zeros_like(s), r=zeros, ret=ret, gae_adv=zeros, trace=None,
+        not_terminal=zeros + 1, a_default=None, horizon=None,
+    )  # fmt: skip
+    stats = lambda x: norm.update_stats(norm.init_stats(x.shape[1:]), x, axes=(0,))
+    one = one.replace(state_stats=stats(s), return_stats=stats(ret))
+    fit = jax.jit(trainer.phases["model fit"])
+    for i in range(150):  # 2 steps each
+        one, info = fit(one, jax.random.PRNGKey(i), d)
+    q = nets.q_apply(one.model["q"], s, a, trainer_stats(one.state_stats, one.return_stats))
+    assert float(info["q_loss"]) < 0.2  # in units of the return's variance
+    assert abs(float(np.mean(q)) - 500.0) < 10.0
+    assert np.corrcoef(np.asarray(q), np.asarray(ret))[0, 1] > 0.9
+
+
+def trainer_stats(state: norm.RunningStats, target: norm.RunningStats) -> nets.ModelStats:
+    std = lambda st: np.sqrt(st.var) + 1e-6
+    return nets.ModelStats(
+        state=nets.Normalizer(state.mean, std(state)),
+        target=nets.Normalizer(target.mean, std(target)),
+    )
 
 
 @functools.cache
