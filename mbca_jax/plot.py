@@ -34,10 +34,11 @@ from mbca_jax.runs import (  # noqa: E402
     save_figure,
 )
 
-__all__ = ["plot_runs", "seed_curves", "smooth", "main", "FIGSIZE", "DPI"]
+__all__ = ["plot_runs", "draw_runs", "seed_curves", "smooth", "main", "FIGSIZE", "DPI"]
 
 FIGSIZE = (15.0, 8.0)  # inches; at DPI 100 a 1500 x 800 image
 DPI = 100
+MARKERS_UP_TO = 30  # curves of at most this many points get a marker at each
 _FORMATS = (".png", ".pdf", ".svg", ".jpg")
 # (title, [(metric key, line style)], log scale allowed)
 _PANELS = (
@@ -128,7 +129,13 @@ def plot_runs(
     configs = [read_config(d) for d in run_dirs]
     check_out(out, _FORMATS)
     labels = list(labels) if labels is not None else _default_labels(run_dirs, configs)
+    return save_figure(draw_runs(records, labels, smooth_k, dpi), out, dpi)
 
+
+def draw_runs(
+    records: Sequence[list[dict]], labels: Sequence[str], smooth_k: int = 1, dpi: int = DPI
+) -> plt.Figure:
+    """The figure of `plot_runs` from each run's metrics records (one list per run)."""
     fig, axes = plt.subplots(2, 3, figsize=FIGSIZE, dpi=dpi)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for ax, (title, series, log_ok) in zip(axes.flat, _PANELS, strict=True):
@@ -143,7 +150,17 @@ def plot_runs(
                     continue
                 any_data = True
                 positive &= bool(np.all(mu[np.isfinite(mu)] > 0))
-                ax.plot(steps, mu, style, color=color, label=label if style == "-" else None)
+                # Few log points (a short run): mark each, so a single point still shows.
+                few = np.isfinite(mu).sum() <= MARKERS_UP_TO
+                ax.plot(
+                    steps,
+                    mu,
+                    style,
+                    color=color,
+                    label=label if style == "-" else None,
+                    marker="o" if few else None,
+                    markersize=4,
+                )
                 if vals.shape[1] > 1:
                     ax.fill_between(steps, mu - sd, mu + sd, color=color, alpha=0.2, lw=0)
         ax.set_title(title)
@@ -165,7 +182,7 @@ def plot_runs(
     axes.flat[0].legend(loc="best", fontsize="small")
     if smooth_k > 1:
         fig.suptitle(f"trailing mean over {smooth_k} chunks")
-    return save_figure(fig, out, dpi)
+    return fig
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -605,6 +605,8 @@ def _prepare_out(cfg: TrainConfig, out: str, resume: bool) -> None:
         return
     if os.path.exists(cfg_path):
         raise RunError(f"--out {out} already holds a run; pass --resume {out} or another --out")
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise RunError(f"--out {out} is a file; --out names a folder for the run's files")
     try:
         os.makedirs(out, exist_ok=True)
         probe = os.path.join(out, ".write_test")
@@ -770,7 +772,8 @@ def run(
 
     env = trainer.env
     say(
-        f"{cfg.env} {len(env.agent_joints)} agents {env.agent_joints}, credit={cfg.credit}"
+        f"{cfg.env} {len(env.agent_joints)} agents ({', '.join(map('+'.join, env.agent_joints))})"
+        f", credit={cfg.credit}"
         + ("" if cfg.credit == "shared" else f" semivalue={cfg.semivalue} samples={cfg.samples}")
         + f", {cfg.seeds} seed(s) x {cfg.num_envs} envs, {cfg.num_iterations} iterations"
         f" of {cfg.steps_per_iteration} steps -> {cfg.num_iterations * cfg.steps_per_iteration:,}"

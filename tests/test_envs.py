@@ -208,6 +208,19 @@ def _teacher_forced_errors(robot: Robot, step, seed: int):
     return err_q[keep], err_v[keep]
 
 
+def test_loading_a_robot_prints_no_known_mujoco_warning(capfd, tmp_path, monkeypatch):
+    """Brax's half_cheetah.xml uses the deprecated `settotalmass`: MuJoCo's warning about it
+    reaches neither the terminal nor a MUJOCO_LOG.TXT, and the mass is still scaled to 14."""
+    monkeypatch.chdir(tmp_path)
+    capfd.readouterr()
+    m = load_model("halfcheetah")
+    out, err = capfd.readouterr()
+    assert "settotalmass" not in out + err, out + err
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    assert float(np.sum(m.body_mass)) == pytest.approx(14.0)
+    assert mujoco.get_mju_user_warning() is None  # MuJoCo's own handler is back
+
+
 def test_solver_defaults():
     # The env runs Newton with 2 iterations and 4 line-search steps; MuJoCo C's reference
     # (load_model) keeps the XML's 4 iterations / 50 line-search steps.

@@ -81,9 +81,15 @@ def test_bad_sizes_and_p_vectors_exit_2_with_one_line(tmp_path):
 def test_unwritable_out_exits_2(tmp_path):
     blocker = tmp_path / "a-file"
     blocker.write_text("not a directory")
-    rc, _, err = _wait(_cli("--out", str(blocker / "run"), "--num-envs", "4", "--quiet"))
+    under, onto = (
+        _cli("--out", str(out), "--num-envs", "4", "--quiet") for out in (blocker / "run", blocker)
+    )
+    rc, _, err = _wait(under)
     lines = err.strip().splitlines()
     assert rc == 2 and len(lines) == 1 and "--out" in lines[0] and "not writable" in lines[0], err
+    rc, _, err = _wait(onto)  # --out names the file itself
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and f"--out {blocker} is a file" in lines[0], err
     assert blocker.read_text() == "not a directory"
 
 
@@ -146,6 +152,8 @@ def test_signal_finishes_the_chunk_checkpoints_and_resumes(sig, tmp_path):
     rc, stdout, err = _wait(proc)
     assert rc == 0, (stdout, err)
     assert f"interrupted by signal {int(sig)}" in stdout, stdout
+    agents = "ant 8 agents (hip_1, ankle_1, hip_2, ankle_2, hip_3, ankle_3, hip_4, ankle_4)"
+    assert agents in stdout, stdout  # joints by name
     recs = _records(out)
     assert 1 <= len(recs) < 1000
     last_chunk = len(recs) - 1

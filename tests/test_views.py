@@ -6,6 +6,7 @@ One tiny CPU training run (Ant, MB-Shapley, 2 seeds, tests/test_train.py's TINY 
 persistent compilation cache of conftest.py serves its chunk) is shared by every test.
 """
 
+import ctypes.util
 import dataclasses
 import json
 import os
@@ -16,6 +17,7 @@ import sys
 import imageio.v2 as imageio
 import imageio.v3 as iio
 import jax
+import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 from PIL import Image
@@ -94,6 +96,18 @@ def test_plot_overlays_two_runs(run_dir, tmp_path, capsys):
         plot.plot_runs([run_dir, run_dir], str(tmp_path / "x.png"), labels=["only one"])
 
 
+def test_plot_marks_the_points_of_a_short_run(run_dir):
+    """A run of one or a few log points (a line alone would draw nothing) gets a marker at
+    each point; a long curve gets none."""
+    recs = runs.read_metrics(run_dir)  # 2 chunks
+    long = [{**recs[-1], "env_steps": 100 * i} for i in range(1, plot.MARKERS_UP_TO + 2)]
+    for records, marker in ((recs[:1], "o"), (recs, "o"), (long, "None")):
+        fig = plot.draw_runs([records], ["run"])
+        returns = fig.axes[0].lines[0]
+        assert returns.get_marker() == marker and len(returns.get_xdata()) == len(records)
+        plt.close(fig)
+
+
 def test_plot_bad_input_exits_2_with_one_line(run_dir, tmp_path):
     missing = str(tmp_path / "no-run-here")
     not_dir = tmp_path / "a-file"
@@ -133,6 +147,15 @@ def test_render_writes_mp4_and_gif(run_dir, tmp_path):
         assert not np.array_equal(frames[0], frames[-1])  # captions (and the robot) change
 
 
+def _has_osmesa() -> bool:
+    return ctypes.util.find_library("OSMesa") is not None
+
+
+@pytest.mark.skipif(
+    not _has_osmesa(),
+    reason="OSMesa (CPU offscreen rendering) is not installed: `apt-get install libosmesa6` "
+    "to test render's fallback from EGL to it",
+)
 def test_render_cli_falls_back_from_egl_to_osmesa(run_dir, tmp_path):
     """With MUJOCO_GL unset and EGL broken (an EGL device that does not exist), the renderer
     is made with OSMesa in the same process; with MUJOCO_GL=egl set by the user it is not,

@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Sequence
 from importlib import resources
 from typing import Any
@@ -69,10 +70,28 @@ _OPTIONS = (
 )
 
 
+# MuJoCo 4 warns that the `settotalmass` compiler attribute of Brax's half_cheetah.xml is
+# deprecated (printed on every start, and written to MUJOCO_LOG.TXT in the working folder);
+# the attribute still scales the masses exactly as before, so that one warning is dropped.
+_KNOWN_WARNINGS = ("compiler attribute 'settotalmass' is deprecated",)
+
+
 def load_model(name: str) -> mujoco.MjModel:
-    """Brax's MuJoCo model of `name` with its own (MuJoCo C) solver settings."""
+    """Brax's MuJoCo model of `name` with its own (MuJoCo C) solver settings. MuJoCo's
+    warnings while compiling it reach Python's `warnings` (not stderr or MUJOCO_LOG.TXT),
+    except the known `settotalmass` deprecation."""
     xml = resources.files("brax") / "envs" / "assets" / _SPECS[name][0]
-    return mujoco.MjModel.from_xml_path(str(xml))
+    caught: list[str] = []
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(caught.append)
+    try:
+        model = mujoco.MjModel.from_xml_path(str(xml))
+    finally:
+        mujoco.set_mju_user_warning(previous)
+    for msg in caught:
+        if not msg.startswith(_KNOWN_WARNINGS):
+            warnings.warn(f"MuJoCo: {msg}", stacklevel=2)
+    return model
 
 
 def canonical_name(name: str) -> str:
