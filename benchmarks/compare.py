@@ -1,4 +1,4 @@
-"""Issue 5's comparison, one device, one run, back to back: for each env and env count,
+"""The throughput comparison, one device, one run, back to back: for each env and env count,
 
   (1) raw MJX stepping of mbca_jax's envs (`env_throughput.measure`: jit(vmap(step)) in
       lax.scan, random actions; solver 2 iterations / 4 line-search steps): the ceiling;

@@ -80,7 +80,7 @@ def main() -> None:
         semivalue=args.semivalue,
         samples=args.samples,
         model_minibatch_size=min(args.model_minibatch_size, args.n_envs * args.rollout_length),
-        num_minibatches=4,  # as in the recorded profiles (the trainer's default before session 7)
+        num_minibatches=4,  # as in the recorded profiles (fixed, not the trainer's automatic count)
         total_steps=1,
     )
     r = profile(cfg, args.repeats)

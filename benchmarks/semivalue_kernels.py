@@ -7,7 +7,7 @@ f_r: 3x128 ReLU -> 1, V: 3x32 tanh -> 1. n=6 uses state_dim 17 (HalfCheetah), n=
 over all 2**n coalitions) is timed and compared with the "floor": the MLP FLOPs divided by the
 f32 matmul rate measured here with one large jnp.dot. A last row per n, M = "plain", times the
 same MLPs on all 2**n coalitions with nothing else (no sampling, no semivalue): the same-card
-baseline of issue 3's "plain flax version" reference.
+baseline for the reference timing of a "plain flax version" of these MLPs.
 
     python benchmarks/semivalue_kernels.py --quick            # tiny CPU run
     python benchmarks/semivalue_kernels.py                    # full run (GPU), 65536 states

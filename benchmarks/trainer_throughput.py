@@ -66,8 +66,8 @@ def base_config(
     credit_chunk: int = 0,
 ) -> TrainConfig:
     """The benchmark's training config (model minibatches capped at one iteration's batch).
-    PPO minibatches stay at 4, the trainer's default when every recorded row was measured
-    (its auto default since session 7 gives 32 at 4096 envs x 16 steps)."""
+    PPO minibatches stay at 4, the count every recorded row was measured with (the trainer's
+    automatic count would give 32 at 4096 envs x 16 steps)."""
     return TrainConfig(
         env=env,
         partition=partition,

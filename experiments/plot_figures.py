@@ -5,7 +5,7 @@
 For every input file (one figure on one robot): a PNG of episode return against env steps
 (mean ± std over seeds), for the overall figure also the mean reward per step (seen before
 the first episode ends), mean |action| (paper figure 2) and, where a file's runs logged it
-(session 9 on), the forward-velocity part of the reward per step; appends
+(`mean_forward_reward`), the forward-velocity part of the reward per step; appends
 records to experiments/results/summary.json and prints a markdown table (final return, AUC).
 """
 

@@ -20,6 +20,7 @@ CREDITS = ("model", "q", "shared")
 DEFAULT_ACTIONS = ("zeros", "mean")
 CREDIT_TRACES = ("grand", "shared")
 CREDIT_TERMINATIONS = ("observed", "model")
+CREDIT_GRANDS = ("model", "observed")
 _SEMIVALUE_RE = re.compile(r"^(shapley|banzhaf|loo|size-(\d+))$")
 _NUMBER = r"\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*"
 _P_VECTOR_RE = re.compile(rf"^{_NUMBER}(,{_NUMBER})*$")  # a user's own p: "0.5,0,0,0,0,0.5"
@@ -64,12 +65,17 @@ class TrainConfig:
     credit_lambda: float = 0.0  # λ of the observed trace added to v(N) (0 = the paper's)
     credit_trace: str = "grand"  # who gets that trace: grand (p_(n-1) of it) | shared (all)
     credit_termination: str = "observed"  # bootstrap cut in v(C): observed end | model's state
+    credit_grand: str = "model"  # v(N): the model's (or Q's) value | the observed λ-return
     # Scale
-    seeds: int = 1
+    # The CPU defaults are the README's demo: 2 seeds x 64 envs x 16-step rollouts, 0.3 M steps
+    # per seed, ~3 min on 2 CPU cores, in which MB-Shapley's printed HalfCheetah return rises
+    # from about -250 to about +200..+500 (tests/test_demo.py; 16 envs x 64 steps, 1 seed,
+    # 0.2 M steps rose on an Intel Xeon and not on an AMD EPYC).
+    seeds: int = 2
     seed: int = 0
-    num_envs: int = 16
-    rollout_length: int = 64
-    total_steps: int = 200_000  # env steps per seed
+    num_envs: int = 64
+    rollout_length: int = 16
+    total_steps: int = 307_200  # env steps per seed
     iterations_per_chunk: int = 5  # iterations per scanned chunk (one log line per chunk)
     # PPO
     gamma: float = 0.99
@@ -343,6 +349,18 @@ class TrainConfig:
                 "model is for --credit model with --credit-horizon 1 (got --credit "
                 f"{self.credit}, --credit-horizon {self.credit_horizon})",
             )
+        if self.credit_grand not in CREDIT_GRANDS:
+            raise ConfigError(
+                "--credit-grand",
+                f"unknown {self.credit_grand!r}; allowed: {', '.join(CREDIT_GRANDS)}",
+            )
+        if self.credit_grand == "observed" and (self.credit == "shared" or self.credit_lambda):
+            raise ConfigError(
+                "--credit-grand",
+                "observed is for --credit model|q with --credit-lambda 0 (the observed λ-return "
+                f"already holds the trace; got --credit {self.credit}, --credit-lambda "
+                f"{self.credit_lambda})",
+            )
         if self.credit_chunk < 0:
             raise ConfigError("--credit-chunk", f"must be >= 0, got {self.credit_chunk}")
         if self.obs_depth < 0:
@@ -519,6 +537,11 @@ _HELP = {
     "s + f_s(s, ã) breaks the task's health rule (Ant: torso height out of range), so the "
     "agents whose actions make the model predict a fall lose its future value (model credit, "
     "horizon 1; a no-op on tasks that never end early)",
+    "credit_grand": "beyond the paper: the grand coalition's value v(N). model: the model's "
+    "f_r + γV(s + f_s) at the taken actions (Q's Q(s, a) for --credit q), as in the paper; "
+    "observed: the λ-return the critic regresses on (--gae-lambda), while every other coalition "
+    "keeps the model's (or Q's) value, so leave-one-out credit is G^λ - v(N \\ i), the shared "
+    "return minus a baseline free of agent i's action",
     "credit_chunk": "evaluate coalition values this many states at a time (0 = all; bounds memory)",
     "seeds": "independent seeds trained together (vmapped) in one program",
     "seed": "base random seed",

@@ -7,6 +7,8 @@ beyond the paper, e.g. each policy's mean action at that state):
     model, horizon H > 1 (beyond the paper): the model rolls on H - 1 more steps with the
         recorded actions of all agents, v(C) = Σ_k γ^k r̂_k + γ^H V(ŝ_H), cut at episode ends
     q (Q-Shapley):  v(C) = Q(s, ã)
+    observed grand coalition (beyond the paper, `with_observed_grand`): v(N) = the observed
+        λ-return, the other coalitions as above
 All K coalitions of all B states are evaluated in ONE batched pass (optionally split over the
 states in chunks with `lax.map` to bound memory), then `semivalues.credit_per_state` turns them
 into each agent's semivalue, its PPO advantage (paper Alg. 1, lines 8-13).
@@ -32,6 +34,7 @@ __all__ = [
     "model_rollout_coalition_values",
     "q_coalition_values",
     "semivalue_credit",
+    "with_observed_grand",
 ]
 
 
@@ -163,6 +166,24 @@ def q_coalition_values(
 ) -> Array:
     """v(C) = Q(s, ã) for masks (K, B, N) -> (K, B); `default` as in model_coalition_values."""
     return q_fn(states, mask_actions(actions, masks, default))
+
+
+def with_observed_grand(
+    coalition_value_fn: Callable[[Array, Array, Any, Array], Array],
+) -> Callable[[Array, Array, Any, Array], Array]:
+    """The same coalition values, except v(N) := the observed value `extra["grand"]` (b,)
+    (beyond the paper: the trainer passes the λ-return its critic regresses on, so the grand
+    coalition is valued by what happened and only the counterfactual coalitions by the model
+    or Q). Leave-one-out credit becomes G^λ - v(N \\ i): the shared return minus a baseline
+    that does not depend on agent i's action. Masks (K, b, N) -> values (K, b)."""
+
+    def fn(states: Array, actions: Array, extra: Any, masks: Array) -> Array:
+        values = coalition_value_fn(states, actions, extra, masks)
+        grand = extra["grand"]
+        chex.assert_shape(grand, (states.shape[0],))
+        return jnp.where(jnp.all(masks, axis=-1), grand[None], values)
+
+    return fn
 
 
 def semivalue_credit(

@@ -1,5 +1,5 @@
 """How close the learned credit of a trained run is to the credit the simulator itself
-would give: a diagnostic of model error (issue 6: why does a method underperform?).
+would give: a diagnostic of model error (why does a method underperform?).
 
     python -m mbca_jax.credit_fidelity RUN_DIR [--out fidelity.json] [--seed-index 0]
 
@@ -83,10 +83,17 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
         )
     if not 0 <= seed_index < cfg.seeds:
         raise ViewError(f"--seed-index {seed_index}: the run has {cfg.seeds} seed(s)")
-    # A --credit-lambda run is measured on its one-step semivalue: its trace is observed
-    # returns, the same for the learned and the simulator's credit.
+    # A --credit-lambda or --credit-grand observed run is measured on its one-step model
+    # semivalue: the trace and the observed v(N) are observed returns, the same for the
+    # learned and the simulator's credit.
     exact = dataclasses.replace(
-        cfg, adv_norm=False, credit_chunk=0, samples=0, credit_lambda=0.0, credit_trace="grand"
+        cfg,
+        adv_norm=False,
+        credit_chunk=0,
+        samples=0,
+        credit_lambda=0.0,
+        credit_trace="grand",
+        credit_grand="model",
     )
     parts = (
         {"full": cfg.gamma, "reward_only": 0.0} if cfg.credit == "model" else {"full": cfg.gamma}

@@ -363,15 +363,13 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
         if cfg.credit == "shared":
             adv = jnp.broadcast_to(d.gae_adv[:, None], (b, n))
         else:
+            values = coalition_values(ts)
+            extra = {"not_terminal": d.not_terminal, "default": d.a_default, "horizon": d.horizon}
+            if cfg.credit_grand == "observed":
+                values = credit_lib.with_observed_grand(values)
+                extra["grand"] = d.ret
             adv = credit_lib.semivalue_credit(
-                coalition_values(ts),
-                key,
-                d.s,
-                d.a_env,
-                {"not_terminal": d.not_terminal, "default": d.a_default, "horizon": d.horizon},
-                p,
-                cfg.samples,
-                cfg.credit_chunk,
+                values, key, d.s, d.a_env, extra, p, cfg.samples, cfg.credit_chunk
             )
             if d.trace is not None:
                 # grand: v(N) += trace; v(N) enters agent i's semivalue only as

@@ -5,6 +5,8 @@ coalition masks / values checked against explicit loops.
 """
 
 import functools
+import itertools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -514,3 +516,61 @@ def test_rollout_credit_of_a_linear_model_is_each_agents_own_effect(semivalue):
     later = 0.3 * sum(GAMMA**k for k in range(1, h))
     want = np.sum(W * np.asarray(actions), -1) + later * moved.sum(-1) + GAMMA**h * moved @ u
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+
+
+# ------------------------------------------------------------------ observed grand coalition
+
+
+def _coalition_loop_semivalue(value_of, p):
+    """φ_i = Σ_{C ⊆ N \\ i} p_|C| / C(n-1, |C|) · (v(C ∪ i) - v(C)), by explicit loop over
+    coalitions; value_of(mask tuple) -> (B,) values."""
+    out = np.zeros((B, N))
+    for i in range(N):
+        others = [j for j in range(N) if j != i]
+        for size in range(N):
+            for c in itertools.combinations(others, size):
+                without = tuple(j in c for j in range(N))
+                with_i = tuple(j in c or j == i for j in range(N))
+                w = float(p[size]) / math.comb(N - 1, size)
+                out[:, i] += w * (value_of(with_i) - value_of(without))
+    return out
+
+
+@pytest.mark.parametrize("semivalue", SEMIVALUES)
+@pytest.mark.parametrize("samples", [0, 1])
+def test_observed_grand_replaces_only_v_of_n(semivalue, samples):
+    """with_observed_grand: v(N) is the observed value g (B,), every other coalition keeps the
+    model's; the semivalue then matches a loop over coalitions with that one value replaced,
+    and leave-one-out credit is g - v(N \\ i) exactly (also from one sample)."""
+    states, actions = _data(5)
+    g = jnp.asarray(np.random.default_rng(9).normal(size=B).astype(np.float32)) * 10.0
+
+    def model_values(s, a, x, masks):
+        return credit.model_coalition_values(
+            _pair_reward, _zero_dynamics, _const_value, s, a, masks, GAMMA, x["not_terminal"]
+        )
+
+    fn = credit.with_observed_grand(model_values)
+    extra = {"not_terminal": jnp.ones(B), "grand": g}
+    one = lambda m: np.asarray(
+        model_values(states, actions, extra, jnp.broadcast_to(jnp.asarray(m), (1, B, N)))[0]
+    )
+    full = (True,) * N
+    value_of = lambda m: np.asarray(g) if m == full else one(m)
+    np.testing.assert_allclose(
+        np.asarray(fn(states, actions, extra, jnp.ones((1, B, N), bool))[0]), g
+    )
+    got = credit.semivalue_credit(fn, jax.random.PRNGKey(1), states, actions, extra,
+                                  _p(semivalue), samples)  # fmt: skip
+    if samples == 0 or semivalue == "loo":
+        want = _coalition_loop_semivalue(value_of, _p(semivalue))
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
+    if semivalue == "loo":
+        loo = np.stack([np.asarray(g) - one(tuple(j != i for j in range(N))) for i in range(N)], 1)
+        np.testing.assert_allclose(got, loo, rtol=1e-5, atol=1e-4)
+    # against the model's own v(N): only the terms through v(N) move, by p_(n-1) (g - v̂(N))
+    if samples == 0:
+        base = credit.semivalue_credit(model_values, jax.random.PRNGKey(1), states, actions,
+                                       extra, _p(semivalue), 0)  # fmt: skip
+        shift = float(_p(semivalue)[N - 1]) * (np.asarray(g) - one(full))
+        np.testing.assert_allclose(got - base, np.repeat(shift[:, None], N, 1), atol=1e-4)

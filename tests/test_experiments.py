@@ -1,4 +1,4 @@
-"""experiments/plot_figures.py: the figure PNGs and the summary.json records issue 6 names,
+"""experiments/plot_figures.py: the figure PNGs and the summary.json records it writes,
 from a hand-made run_figure.py result whose final returns and AUC are known."""
 
 import importlib.util

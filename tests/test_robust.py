@@ -1,4 +1,4 @@
-"""Robust runs (issue 7): bad input, non-finite numbers, interrupts with real processes,
+"""Robust runs: bad input, non-finite numbers, interrupts with real processes,
 kill -9 while a checkpoint is written, reproducibility and flat host memory.
 
 Every run here trains `RUN_CFG` of test_train.py (or a copy differing only in run length or a

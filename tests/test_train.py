@@ -32,6 +32,8 @@ from mbca_jax import train
 from mbca_jax.config import ConfigError, TrainConfig
 
 CREDITS = ("model", "q", "shared")
+# Credit variants beyond the paper that the learning test also trains (label -> fields).
+VARIANTS = {"loo-observed-grand": dict(credit="model", semivalue="loo", credit_grand="observed")}
 
 # Plumbing: the smallest networks and batches the checks need; episodes of 10 steps finish.
 TINY = TrainConfig(
@@ -87,7 +89,7 @@ TIMING_FIELDS = ("steps_per_sec", "wall_time", "compile_s")
 def _trained(env: str, credit: str):
     """(trainer, final TrainState, metrics of every chunk stacked to (chunks, seeds, K))."""
     base = LEARN if env == "halfcheetah" else TINY
-    cfg = dataclasses.replace(base, credit=credit)
+    cfg = dataclasses.replace(base, **VARIANTS.get(credit, dict(credit=credit)))
     trainer = train.make_trainer(cfg)
     ts = trainer.init_seeds(jax.random.PRNGKey(cfg.seed))
     chunks = []
@@ -166,17 +168,17 @@ def test_seeds_give_distinct_results():
 #   policy's chunk means scatter by ~0.03.
 # With model_epochs=1 (the default) model rose 0.14-0.27, q 0.07-0.31; with actor_lr=1e-3
 # both became erratic (-0.09 .. 0.6).
-# On a 2-core AMD EPYC (session 13; same packages, other float rounding) the default key gave
+# On a 2-core AMD EPYC (same packages, other float rounding) the default key gave
 #   q 0.272 and 0.003: one Q-Shapley seed rose early and fell back (chunk means -0.18, -0.04,
 #   ..., -0.24, -0.12), as Q-Shapley seeds do at 10 M steps on the GPU (experiments/RESULTS.md:
 #   three of five HalfCheetah seeds end near 0). model and shared kept every seed above 0.05.
 MIN_RISE_MEAN = 0.12  # mean over the 2 seeds: ~4 sd of the no-learning pair mean above it
 # and every seed improves; a Q-Shapley seed only must not get worse beyond a fixed policy's
 # chunk-to-chunk scatter (~0.03)
-MIN_RISE_EACH = {"model": 0.05, "shared": 0.05, "q": -0.03}
+MIN_RISE_EACH = {"model": 0.05, "shared": 0.05, "q": -0.03, "loo-observed-grand": 0.05}
 
 
-@pytest.mark.parametrize("credit", CREDITS)
+@pytest.mark.parametrize("credit", [*CREDITS, *VARIANTS])
 def test_every_credit_mode_raises_the_return(credit):
     _, _, m = _trained("halfcheetah", credit)
     per_chunk = m["mean_reward"].mean(axis=2)  # (chunks, seeds)
@@ -324,7 +326,7 @@ def test_cli_help_documents_the_flags():
     # each flag's default is stated once, as the config's value (not argparse's None)
     assert "(default: None)" not in out
     assert "Failed to import" not in out  # mujoco-mjx's warp notice is filtered
-    assert out.count("(default: 16)") == 1 and "(default: 200000)" in out
+    assert out.count("(default: 16)") == 1 and "(default: 307200)" in out
 
 
 BAD_VALUES = [
@@ -334,7 +336,8 @@ BAD_VALUES = [
     (("--num-minibatches", "3"), "--num-minibatches"),  # 16 * 64 = 1024 not divisible by 3
     (("--partition", "bthigh;nope"), "--partition"),
     (("--num-envs", "x"), "--num-envs"),
-    (("--rollout-length", "50"), "--model-minibatch-size"),  # 800 // 64 = 12 does not divide 800
+    # 16 x 50 = 800 transitions: 800 // 64 = 12 minibatches do not divide them
+    (("--rollout-length", "50", "--num-envs", "16"), "--model-minibatch-size"),
     (("--default-action", "ones"), "--default-action"),
 ]
 
@@ -580,7 +583,7 @@ def test_advice_flags_a_credit_pass_that_may_exhaust_memory():
     """The H100 case: Ant 8x1 exact credit at 16384 envs x 16 steps (256 coalitions x 262,144
     states x 128 units x 4 B = 34.4 GB a layer) ran out of memory; 4096 envs (8.6 GB) ran."""
     tuned = {"num_minibatches": 128, "model_minibatch_size": 8192, "samples": 0}
-    big = TrainConfig(env="ant", num_envs=16384, rollout_length=16, **tuned)
+    big = TrainConfig(env="ant", seeds=1, num_envs=16384, rollout_length=16, **tuned)
     assert big.coalition_values_per_state(8) == 256
     assert big.credit_layer_gb(8) == pytest.approx(256 * 262144 * 128 * 4 / 1e9)
     (note,) = big.advice(8)

@@ -1,0 +1,44 @@
+"""The trainer's outputs against recorded references (tests/golden/, made by
+tests/golden/record.py): every credit mode and option beyond the paper, same config and seed
+-> the same metrics.jsonl (timings aside) and the same final actors. A refactor of the trainer
+must keep these passing.
+
+The references were recorded on one CPU type; another rounds floats differently (XLA's CPU
+code generation), which a few training iterations with contacts amplify, so values are compared
+to a relative 2e-3 (absolute 1e-4) rather than bit for bit. A behavioural change (another key
+split, a term dropped or added) moves them far more.
+"""
+
+import json
+
+import numpy as np
+import pytest
+from golden.record import CASES, case_config, outputs, path
+
+RTOL, ATOL = 2e-3, 1e-4
+
+
+def _close(a, b) -> bool:
+    if a is None or b is None:
+        return a is None and b is None
+    if isinstance(a, list):
+        return len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, bool | str) or isinstance(b, bool | str):
+        return a == b
+    return bool(np.isclose(a, b, rtol=RTOL, atol=ATOL, equal_nan=True))
+
+
+@pytest.mark.parametrize("label", list(CASES))
+def test_trainer_matches_its_recorded_outputs(label):
+    with open(path(label)) as f:
+        ref = json.load(f)
+    cfg = case_config(label)
+    assert cfg.to_json() == ref["config"], "the case's config changed: re-record (record.py)"
+    got = outputs(cfg)
+    assert len(got["records"]) == len(ref["records"])
+    for i, (g, r) in enumerate(zip(got["records"], ref["records"], strict=True)):
+        assert set(g) == set(r), (i, sorted(set(g) ^ set(r)))
+        bad = {k: (g[k], r[k]) for k in r if not _close(g[k], r[k])}
+        assert not bad, (label, i, bad)
+    for j, (g, r) in enumerate(zip(got["actor_leaves"], ref["actor_leaves"], strict=True)):
+        np.testing.assert_allclose(g, r, rtol=RTOL, atol=ATOL, err_msg=f"{label} actor leaf {j}")
