@@ -92,6 +92,7 @@ class TrainConfig:
     fixed_std: bool = False
     obs_norm: bool = True
     adv_norm: bool = True
+    value_norm: bool = False  # critic regresses λ-returns normalised by their running stats
     actor_warmup_iterations: int = 0  # first iterations fit only model and critic
     # Models (f_s, f_r, Q)
     model_lr: float = 1e-3
@@ -564,6 +565,9 @@ _HELP = {
     "init_log_std": "initial log standard deviation of the Gaussian policies",
     "fixed_std": "keep the policies' standard deviation fixed at exp(init_log_std)",
     "obs_norm": "normalise observations with running mean/variance",
+    "value_norm": "beyond the paper: the critic predicts the λ-return normalised by its "
+    "running mean/std (as MAPPO implementations' value normalisation), its loss in those units; "
+    "V(s) is mapped back to raw returns wherever it is used (GAE, model credit)",
     "adv_norm": "normalise each agent's advantages (zero mean, unit std) per iteration",
     "actor_warmup_iterations": "iterations at the start that fit only the model and critic "
     "(the actors act but are not updated)",

@@ -150,7 +150,13 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
         return norm.normalize(ts.state_stats, s) if cfg.obs_norm else s
 
     def value(ts: TrainState, critic: Any, s: Array) -> Array:
-        return nets.critic_apply(critic, norm_state(ts, s))
+        v = nets.critic_apply(critic, norm_state(ts, s))
+        if cfg.value_norm:  # the critic's output is in units of the λ-returns' running stats
+            v = v * return_std(ts) + ts.return_stats.mean
+        return v
+
+    def return_std(ts: TrainState) -> Array:
+        return jnp.sqrt(ts.return_stats.var) + 1e-6
 
     def model_stats(ts: TrainState, target: norm.RunningStats) -> nets.ModelStats:
         std = lambda st: jnp.sqrt(st.var) + 1e-6
@@ -432,11 +438,15 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
     def update_critic(ts: TrainState, key: Array, d: Derived) -> tuple[TrainState, dict]:
         """Critic regression on λ-returns (Alg. 1 lines 17-18)."""
 
+        def critic_loss(critic: Any, s: Array, ret: Array) -> Array:
+            pred = value(ts, critic, s)
+            if cfg.value_norm:  # in the critic's own (normalised) units
+                pred, ret = pred / return_std(ts), ret / return_std(ts)
+            return ppo.value_loss(pred, ret)
+
         def critic_update(carry, mb):
             params, opt = carry
-            loss, g = jax.value_and_grad(
-                lambda c: ppo.value_loss(value(ts, c, mb["s"]), mb["ret"])
-            )(params)
+            loss, g = jax.value_and_grad(lambda c: critic_loss(c, mb["s"], mb["ret"]))(params)
             upd, opt = critic_tx.update(g, opt, params)
             return (optax.apply_updates(params, upd), opt), {"critic_loss": loss}
 

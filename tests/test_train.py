@@ -510,6 +510,35 @@ def test_q_critic_regresses_normalised_returns():
     assert np.corrcoef(np.asarray(q), np.asarray(ret))[0, 1] > 0.9
 
 
+def test_value_norm_critic_regresses_normalised_returns():
+    """--value-norm: the critic predicts the λ-return in units of its running stats (loss in
+    those units) and `value` maps it back, so V(s) ≈ 500 + 50 s_0 after 300 Adam steps where
+    the raw-target critic (the default) is still far from 500."""
+    cfg = dataclasses.replace(TINY, credit="shared", seeds=1)
+    got = {}
+    for value_norm in (False, True):
+        trainer = train.make_trainer(dataclasses.replace(cfg, value_norm=value_norm))
+        ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+        s = 3.0 + 2.0 * jax.random.normal(jax.random.PRNGKey(3), (32, trainer.env.state_dim))
+        ret = 500.0 + 50.0 * (s[:, 0] - 3.0) / 2.0
+        zeros = np.zeros(32, np.float32)
+        d = train.Derived(
+            s=s, a_env=None, delta=None, r=zeros, ret=ret, gae_adv=zeros, trace=None,
+            not_terminal=zeros + 1, a_default=None, horizon=None,
+        )  # fmt: skip
+        stats = lambda x: norm.update_stats(norm.init_stats(x.shape[1:]), x, axes=(0,))
+        ts = ts.replace(state_stats=stats(s), return_stats=stats(ret))
+        fit = jax.jit(trainer.phases["critic"])
+        for i in range(150):  # 2 steps each
+            ts, info = fit(ts, jax.random.PRNGKey(i), d)
+        got[value_norm] = np.asarray(trainer.value(ts, s)), float(info["critic_loss"])
+    v, loss = got[True]
+    assert loss < 0.2  # in units of the return's variance
+    assert abs(float(np.mean(v)) - 500.0) < 10.0
+    assert np.corrcoef(v, np.asarray(ret))[0, 1] > 0.9
+    assert abs(float(np.mean(got[False][0])) - 500.0) > 100.0
+
+
 def trainer_stats(state: norm.RunningStats, target: norm.RunningStats) -> nets.ModelStats:
     std = lambda st: np.sqrt(st.var) + 1e-6
     return nets.ModelStats(
