@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 from golden.record import CASES, case_config, outputs, path
 
+from mbca_jax.config import TrainConfig
+
 RTOL, ATOL = 2e-3, 1e-4
 
 
@@ -33,7 +35,8 @@ def test_trainer_matches_its_recorded_outputs(label):
     with open(path(label)) as f:
         ref = json.load(f)
     cfg = case_config(label)
-    assert cfg.to_json() == ref["config"], "the case's config changed: re-record (record.py)"
+    # (a recorded config.json still loads: fields added since take their defaults)
+    assert TrainConfig.from_json(ref["config"]) == cfg, "the case changed: re-record (record.py)"
     got = outputs(cfg)
     assert len(got["records"]) == len(ref["records"])
     for i, (g, r) in enumerate(zip(got["records"], ref["records"], strict=True)):

@@ -1,6 +1,6 @@
 """Records the trainer's reference outputs that tests/test_golden.py compares against.
 
-    python tests/golden/record.py          # rewrites tests/golden/trainer_*.json
+    python tests/golden/record.py [CASE ...]   # rewrites tests/golden/trainer_<case>.json
 
 Each file holds one configuration (tests/test_train.py's TINY shapes, one credit mode or
 option), the non-timing fields of every metrics.jsonl record of `train.run` on it, and the
@@ -35,11 +35,13 @@ CASES: dict[str, dict] = {
     "shared": dict(credit="shared"),
     "model_default_mean": dict(credit="model", default_action="mean"),
     "model_horizon3": dict(credit="model", credit_horizon=3),
-    "model_lambda_shared_trace": dict(credit="model", credit_lambda=0.9, credit_trace="shared"),
-    "model_loo_observed_grand": dict(credit="model", semivalue="loo", credit_grand="observed"),
-    "model_termination_warmup_ctrl_fixed_std": dict(
+    "model_banzhaf_lambda_shared_trace": dict(
+        credit="model", semivalue="banzhaf", credit_lambda=0.9, credit_trace="shared"
+    ),
+    "model_loo_observed_grand_termination_warmup_ctrl_fixed_std": dict(
         credit="model",
-        semivalue="banzhaf",
+        semivalue="loo",
+        credit_grand="observed",
         credit_termination="model",
         actor_warmup_iterations=1,
         ctrl_cost_scale=0.5,
@@ -71,7 +73,8 @@ def path(label: str) -> str:
 
 
 def main() -> None:
-    for label in CASES:
+    labels = sys.argv[1:] or list(CASES)  # or only the cases named
+    for label in labels:
         cfg = case_config(label)
         rec = {"config": cfg.to_json(), **outputs(cfg)}
         with open(path(label), "w") as f:
