@@ -159,23 +159,21 @@ def test_seeds_give_distinct_results():
 
 
 # Mean reward per step (all envs and steps of a chunk) of the first chunk (iterations 1-5) vs
-# the last two chunks (iterations 31-40), per seed. Measured on a 2-core CPU, 3 base keys x 2
-# seeds each (rise of the last two chunks over the first; initial policies ~ -0.3 per step):
+# the last two chunks (iterations 31-40), per seed. Measured on a 2-core Intel Xeon, 3 base
+# keys x 2 seeds each (rise of the last two chunks over the first; initial policies ~ -0.3 per
+# step):
 #   model  0.24 .. 0.40 (seed-pair means 0.28-0.35)
-#   q      0.16 .. 0.29 (0.21-0.28)
 #   shared 0.32 .. 0.49 (0.41-0.45)
 #   no learning (actor_lr=1e-9, shared): -0.03 .. 0.05 (pair means 0.01-0.05); a fixed
 #   policy's chunk means scatter by ~0.03.
-# With model_epochs=1 (the default) model rose 0.14-0.27, q 0.07-0.31; with actor_lr=1e-3
-# both became erratic (-0.09 .. 0.6).
-# On a 2-core AMD EPYC (same packages, other float rounding) the default key gave
-#   q 0.272 and 0.003: one Q-Shapley seed rose early and fell back (chunk means -0.18, -0.04,
-#   ..., -0.24, -0.12), as Q-Shapley seeds do at 10 M steps on the GPU (experiments/RESULTS.md:
-#   three of five HalfCheetah seeds end near 0). model and shared kept every seed above 0.05.
+# With model_epochs=1 model rose 0.14-0.27; with actor_lr=1e-3 it became erratic (-0.09 .. 0.6).
+# On a 2-core AMD EPYC (same packages, other float rounding), the default key only:
+#   q 0.903 and 0.439 with Q fitted like the other learned functions (normalised input and
+#   target, the critic's step count; the raw-target Q with f_s/f_r's steps rose 0.16 .. 0.29 on
+#   the Xeon, 0.272 and 0.003 here); loo-observed-grand 0.689 and 0.563; model and shared kept
+#   every seed above 0.05.
 MIN_RISE_MEAN = 0.12  # mean over the 2 seeds: ~4 sd of the no-learning pair mean above it
-# and every seed improves; a Q-Shapley seed only must not get worse beyond a fixed policy's
-# chunk-to-chunk scatter (~0.03)
-MIN_RISE_EACH = {"model": 0.05, "shared": 0.05, "q": -0.03, "loo-observed-grand": 0.05}
+MIN_RISE_EACH = 0.05  # and every seed improves by more than a fixed policy's scatter
 
 
 @pytest.mark.parametrize("credit", [*CREDITS, *VARIANTS])
@@ -185,7 +183,7 @@ def test_every_credit_mode_raises_the_return(credit):
     rise = per_chunk[-2:].mean(axis=0) - per_chunk[0]
     msg = f"{credit}: mean reward per step by chunk (rows) and seed:\n{np.round(per_chunk, 3)}"
     assert rise.mean() > MIN_RISE_MEAN, msg
-    assert np.all(rise > MIN_RISE_EACH[credit]), msg
+    assert np.all(rise > MIN_RISE_EACH), msg
 
 
 # ------------------------------------------------------------------ run(): files and resume
