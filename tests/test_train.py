@@ -481,15 +481,14 @@ def test_q_critic_takes_the_critics_optimizer_steps():
     np.testing.assert_array_equal(count(m_ts.model_opt), cfg.num_iterations * 4 * 2)
 
 
-def test_q_critic_regresses_normalised_returns():
-    """Q sees the normalised state and fits the λ-return normalised by its running stats, so a
-    return far from 0 (Ant's ~1000) is fitted in a few steps, and its values come back in raw
-    return units: Q(s, a) ≈ 500 + 50 s_0 after 300 Adam steps on B = 32 transitions."""
-    trainer, ts, _ = _trained("ant", "q")
-    one = jax.tree.map(lambda x: x[0], ts)
+def _fit_returns_far_from_zero(trainer, ts, phase: str, steps: int = 150):
+    """Runs `phase` ("model fit" or "critic") `steps` times on one synthetic batch of B = 32
+    states far from N(0, 1) whose λ-return is 500 + 50 z (z the first state dim, standardised),
+    with the state and return normalisers set to that batch. Returns (ts, last info, s, a,
+    ret)."""
     n, a_dim, s_dim = trainer.env.n_agents, trainer.env.act_dim, trainer.env.state_dim
     ks, ka = jax.random.split(jax.random.PRNGKey(3))
-    s = 3.0 + 2.0 * jax.random.normal(ks, (32, s_dim))  # far from the N(0, 1) the net likes
+    s = 3.0 + 2.0 * jax.random.normal(ks, (32, s_dim))
     a = jax.random.uniform(ka, (32, n, a_dim), minval=-1, maxval=1)
     ret = 500.0 + 50.0 * (s[:, 0] - 3.0) / 2.0
     zeros = np.zeros(32, np.float32)
@@ -498,11 +497,29 @@ def test_q_critic_regresses_normalised_returns():
         not_terminal=zeros + 1, a_default=None, horizon=None,
     )  # fmt: skip
     stats = lambda x: norm.update_stats(norm.init_stats(x.shape[1:]), x, axes=(0,))
-    one = one.replace(state_stats=stats(s), return_stats=stats(ret))
-    fit = jax.jit(trainer.phases["model fit"])
-    for i in range(150):  # 2 steps each
-        one, info = fit(one, jax.random.PRNGKey(i), d)
-    q = nets.q_apply(one.model["q"], s, a, trainer_stats(one.state_stats, one.return_stats))
+    ts = ts.replace(state_stats=stats(s), return_stats=stats(ret))
+    fit = jax.jit(trainer.phases[phase])
+    for i in range(steps):
+        ts, info = fit(ts, jax.random.PRNGKey(i), d)
+    return ts, info, s, a, ret
+
+
+def _normalisers(state: norm.RunningStats, target: norm.RunningStats) -> nets.ModelStats:
+    std = lambda st: np.sqrt(st.var) + 1e-6
+    return nets.ModelStats(
+        state=nets.Normalizer(state.mean, std(state)),
+        target=nets.Normalizer(target.mean, std(target)),
+    )
+
+
+def test_q_critic_regresses_normalised_returns():
+    """Q sees the normalised state and fits the λ-return normalised by its running stats, so a
+    return far from 0 (Ant's ~1000) is fitted in a few steps, and its values come back in raw
+    return units: Q(s, a) ≈ 500 + 50 z after 300 Adam steps on B = 32 transitions."""
+    trainer, ts, _ = _trained("ant", "q")
+    one = jax.tree.map(lambda x: x[0], ts)
+    one, info, s, a, ret = _fit_returns_far_from_zero(trainer, one, "model fit")
+    q = nets.q_apply(one.model["q"], s, a, _normalisers(one.state_stats, one.return_stats))
     assert float(info["q_loss"]) < 0.2  # in units of the return's variance
     assert abs(float(np.mean(q)) - 500.0) < 10.0
     assert np.corrcoef(np.asarray(q), np.asarray(ret))[0, 1] > 0.9
@@ -510,39 +527,20 @@ def test_q_critic_regresses_normalised_returns():
 
 def test_value_norm_critic_regresses_normalised_returns():
     """--value-norm: the critic predicts the λ-return in units of its running stats (loss in
-    those units) and `value` maps it back, so V(s) ≈ 500 + 50 s_0 after 300 Adam steps where
+    those units) and `value` maps it back, so V(s) ≈ 500 + 50 z after 300 Adam steps where
     the raw-target critic (the default) is still far from 500."""
     cfg = dataclasses.replace(TINY, credit="shared", seeds=1)
     got = {}
     for value_norm in (False, True):
         trainer = train.make_trainer(dataclasses.replace(cfg, value_norm=value_norm))
         ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-        s = 3.0 + 2.0 * jax.random.normal(jax.random.PRNGKey(3), (32, trainer.env.state_dim))
-        ret = 500.0 + 50.0 * (s[:, 0] - 3.0) / 2.0
-        zeros = np.zeros(32, np.float32)
-        d = train.Derived(
-            s=s, a_env=None, delta=None, r=zeros, ret=ret, gae_adv=zeros, trace=None,
-            not_terminal=zeros + 1, a_default=None, horizon=None,
-        )  # fmt: skip
-        stats = lambda x: norm.update_stats(norm.init_stats(x.shape[1:]), x, axes=(0,))
-        ts = ts.replace(state_stats=stats(s), return_stats=stats(ret))
-        fit = jax.jit(trainer.phases["critic"])
-        for i in range(150):  # 2 steps each
-            ts, info = fit(ts, jax.random.PRNGKey(i), d)
+        ts, info, s, _, ret = _fit_returns_far_from_zero(trainer, ts, "critic")
         got[value_norm] = np.asarray(trainer.value(ts, s)), float(info["critic_loss"])
     v, loss = got[True]
     assert loss < 0.2  # in units of the return's variance
     assert abs(float(np.mean(v)) - 500.0) < 10.0
     assert np.corrcoef(v, np.asarray(ret))[0, 1] > 0.9
     assert abs(float(np.mean(got[False][0])) - 500.0) > 100.0
-
-
-def trainer_stats(state: norm.RunningStats, target: norm.RunningStats) -> nets.ModelStats:
-    std = lambda st: np.sqrt(st.var) + 1e-6
-    return nets.ModelStats(
-        state=nets.Normalizer(state.mean, std(state)),
-        target=nets.Normalizer(target.mean, std(target)),
-    )
 
 
 @functools.cache
