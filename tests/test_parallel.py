@@ -103,7 +103,9 @@ def four_devices_report(tmp_path_factory):
         capture_output=True,
         text=True,
         env=env,
-        timeout=900,
+        # A hang guard, not a speed check: alone this takes ~4 min on 2 cores, and 10 min was
+        # seen with the other xdist worker busy.
+        timeout=1800,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("REPORT")][-1]
