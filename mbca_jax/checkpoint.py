@@ -67,7 +67,8 @@ class Checkpointer:
         stored = dict(meta.items()) if hasattr(meta, "items") else {}
         if set(stored) != set(abstract):
             raise ValueError(
-                f"checkpoint {step} has {len(stored)} arrays, the state has {len(abstract)}"
+                f"checkpoint {step} has {len(stored)} arrays, the state has {len(abstract)} "
+                "(saved by another version of the trainer, or another configuration)"
             )
         for k, x in abstract.items():
             m = stored[k]

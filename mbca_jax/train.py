@@ -61,7 +61,7 @@ class TrainState:
     state_stats: norm.RunningStats  # global state (S,)
     delta_stats: norm.RunningStats  # s' - s (S,)
     reward_stats: norm.RunningStats  # r ()
-    return_stats: norm.RunningStats  # λ-returns () (the Q critic's targets)
+    return_stats: norm.RunningStats  # λ-returns () (targets of Q, and of V with value_norm)
     env: EnvState  # (E,) batched environments
     full_episode: Array  # (E,) bool: the env's current episode started at a reset (not staggered)
     key: Array
