@@ -39,6 +39,7 @@ from mbca_jax import parallel, ppo
 from mbca_jax.checkpoint import Checkpointer
 from mbca_jax.config import ConfigError, TrainConfig, parse_args, semivalue_p
 from mbca_jax.envs import EnvState, MultiAgentEnv
+from mbca_jax.runs import agent_labels
 
 Array = jax.Array
 
@@ -125,6 +126,11 @@ def _finite(tree: Any) -> Array:
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.bool_(True)
 
 
+def _std(stats: norm.RunningStats) -> Array:
+    """A running statistic's standard deviation, floored for constant inputs."""
+    return jnp.sqrt(stats.var) + 1e-6
+
+
 def _flat(x: Array) -> Array:
     """(T, E, ...) -> (T*E, ...)."""
     return x.reshape(-1, *x.shape[2:])
@@ -152,17 +158,13 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
     def value(ts: TrainState, critic: Any, s: Array) -> Array:
         v = nets.critic_apply(critic, norm_state(ts, s))
         if cfg.value_norm:  # the critic's output is in units of the λ-returns' running stats
-            v = v * return_std(ts) + ts.return_stats.mean
+            v = v * _std(ts.return_stats) + ts.return_stats.mean
         return v
 
-    def return_std(ts: TrainState) -> Array:
-        return jnp.sqrt(ts.return_stats.var) + 1e-6
-
     def model_stats(ts: TrainState, target: norm.RunningStats) -> nets.ModelStats:
-        std = lambda st: jnp.sqrt(st.var) + 1e-6
         return nets.ModelStats(
-            state=nets.Normalizer(ts.state_stats.mean, std(ts.state_stats)),
-            target=nets.Normalizer(target.mean, std(target)),
+            state=nets.Normalizer(ts.state_stats.mean, _std(ts.state_stats)),
+            target=nets.Normalizer(target.mean, _std(target)),
         )
 
     def stagger(env_state: EnvState, key: Array) -> EnvState:
@@ -441,7 +443,7 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
         def critic_loss(critic: Any, s: Array, ret: Array) -> Array:
             pred = value(ts, critic, s)
             if cfg.value_norm:  # in the critic's own (normalised) units
-                pred, ret = pred / return_std(ts), ret / return_std(ts)
+                pred, ret = pred / _std(ts.return_stats), ret / _std(ts.return_stats)
             return ppo.value_loss(pred, ret)
 
         def critic_update(carry, mb):
@@ -780,7 +782,7 @@ def run(
 
     env = trainer.env
     say(
-        f"{cfg.env} {len(env.agent_joints)} agents ({', '.join(map('+'.join, env.agent_joints))})"
+        f"{cfg.env} {len(env.agent_joints)} agents ({', '.join(agent_labels(env))})"
         f", credit={cfg.credit}"
         + ("" if cfg.credit == "shared" else f" semivalue={cfg.semivalue} samples={cfg.samples}")
         + f", {cfg.seeds} seed(s) x {cfg.num_envs} envs, {cfg.num_iterations} iterations"
