@@ -14,7 +14,15 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-__all__ = ["TrainConfig", "ConfigError", "parse_args", "build_parser", "semivalue_p"]
+__all__ = [
+    "TrainConfig",
+    "ConfigError",
+    "FIELD_GROUPS",
+    "parse_args",
+    "build_parser",
+    "parse_semivalue",
+    "semivalue_p",
+]
 
 CREDITS = ("model", "q", "shared")
 DEFAULT_ACTIONS = ("zeros", "mean")
@@ -26,11 +34,19 @@ _NUMBER = r"\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*"
 _P_VECTOR_RE = re.compile(rf"^{_NUMBER}(,{_NUMBER})*$")  # a user's own p: "0.5,0,0,0,0,0.5"
 
 
-def _p_vector(semivalue: str) -> list[float] | None:
-    """The custom p of a `--semivalue` given as comma-separated numbers, else None."""
-    if not _P_VECTOR_RE.match(semivalue):
-        return None
-    return [float(x) for x in semivalue.split(",")]
+def parse_semivalue(semivalue: str) -> tuple[str, Any]:
+    """A `--semivalue` value, parsed once: ("shapley" | "banzhaf" | "loo", None), ("size", K)
+    or ("p", [p_0, ..., p_(n-1)]) for a user's own size distribution. ConfigError if none."""
+    m = _SEMIVALUE_RE.match(semivalue)
+    if m is not None:
+        return ("size", int(m.group(2))) if m.group(2) is not None else (semivalue, None)
+    if _P_VECTOR_RE.match(semivalue):
+        return "p", [float(x) for x in semivalue.split(",")]
+    raise ConfigError(
+        "--semivalue",
+        f"unknown semivalue {semivalue!r}; allowed: shapley, banzhaf, loo, size-K, "
+        "or p_0,...,p_(n-1) (comma-separated coalition-size weights summing to 1)",
+    )
 
 
 class ConfigError(ValueError):
@@ -248,201 +264,43 @@ class TrainConfig:
         return cls(**d)
 
     # -- validation -------------------------------------------------------------------------
-    def validate(self) -> TrainConfig:
-        """Checks every value; raises ConfigError naming the flag. Returns self."""
-        from mbca_jax.envs import ENVS, canonical_name
+    def validate_fields(self) -> TrainConfig:
+        """Checks every field, each group (`FIELD_GROUPS`) its own, without the robot; raises
+        ConfigError naming the flag. Returns self."""
+        for check in _FIELD_CHECKS.values():
+            check(self)
+        return self
 
-        try:
-            canonical_name(self.env)
-        except ValueError:
-            raise ConfigError(
-                "--env", f"unknown env {self.env!r}; allowed: {', '.join(ENVS)}"
-            ) from None
-        if self.credit not in CREDITS:
-            raise ConfigError(
-                "--credit", f"unknown credit {self.credit!r}; allowed: {', '.join(CREDITS)}"
-            )
-        if not _SEMIVALUE_RE.match(self.semivalue) and _p_vector(self.semivalue) is None:
-            raise ConfigError(
-                "--semivalue",
-                f"unknown semivalue {self.semivalue!r}; allowed: shapley, banzhaf, loo, size-K, "
-                "or p_0,...,p_(n-1) (comma-separated coalition-size weights summing to 1)",
-            )
-        positive = {
-            "--num-envs": self.num_envs,
-            "--rollout-length": self.rollout_length,
-            "--total-steps": self.total_steps,
-            "--seeds": self.seeds,
-            "--iterations-per-chunk": self.iterations_per_chunk,
-            "--ppo-epochs": self.ppo_epochs,
-            "--critic-epochs": self.critic_epochs,
-            "--model-epochs": self.model_epochs,
-            "--model-minibatch-size": self.model_minibatch_size,
-            "--episode-length": self.episode_length,
-            "--solver-iterations": self.solver_iterations,
-            "--ls-iterations": self.ls_iterations,
-            "--checkpoint-every": self.checkpoint_every,
-            "--keep-checkpoints": self.keep_checkpoints,
-        }
-        for flag, v in positive.items():
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ConfigError(flag, f"must be a positive integer, got {v!r}")
-        c = self.ctrl_cost_scale
-        if isinstance(c, bool) or not isinstance(c, (int, float)) or not 0 <= c < float("inf"):
-            raise ConfigError("--ctrl-cost-scale", f"must be a finite number >= 0, got {c!r}")
-        m = self.num_minibatches
-        if not isinstance(m, int) or isinstance(m, bool) or m < 0:
-            raise ConfigError(
-                "--num-minibatches", f"must be 0 (auto) or a positive integer, got {m!r}"
-            )
-        if not isinstance(self.samples, int) or self.samples < 0:
-            raise ConfigError(
-                "--samples", f"must be 0 (exact) or a positive integer, got {self.samples!r}"
-            )
-        if self.actor_warmup_iterations < 0:
-            raise ConfigError(
-                "--actor-warmup-iterations", f"must be >= 0, got {self.actor_warmup_iterations}"
-            )
-        if self.default_action not in DEFAULT_ACTIONS:
-            raise ConfigError(
-                "--default-action",
-                f"unknown default action {self.default_action!r}; allowed: "
-                + ", ".join(DEFAULT_ACTIONS),
-            )
-        if not isinstance(self.credit_horizon, int) or self.credit_horizon < 1:
-            raise ConfigError(
-                "--credit-horizon", f"must be a positive integer, got {self.credit_horizon!r}"
-            )
-        if self.credit_horizon > 1 and self.credit != "model":
-            raise ConfigError(
-                "--credit-horizon",
-                f"is for --credit model only (got --credit {self.credit}); leave it at 1",
-            )
-        if self.credit_horizon > self.rollout_length:
-            raise ConfigError(
-                "--credit-horizon",
-                f"{self.credit_horizon} is longer than --rollout-length {self.rollout_length}",
-            )
-        if not 0.0 <= self.credit_lambda <= 1.0:
-            raise ConfigError("--credit-lambda", f"must be in [0, 1], got {self.credit_lambda!r}")
-        if self.credit_lambda > 0 and self.credit == "shared":
-            raise ConfigError(
-                "--credit-lambda",
-                "is for --credit model|q (MAPPO's trace is --gae-lambda); leave it at 0",
-            )
-        if self.credit_trace not in CREDIT_TRACES:
-            raise ConfigError(
-                "--credit-trace",
-                f"unknown {self.credit_trace!r}; allowed: {', '.join(CREDIT_TRACES)}",
-            )
-        if self.credit_trace != "grand" and self.credit_lambda == 0:
-            raise ConfigError("--credit-trace", "only means something with --credit-lambda > 0")
-        if self.credit_termination not in CREDIT_TERMINATIONS:
-            raise ConfigError(
-                "--credit-termination",
-                f"unknown {self.credit_termination!r}; allowed: {', '.join(CREDIT_TERMINATIONS)}",
-            )
-        if self.credit_termination == "model" and (
-            self.credit != "model" or self.credit_horizon != 1
-        ):
-            raise ConfigError(
-                "--credit-termination",
-                "model is for --credit model with --credit-horizon 1 (got --credit "
-                f"{self.credit}, --credit-horizon {self.credit_horizon})",
-            )
-        if self.credit_grand not in CREDIT_GRANDS:
-            raise ConfigError(
-                "--credit-grand",
-                f"unknown {self.credit_grand!r}; allowed: {', '.join(CREDIT_GRANDS)}",
-            )
-        if self.credit_grand == "observed" and (self.credit == "shared" or self.credit_lambda):
-            raise ConfigError(
-                "--credit-grand",
-                "observed is for --credit model|q with --credit-lambda 0 (the observed λ-return "
-                f"already holds the trace; got --credit {self.credit}, --credit-lambda "
-                f"{self.credit_lambda})",
-            )
-        if self.credit_chunk < 0:
-            raise ConfigError("--credit-chunk", f"must be >= 0, got {self.credit_chunk}")
-        if self.obs_depth < 0:
-            raise ConfigError("--obs-depth", f"must be >= 0, got {self.obs_depth}")
-        batch = self.steps_per_iteration
-        if batch % self.ppo_minibatches:
-            raise ConfigError(
-                "--num-minibatches",
-                f"num_envs * rollout_length = {batch} is not divisible by {self.num_minibatches}",
-            )
-        if self.credit_chunk and batch % self.credit_chunk:
-            raise ConfigError(
-                "--credit-chunk",
-                f"num_envs * rollout_length = {batch} is not divisible by {self.credit_chunk}",
-            )
-        if self.model_minibatch_size > batch:
-            raise ConfigError(
-                "--model-minibatch-size",
-                f"{self.model_minibatch_size} exceeds the batch of {batch} transitions per iteration",
-            )
-        if self.credit == "model" and batch % self.model_minibatches:
-            fits = [s for s in range(1, batch + 1) if batch % s == 0]
-            near = min(fits, key=lambda s: (abs(s - self.model_minibatch_size), s))
-            raise ConfigError(
-                "--model-minibatch-size",
-                f"num_envs * rollout_length = {batch} does not split into {batch} // "
-                f"{self.model_minibatch_size} = {self.model_minibatches} equal minibatches; "
-                f"use e.g. {near}",
-            )
-        for flag, v in {"--gamma": self.gamma, "--gae-lambda": self.gae_lambda}.items():
-            if not 0.0 <= v <= 1.0:
-                raise ConfigError(flag, f"must lie in [0, 1], got {v}")
-        if not 0.0 < self.clip_eps < 1.0:
-            raise ConfigError("--clip-eps", f"must lie in (0, 1), got {self.clip_eps}")
-        for flag, v in {
-            "--actor-lr": self.actor_lr,
-            "--critic-lr": self.critic_lr,
-            "--model-lr": self.model_lr,
-            "--max-grad-norm": self.max_grad_norm,
-        }.items():
-            if not (v > 0.0 and v < float("inf")):
-                raise ConfigError(flag, f"must be a positive finite number, got {v}")
-        if self.entropy_coef < 0:
-            raise ConfigError("--entropy-coef", f"must be >= 0, got {self.entropy_coef}")
-        for flag, h in {
-            "--actor-hidden": self.actor_hidden,
-            "--critic-hidden": self.critic_hidden,
-            "--dynamics-hidden": self.dynamics_hidden,
-            "--reward-hidden": self.reward_hidden,
-            "--q-hidden": self.q_hidden,
-        }.items():
-            if not h or any((not isinstance(x, int)) or x < 1 for x in h):
-                raise ConfigError(flag, f"must be a non-empty list of positive integers, got {h!r}")
-        # Partition and semivalue size need the robot. MuJoCo's compiler warnings (e.g. on
-        # Brax's half_cheetah.xml) are held back here so a bad value gives one stderr line.
+    def validate(self, env: Any = None) -> TrainConfig:
+        """`validate_fields`, then what depends on the robot: against `env` if given, else
+        against the robot it builds. Returns self."""
+        self.validate_fields()
+        _check_robot(self, self._build_env() if env is None else env)
+        return self
+
+    def checked_env(self):
+        """Validates everything and returns the robot, built once for both."""
+        env = self.validate_fields()._build_env()
+        _check_robot(self, env)
+        return env
+
+    def _build_env(self):
+        """The robot, with MuJoCo's compiler warnings (e.g. on Brax's half_cheetah.xml) held
+        back so that a bad partition gives one line."""
         import mujoco
 
         old_warning = mujoco.get_mju_user_warning()
         mujoco.set_mju_user_warning(lambda msg: None)
         try:
-            env = self.make_env()
+            return self.make_env()
         except ValueError as e:
             raise ConfigError("--partition", str(e)) from None
         finally:
             mujoco.set_mju_user_warning(old_warning)
-        n = env.n_agents
-        m = _SEMIVALUE_RE.match(self.semivalue)
-        if m is None:  # a custom p vector
-            try:
-                semivalue_p(self.semivalue, n)
-            except ValueError as e:
-                raise ConfigError("--semivalue", f"{e} ({n} agents)") from None
-        elif m.group(2) is not None and not 0 <= int(m.group(2)) <= n - 1:
-            raise ConfigError(
-                "--semivalue", f"size-K needs 0 <= K <= n_agents - 1 = {n - 1} for this partition"
-            )
-        if self.samples == 0 and n > 12 and self.credit != "shared":
-            raise ConfigError(
-                "--samples", f"exact enumeration (0) of 2^{n} coalitions is too costly; use M >= 1"
-            )
-        return self
+
+    def group(self, name: str) -> dict[str, Any]:
+        """The fields of one group of `FIELD_GROUPS` (environment, credit, ppo, run) as a dict."""
+        return {f: getattr(self, f) for f in FIELD_GROUPS[name]}
 
     def make_env(self):
         from mbca_jax.envs import make
@@ -450,19 +308,240 @@ class TrainConfig:
         return make(self.env, partition=self.partition, **self.env_options())
 
 
+# -- the groups of fields, each with its own checks ----------------------------------------------
+FIELD_GROUPS: dict[str, tuple[str, ...]] = {
+    "environment": (
+        "env", "partition", "obs_depth", "root_obs", "contact_forces", "episode_length",
+        "solver_iterations", "ls_iterations", "ctrl_cost_scale",
+    ),
+    "credit": (
+        "credit", "semivalue", "samples", "credit_chunk", "default_action", "credit_horizon",
+        "credit_lambda", "credit_trace", "credit_termination", "credit_grand", "model_lr",
+        "model_epochs", "model_minibatch_size", "dynamics_hidden", "reward_hidden", "q_hidden",
+    ),
+    "ppo": (
+        "gamma", "gae_lambda", "clip_eps", "ppo_epochs", "num_minibatches", "entropy_coef",
+        "actor_lr", "critic_lr", "critic_epochs", "max_grad_norm", "init_log_std", "fixed_std",
+        "obs_norm", "adv_norm", "value_norm", "actor_warmup_iterations", "actor_hidden",
+        "critic_hidden",
+    ),
+    "run": (
+        "seeds", "seed", "num_envs", "rollout_length", "total_steps", "iterations_per_chunk",
+        "out", "checkpoint_every", "keep_checkpoints",
+    ),
+}  # fmt: skip
+
+
+def _positive_ints(values: dict[str, Any]) -> None:
+    for flag, v in values.items():
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ConfigError(flag, f"must be a positive integer, got {v!r}")
+
+
+def _one_of(flag: str, value: str, allowed: tuple[str, ...], what: str = "") -> None:
+    if value not in allowed:
+        raise ConfigError(flag, f"unknown {what}{value!r}; allowed: {', '.join(allowed)}")
+
+
+def _hidden_sizes(values: dict[str, Any]) -> None:
+    for flag, h in values.items():
+        if not h or any((not isinstance(x, int)) or x < 1 for x in h):
+            raise ConfigError(flag, f"must be a non-empty list of positive integers, got {h!r}")
+
+
+def _check_environment(c: TrainConfig) -> None:
+    from mbca_jax.envs import ENVS, canonical_name
+
+    try:
+        canonical_name(c.env)
+    except ValueError:
+        raise ConfigError("--env", f"unknown env {c.env!r}; allowed: {', '.join(ENVS)}") from None
+    _positive_ints(
+        {
+            "--episode-length": c.episode_length,
+            "--solver-iterations": c.solver_iterations,
+            "--ls-iterations": c.ls_iterations,
+        }
+    )
+    x = c.ctrl_cost_scale
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not 0 <= x < float("inf"):
+        raise ConfigError("--ctrl-cost-scale", f"must be a finite number >= 0, got {x!r}")
+    if c.obs_depth < 0:
+        raise ConfigError("--obs-depth", f"must be >= 0, got {c.obs_depth}")
+
+
+def _check_run(c: TrainConfig) -> None:
+    _positive_ints(
+        {
+            "--num-envs": c.num_envs,
+            "--rollout-length": c.rollout_length,
+            "--total-steps": c.total_steps,
+            "--seeds": c.seeds,
+            "--iterations-per-chunk": c.iterations_per_chunk,
+            "--checkpoint-every": c.checkpoint_every,
+            "--keep-checkpoints": c.keep_checkpoints,
+        }
+    )
+
+
+def _check_ppo(c: TrainConfig) -> None:
+    _positive_ints({"--ppo-epochs": c.ppo_epochs, "--critic-epochs": c.critic_epochs})
+    m = c.num_minibatches
+    if not isinstance(m, int) or isinstance(m, bool) or m < 0:
+        raise ConfigError("--num-minibatches", f"must be 0 (auto) or a positive integer, got {m!r}")
+    if c.actor_warmup_iterations < 0:
+        raise ConfigError(
+            "--actor-warmup-iterations", f"must be >= 0, got {c.actor_warmup_iterations}"
+        )
+    batch = c.steps_per_iteration
+    if batch % c.ppo_minibatches:
+        raise ConfigError(
+            "--num-minibatches",
+            f"num_envs * rollout_length = {batch} is not divisible by {c.num_minibatches}",
+        )
+    for flag, v in {"--gamma": c.gamma, "--gae-lambda": c.gae_lambda}.items():
+        if not 0.0 <= v <= 1.0:
+            raise ConfigError(flag, f"must lie in [0, 1], got {v}")
+    if not 0.0 < c.clip_eps < 1.0:
+        raise ConfigError("--clip-eps", f"must lie in (0, 1), got {c.clip_eps}")
+    for flag, v in {
+        "--actor-lr": c.actor_lr,
+        "--critic-lr": c.critic_lr,
+        "--max-grad-norm": c.max_grad_norm,
+    }.items():
+        if not (v > 0.0 and v < float("inf")):
+            raise ConfigError(flag, f"must be a positive finite number, got {v}")
+    if c.entropy_coef < 0:
+        raise ConfigError("--entropy-coef", f"must be >= 0, got {c.entropy_coef}")
+    _hidden_sizes({"--actor-hidden": c.actor_hidden, "--critic-hidden": c.critic_hidden})
+
+
+def _check_credit_options(c: TrainConfig) -> None:
+    """The options beyond the paper, and the credit modes each one is for."""
+    _one_of("--default-action", c.default_action, DEFAULT_ACTIONS, "default action ")
+    if not isinstance(c.credit_horizon, int) or c.credit_horizon < 1:
+        raise ConfigError(
+            "--credit-horizon", f"must be a positive integer, got {c.credit_horizon!r}"
+        )
+    if c.credit_horizon > 1 and c.credit != "model":
+        raise ConfigError(
+            "--credit-horizon",
+            f"is for --credit model only (got --credit {c.credit}); leave it at 1",
+        )
+    if c.credit_horizon > c.rollout_length:
+        raise ConfigError(
+            "--credit-horizon",
+            f"{c.credit_horizon} is longer than --rollout-length {c.rollout_length}",
+        )
+    if not 0.0 <= c.credit_lambda <= 1.0:
+        raise ConfigError("--credit-lambda", f"must be in [0, 1], got {c.credit_lambda!r}")
+    if c.credit_lambda > 0 and c.credit == "shared":
+        raise ConfigError(
+            "--credit-lambda",
+            "is for --credit model|q (MAPPO's trace is --gae-lambda); leave it at 0",
+        )
+    _one_of("--credit-trace", c.credit_trace, CREDIT_TRACES)
+    if c.credit_trace != "grand" and c.credit_lambda == 0:
+        raise ConfigError("--credit-trace", "only means something with --credit-lambda > 0")
+    _one_of("--credit-termination", c.credit_termination, CREDIT_TERMINATIONS)
+    if c.credit_termination == "model" and (c.credit != "model" or c.credit_horizon != 1):
+        raise ConfigError(
+            "--credit-termination",
+            "model is for --credit model with --credit-horizon 1 (got --credit "
+            f"{c.credit}, --credit-horizon {c.credit_horizon})",
+        )
+    _one_of("--credit-grand", c.credit_grand, CREDIT_GRANDS)
+    if c.credit_grand == "observed" and (c.credit == "shared" or c.credit_lambda):
+        raise ConfigError(
+            "--credit-grand",
+            "observed is for --credit model|q with --credit-lambda 0 (the observed λ-return "
+            f"already holds the trace; got --credit {c.credit}, --credit-lambda "
+            f"{c.credit_lambda})",
+        )
+
+
+def _check_credit(c: TrainConfig) -> None:
+    _one_of("--credit", c.credit, CREDITS, "credit ")
+    parse_semivalue(c.semivalue)
+    if not isinstance(c.samples, int) or c.samples < 0:
+        raise ConfigError(
+            "--samples", f"must be 0 (exact) or a positive integer, got {c.samples!r}"
+        )
+    _check_credit_options(c)
+    _positive_ints(
+        {"--model-epochs": c.model_epochs, "--model-minibatch-size": c.model_minibatch_size}
+    )
+    if c.credit_chunk < 0:
+        raise ConfigError("--credit-chunk", f"must be >= 0, got {c.credit_chunk}")
+    batch = c.steps_per_iteration
+    if c.credit_chunk and batch % c.credit_chunk:
+        raise ConfigError(
+            "--credit-chunk",
+            f"num_envs * rollout_length = {batch} is not divisible by {c.credit_chunk}",
+        )
+    if c.model_minibatch_size > batch:
+        raise ConfigError(
+            "--model-minibatch-size",
+            f"{c.model_minibatch_size} exceeds the batch of {batch} transitions per iteration",
+        )
+    if c.credit == "model" and batch % c.model_minibatches:
+        fits = [s for s in range(1, batch + 1) if batch % s == 0]
+        near = min(fits, key=lambda s: (abs(s - c.model_minibatch_size), s))
+        raise ConfigError(
+            "--model-minibatch-size",
+            f"num_envs * rollout_length = {batch} does not split into {batch} // "
+            f"{c.model_minibatch_size} = {c.model_minibatches} equal minibatches; "
+            f"use e.g. {near}",
+        )
+    if not (c.model_lr > 0.0 and c.model_lr < float("inf")):
+        raise ConfigError("--model-lr", f"must be a positive finite number, got {c.model_lr}")
+    _hidden_sizes(
+        {
+            "--dynamics-hidden": c.dynamics_hidden,
+            "--reward-hidden": c.reward_hidden,
+            "--q-hidden": c.q_hidden,
+        }
+    )
+
+
+def _check_robot(c: TrainConfig, env: Any) -> None:
+    """What depends on the robot: the semivalue's size against its number of agents."""
+    n = env.n_agents
+    kind, arg = parse_semivalue(c.semivalue)
+    if kind == "p":
+        try:
+            semivalue_p(c.semivalue, n)
+        except ValueError as e:
+            raise ConfigError("--semivalue", f"{e} ({n} agents)") from None
+    elif kind == "size" and not 0 <= arg <= n - 1:
+        raise ConfigError(
+            "--semivalue", f"size-K needs 0 <= K <= n_agents - 1 = {n - 1} for this partition"
+        )
+    if c.samples == 0 and n > 12 and c.credit != "shared":
+        raise ConfigError(
+            "--samples", f"exact enumeration (0) of 2^{n} coalitions is too costly; use M >= 1"
+        )
+
+
+# The run group first: the other groups' checks read its batch size.
+_FIELD_CHECKS = {
+    "run": _check_run,
+    "environment": _check_environment,
+    "credit": _check_credit,
+    "ppo": _check_ppo,
+}
+
+
 def semivalue_p(semivalue: str, n: int):
     """The size distribution p (n,) of a semivalue flag value."""
     from mbca_jax import semivalues
 
-    m = _SEMIVALUE_RE.match(semivalue)
-    if m is None:
-        custom = _p_vector(semivalue)
-        if custom is None:
-            raise ConfigError("--semivalue", f"unknown semivalue {semivalue!r}")
-        return semivalues.weights(custom, n)
-    if m.group(2) is not None:
-        return semivalues.weights("size", n, size=int(m.group(2)))
-    return semivalues.weights(semivalue, n)
+    kind, arg = parse_semivalue(semivalue)
+    if kind == "p":
+        return semivalues.weights(arg, n)
+    if kind == "size":
+        return semivalues.weights("size", n, size=arg)
+    return semivalues.weights(kind, n)
 
 
 # -- command line ---------------------------------------------------------------------------
@@ -657,8 +736,12 @@ def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentPar
     return p
 
 
-def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, argparse.Namespace]:
-    """Parses flags into a validated TrainConfig (exits with status 2 on a bad value)."""
+def parse_args(
+    argv: Sequence[str] | None = None, *, robot: bool = True
+) -> tuple[TrainConfig, argparse.Namespace]:
+    """Parses flags into a validated TrainConfig (exits with status 2 on a bad value). With
+    `robot=False` only the fields are checked, not what needs the robot built (the trainer's
+    CLI builds it once, in `runner.run`)."""
     parser = build_parser()
     ns = parser.parse_args(argv)
     given = {
@@ -667,7 +750,8 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, argparse
         if getattr(ns, f.name) is not None
     }
     try:
-        cfg = TrainConfig(**given).validate()
+        cfg = TrainConfig(**given)
+        cfg = cfg.validate() if robot else cfg.validate_fields()
     except ConfigError as e:
         parser.error(str(e))
     return cfg, ns

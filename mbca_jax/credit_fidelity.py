@@ -60,6 +60,56 @@ def agreement(model: np.ndarray, truth: np.ndarray) -> dict[str, list[float]]:
     }
 
 
+def _exact_config(run_dir: str, cfg, seed_index: int):
+    """The run's config as fidelity measures it: exact, raw (unnormalised) one-step credit.
+    A --credit-lambda or --credit-grand observed run is measured on its one-step model
+    semivalue: the trace and the observed v(N) are observed returns, the same for the learned
+    and the simulator's credit."""
+    if cfg.credit not in ("model", "q"):
+        raise ViewError(
+            f"{run_dir}: --credit {cfg.credit}; fidelity needs a --credit model or q run"
+        )
+    if cfg.default_action != "zeros" or cfg.credit_horizon != 1:
+        raise ViewError(
+            f"{run_dir}: only one-step credit with the zero default action (default action "
+            "zeros, horizon 1)"
+        )
+    if not 0 <= seed_index < cfg.seeds:
+        raise ViewError(f"--seed-index {seed_index}: the run has {cfg.seeds} seed(s)")
+    return dataclasses.replace(
+        cfg,
+        adv_norm=False,
+        credit_chunk=0,
+        samples=0,
+        credit_lambda=0.0,
+        credit_trace="grand",
+        credit_grand="model",
+    )
+
+
+def _summary(cfg, env, res: dict) -> dict[str, Any]:
+    """The result dict of `credit_fidelity` from the measured arrays `res`."""
+    from mbca_jax import runs
+
+    return {
+        "env": cfg.env,
+        "partition": cfg.to_json()["partition"],
+        "method": runs.run_label(cfg.to_json()),
+        "agents": runs.agent_labels(env),
+        "states": int(res["full"][0].shape[0]),
+        "gamma": cfg.gamma,
+        "credit_lambda": cfg.credit_lambda,  # > 0: the numbers are of the one-step part
+        "recorded_reward_max_error": float(res["recorded_reward_error"]),
+        # Share of states whose recorded step ended the episode, and share where the
+        # simulator's coalitions disagree on whether it ends (what a per-coalition
+        # termination, --credit-termination model, can credit at all).
+        "ended_fraction": float(res["ended"]),
+        "coalition_split_end_fraction": float(res["split"]),
+        "full": agreement(*res["full"]),
+        "reward_only": agreement(*res["reward_only"]) if "reward_only" in res else None,
+    }
+
+
 def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[str, Any]:
     """Learned vs simulator credit of one iteration of RUN_DIR's final TrainState (see module
     docstring). Returns {env, partition, method, agents, states, gamma, full, reward_only,
@@ -72,29 +122,7 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
     from mbca_jax.config import semivalue_p
 
     cfg = runs.train_config(run_dir)
-    if cfg.credit not in ("model", "q"):
-        raise ViewError(
-            f"{run_dir}: --credit {cfg.credit}; fidelity needs a --credit model or q run"
-        )
-    if cfg.default_action != "zeros" or cfg.credit_horizon != 1:
-        raise ViewError(
-            f"{run_dir}: only one-step credit with the zero default action (default action "
-            "zeros, horizon 1)"
-        )
-    if not 0 <= seed_index < cfg.seeds:
-        raise ViewError(f"--seed-index {seed_index}: the run has {cfg.seeds} seed(s)")
-    # A --credit-lambda or --credit-grand observed run is measured on its one-step model
-    # semivalue: the trace and the observed v(N) are observed returns, the same for the
-    # learned and the simulator's credit.
-    exact = dataclasses.replace(
-        cfg,
-        adv_norm=False,
-        credit_chunk=0,
-        samples=0,
-        credit_lambda=0.0,
-        credit_trace="grand",
-        credit_grand="model",
-    )
+    exact = _exact_config(run_dir, cfg, seed_index)
     parts = (
         {"full": cfg.gamma, "reward_only": 0.0} if cfg.credit == "model" else {"full": cfg.gamma}
     )
@@ -153,23 +181,7 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
             "the simulator did not reproduce the collected rewards "
             f"(replay {res['replay_error']:.3g}, full coalition {res['recorded_reward_error']:.3g})"
         )
-    return {
-        "env": cfg.env,
-        "partition": cfg.to_json()["partition"],
-        "method": runs.run_label(cfg.to_json()),
-        "agents": runs.agent_labels(env),
-        "states": int(res["full"][0].shape[0]),
-        "gamma": cfg.gamma,
-        "credit_lambda": cfg.credit_lambda,  # > 0: the numbers are of the one-step part
-        "recorded_reward_max_error": float(res["recorded_reward_error"]),
-        # Share of states whose recorded step ended the episode, and share where the
-        # simulator's coalitions disagree on whether it ends (what a per-coalition
-        # termination, --credit-termination model, can credit at all).
-        "ended_fraction": float(res["ended"]),
-        "coalition_split_end_fraction": float(res["split"]),
-        "full": agreement(*res["full"]),
-        "reward_only": agreement(*res["reward_only"]) if "reward_only" in res else None,
-    }
+    return _summary(cfg, env, res)
 
 
 def table(res: dict[str, Any]) -> str:

@@ -22,6 +22,7 @@ from flax import serialization
 
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
+from mbca_jax import rollout
 from mbca_jax.cache import enable_compile_cache
 from mbca_jax.config import OneLineParser, TrainConfig
 
@@ -52,24 +53,9 @@ def evaluate(
     each env (episodes cut at `steps`, default the episode length) and mean |action|."""
     env = cfg.make_env()
     steps = steps or cfg.episode_length
-    mask = jnp.asarray(env.action_mask, jnp.float32)
 
     def one_seed(actor, stats, key):
-        state = jax.vmap(env.reset)(jax.random.split(key, num_envs))
-
-        def step(carry, _):
-            state, ret, alive, abs_a = carry
-            obs = norm.normalize(stats, state.obs) if cfg.obs_norm else state.obs
-            a = nets.actor_apply(actor, obs)
-            state = jax.vmap(env.step)(state, a)
-            ret = ret + alive * state.reward
-            abs_a = abs_a + alive * jnp.sum(jnp.abs(a) * mask, axis=(-2, -1)) / jnp.sum(mask)
-            alive = alive * (1.0 - state.done.astype(jnp.float32))
-            return (state, ret, alive, abs_a), None
-
-        z = jnp.zeros(num_envs)
-        (_, ret, _, abs_a), _ = jax.lax.scan(step, (state, z, jnp.ones(num_envs), z), None, steps)
-        return ret, abs_a
+        return rollout.episode_returns(cfg, env, actor, stats, key, num_envs=num_envs, steps=steps)
 
     keys = jax.random.split(jax.random.PRNGKey(seed), cfg.seeds)
     ret, abs_a = jax.jit(jax.vmap(one_seed))(actor, obs_stats, keys)

@@ -80,3 +80,8 @@ def normalize(stats: RunningStats, x: Array, clip: float | None = 10.0, eps: flo
     if clip is not None:
         y = jnp.clip(y, -clip, clip)
     return y
+
+
+def std(stats: RunningStats, floor: float = 1e-6) -> Array:
+    """The statistics' standard deviation sqrt(var) + `floor` (floored for constant inputs)."""
+    return jnp.sqrt(stats.var) + floor

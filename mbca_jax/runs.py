@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
@@ -31,7 +31,6 @@ __all__ = [
     "run_label",
     "check_out",
     "save_figure",
-    "Rollout",
     "rollout",
     "seed_slice",
     "restore_train_state",
@@ -159,22 +158,6 @@ def action_labels(env) -> list[list[str]]:
 
 
 # -- rollouts ---------------------------------------------------------------------------------
-class Rollout(NamedTuple):
-    """A deterministic rollout of one env, T steps. Index t is the state the actors saw at
-    step t and what followed from their action."""
-
-    qpos: np.ndarray  # (T, nq) physics state at step t (before the action)
-    qvel: np.ndarray  # (T, nv)
-    obs: np.ndarray  # (T, N, O) local observations, raw (not normalised)
-    state: np.ndarray  # (T, S) global state s_t
-    next_state: np.ndarray  # (T, S) s_{t+1} before any auto-reset
-    action: np.ndarray  # (T, N, A) actor means (what the env applied, in (-1, 1))
-    reward: np.ndarray  # (T,) reward of step t
-    terminated: np.ndarray  # (T,) bool
-    truncated: np.ndarray  # (T,) bool
-    done: np.ndarray  # (T,) bool: step t ended an episode (the env then auto-reset)
-
-
 def seed_slice(tree: Any, index: int) -> Any:
     """Drops the leading seed axis of every leaf, keeping seed `index`."""
     import jax
@@ -182,37 +165,20 @@ def seed_slice(tree: Any, index: int) -> Any:
     return jax.tree.map(lambda x: x[index], tree)
 
 
-def rollout(cfg, env, actor, obs_stats, steps: int, key: Any) -> Rollout:
-    """Rolls out ONE env for `steps` steps with the actors' means (no seed axis in `actor`,
-    `obs_stats`), observations normalised as in mbca_jax.evaluate; jit + lax.scan."""
-    import jax
+def rollout(cfg, env, actor, obs_stats, steps: int, key: Any):
+    """`mbca_jax.rollout.rollout`: ONE env for `steps` steps with the actors' means (no seed
+    axis in `actor`, `obs_stats`) -> a `Rollout` of numpy arrays."""
+    from mbca_jax import rollout as rollout_lib
 
-    from mbca_jax import networks as nets
-    from mbca_jax import normalization as norm
+    return rollout_lib.rollout(cfg, env, actor, obs_stats, steps, key)
 
-    def step(state, _):
-        obs = norm.normalize(obs_stats, state.obs) if cfg.obs_norm else state.obs
-        a = nets.actor_apply(actor, obs)
-        new = env.step(state, a)
-        out = (
-            state.data.qpos,
-            state.data.qvel,
-            state.obs,
-            state.global_obs,
-            new.next_global_obs,
-            a,
-            new.reward,
-            new.terminated,
-            new.truncated,
-            new.done,
-        )
-        return new, out
 
-    @jax.jit
-    def run(key):
-        return jax.lax.scan(step, env.reset(key), None, length=steps)[1]
+def __getattr__(name: str) -> Any:  # `runs.Rollout` without importing JAX with this module
+    if name == "Rollout":
+        from mbca_jax.rollout import Rollout
 
-    return Rollout(*(np.asarray(x) for x in jax.device_get(run(key))))
+        return Rollout
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # -- the trainer's state ----------------------------------------------------------------------

@@ -28,7 +28,7 @@ import pytest
 
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
-from mbca_jax import train
+from mbca_jax import runner, train
 from mbca_jax.config import ConfigError, TrainConfig
 
 CREDITS = ("model", "q", "shared")
@@ -266,7 +266,7 @@ def test_nonfinite_chunk_stops_and_keeps_last_good_state(tmp_path, monkeypatch):
         calls.append(1)
         return "critic" if len(calls) == 2 else None
 
-    monkeypatch.setattr(train, "_first_nonfinite", fake_first_nonfinite)
+    monkeypatch.setattr(runner, "_first_nonfinite", fake_first_nonfinite)
     out = str(tmp_path / "bad")
     logs = []
     result = train.run(RUN_CFG, out, quiet=True, log=logs.append)

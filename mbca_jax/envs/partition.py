@@ -22,11 +22,12 @@ from __future__ import annotations
 import collections
 import dataclasses
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
 
-__all__ = ["Layout", "derive_layout", "preset_partition", "joint_name"]
+__all__ = ["Layout", "derive_layout", "joint_name", "preset_partition"]
 
 
 def joint_name(m: mujoco.MjModel, j: int) -> str:
@@ -139,7 +140,10 @@ def preset_partition(m: mujoco.MjModel, preset: str, env_name: str = "") -> list
             offset = d.xpos[m.jnt_bodyid[first]] - d.xpos[root]
             sides[bool(offset[1] > 0)].extend(limbs[b])
         if len(sides) == 2 and len(sides[True]) == len(sides[False]):
-            candidates[f"2x{len(sides[True])}"] = [sorted(sides[True]), sorted(sides[False])]
+            candidates[f"2x{len(sides[True])}"] = [
+                sorted(sides[True]),
+                sorted(sides[False]),
+            ]
     if preset not in candidates:
         where = f" for {env_name}" if env_name else ""
         raise ValueError(
@@ -180,26 +184,8 @@ def _joint_tree_distances(m: mujoco.MjModel, actuated: Sequence[int]) -> dict[in
     return dist
 
 
-def derive_layout(
-    m: mujoco.MjModel,
-    partition: Sequence[Sequence[str]],
-    *,
-    obs_depth: int = 1,
-    root_obs: bool = True,
-    contact_forces: bool = False,
-) -> Layout:
-    """Index tables for `partition` (joint names per agent) of model `m`.
-
-    Local observation of an agent, in order: its own joints' qpos, their qvel, the qpos of
-    actuated joints within `obs_depth` hops (not its own), the root's state (if `root_obs`),
-    and the external contact forces ``cfrc_ext`` of its own joints' bodies (if
-    `contact_forces`). The global state is the standard single-agent observation: qpos without
-    the root's horizontal position, then qvel.
-    """
-    if obs_depth < 0:
-        raise ValueError(f"obs_depth must be >= 0, got {obs_depth}")
-    act_of = _actuated_joints(m)
-    by_name = {joint_name(m, j): j for j in act_of}
+def _check_partition(m: mujoco.MjModel, partition, by_name: dict[str, int]) -> None:
+    """Every actuated joint in exactly one agent, and nothing else."""
     all_names = {joint_name(m, j): j for j in range(m.njnt)}
     if not isinstance(partition, (list, tuple)) or not all(
         isinstance(g, (list, tuple)) and g and all(isinstance(n, str) for n in g) for g in partition
@@ -222,13 +208,21 @@ def derive_layout(
             f"partition misses actuated joints {missing}; every actuator needs an agent"
         )
 
+
+class _Root(NamedTuple):
+    horizontal: set[int]  # qpos addresses of the root's horizontal position
+    x_qpos: int
+    z_qpos: int
+    state_index: np.ndarray  # (S,) the global state's source indices
+    root_state_index: np.ndarray  # the root's state (height, orientation, velocities)
+
+
+def _root(m: mujoco.MjModel) -> _Root:
+    """The root's joints: the global state is qpos minus the root's horizontal position, then
+    qvel; the root's own state is what `root_obs` adds to every agent's observation."""
     root = _root_body(m)
     root_joints = [j for j in range(m.njnt) if m.jnt_bodyid[j] == root]
     nq, nv = m.nq, m.nv
-    qvel0 = nq
-    cfrc0 = nq + nv
-
-    # Global state: qpos minus the root's horizontal position, then qvel.
     horizontal: set[int] = set()
     x_qpos, z_qpos = -1, -1
     for j in root_joints:
@@ -247,25 +241,29 @@ def derive_layout(
     if x_qpos < 0:
         raise ValueError("the root has no joint along x: cannot measure forward velocity")
     state_index = np.array(
-        [q for q in range(nq) if q not in horizontal] + [qvel0 + v for v in range(nv)]
+        [q for q in range(nq) if q not in horizontal] + [nq + v for v in range(nv)]
     )
-
     root_q, root_v = [], []
     for j in root_joints:
         adr, dadr = int(m.jnt_qposadr[j]), int(m.jnt_dofadr[j])
         width_q = {0: 7, 1: 4}.get(int(m.jnt_type[j]), 1)
         width_v = {0: 6, 1: 3}.get(int(m.jnt_type[j]), 1)
         root_q += [q for q in range(adr, adr + width_q) if q not in horizontal]
-        root_v += [qvel0 + v for v in range(dadr, dadr + width_v)]
-    root_state_index = np.array(root_q + root_v, dtype=np.int64)
+        root_v += [nq + v for v in range(dadr, dadr + width_v)]
+    return _Root(
+        horizontal,
+        x_qpos,
+        z_qpos,
+        state_index,
+        np.array(root_q + root_v, dtype=np.int64),
+    )
 
-    for j in act_of:
-        if int(m.jnt_type[j]) not in (
-            int(mujoco.mjtJoint.mjJNT_HINGE),
-            int(mujoco.mjtJoint.mjJNT_SLIDE),
-        ):
-            raise ValueError(f"actuated joint {joint_name(m, j)} is not a hinge or slide joint")
 
+def _agent_rows(
+    m, partition, by_name, act_of, root_state_index, obs_depth, root_obs, contact_forces
+):
+    """Per agent: its observation's source indices, its actuators, its observed neighbours."""
+    qvel0, cfrc0 = m.nq, m.nq + m.nv
     dist = _joint_tree_distances(m, sorted(act_of))
     rows, act_rows, neighbours = [], [], []
     for group in partition:
@@ -291,7 +289,47 @@ def derive_layout(
         rows.append(idx)
         act_rows.append([u for j in joints for u in act_of[j]])
         neighbours.append(tuple(joint_name(m, k) for k in near))
+    return rows, act_rows, neighbours
 
+
+def derive_layout(
+    m: mujoco.MjModel,
+    partition: Sequence[Sequence[str]],
+    *,
+    obs_depth: int = 1,
+    root_obs: bool = True,
+    contact_forces: bool = False,
+) -> Layout:
+    """Index tables for `partition` (joint names per agent) of model `m`.
+
+    Local observation of an agent, in order: its own joints' qpos, their qvel, the qpos of
+    actuated joints within `obs_depth` hops (not its own), the root's state (if `root_obs`),
+    and the external contact forces ``cfrc_ext`` of its own joints' bodies (if
+    `contact_forces`). The global state is the standard single-agent observation: qpos without
+    the root's horizontal position, then qvel.
+    """
+    if obs_depth < 0:
+        raise ValueError(f"obs_depth must be >= 0, got {obs_depth}")
+    act_of = _actuated_joints(m)
+    by_name = {joint_name(m, j): j for j in act_of}
+    _check_partition(m, partition, by_name)
+    root = _root(m)
+    for j in act_of:
+        if int(m.jnt_type[j]) not in (
+            int(mujoco.mjtJoint.mjJNT_HINGE),
+            int(mujoco.mjtJoint.mjJNT_SLIDE),
+        ):
+            raise ValueError(f"actuated joint {joint_name(m, j)} is not a hinge or slide joint")
+    rows, act_rows, neighbours = _agent_rows(
+        m,
+        partition,
+        by_name,
+        act_of,
+        root.root_state_index,
+        obs_depth,
+        root_obs,
+        contact_forces,
+    )
     obs_dim = max(len(r) for r in rows)
     act_dim = max(len(r) for r in act_rows)
     obs_index = np.full((len(rows), obs_dim), -1, dtype=np.int64)
@@ -311,10 +349,10 @@ def derive_layout(
         action_index=action_index,
         ctrl_source=ctrl_source,
         obs_index=obs_index,
-        state_index=state_index,
-        root_state_index=root_state_index,
+        state_index=root.state_index,
+        root_state_index=root.root_state_index,
         neighbours=tuple(neighbours),
-        x_qpos=x_qpos,
-        z_qpos=z_qpos,
-        source_size=nq + nv + 6 * m.nbody,
+        x_qpos=root.x_qpos,
+        z_qpos=root.z_qpos,
+        source_size=m.nq + m.nv + 6 * m.nbody,
     )

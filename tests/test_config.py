@@ -1,0 +1,89 @@
+"""Configuration: groups that own their fields, validation without and with the robot, and
+the robot built once per run."""
+
+import dataclasses
+
+import pytest
+
+from mbca_jax import algorithm, config, envs, runner, train
+from mbca_jax.config import FIELD_GROUPS, ConfigError, TrainConfig
+
+# One bad value per group, each caught by its own group's check alone.
+BAD = {
+    "environment": {"env": "hopper", "episode_length": 0, "ctrl_cost_scale": -1.0, "obs_depth": -1},
+    "credit": {
+        "credit": "oracle",
+        "semivalue": "owen",
+        "samples": -1,
+        "credit_lambda": 2.0,
+        "credit_grand": "both",
+        "model_minibatch_size": 0,
+        "q_hidden": (),
+    },
+    "ppo": {"gamma": 1.5, "clip_eps": 0.0, "actor_lr": 0.0, "entropy_coef": -1.0, "ppo_epochs": 0},
+    "run": {"num_envs": 0, "seeds": 0, "total_steps": -5, "keep_checkpoints": 0},
+}
+
+
+def test_every_field_belongs_to_exactly_one_group():
+    fields = [f.name for f in dataclasses.fields(TrainConfig)]
+    grouped = [name for group in FIELD_GROUPS.values() for name in group]
+    assert sorted(grouped) == sorted(fields)
+    assert set(config._FIELD_CHECKS) == set(FIELD_GROUPS)
+    cfg = TrainConfig()
+    assert cfg.group("ppo")["gamma"] == cfg.gamma and "gamma" not in cfg.group("credit")
+
+
+@pytest.mark.parametrize("group", sorted(BAD))
+def test_each_group_checks_its_own_fields(group):
+    """A bad value of a group's field fails that group's check, with its flag named, and
+    passes every other group's."""
+    for name, bad in BAD[group].items():
+        assert name in FIELD_GROUPS[group]
+        cfg = dataclasses.replace(TrainConfig(), **{name: bad})
+        with pytest.raises(ConfigError) as e:
+            config._FIELD_CHECKS[group](cfg)
+        assert e.value.flag == "--" + name.replace("_", "-"), (name, e.value)
+        others = [g for g in config._FIELD_CHECKS if g not in (group, "run")]
+        if group != "run":  # the others read the run's batch size, so only run's break them
+            for g in others:
+                config._FIELD_CHECKS[g](cfg)
+
+
+def test_robot_checks_need_the_robot_and_fields_do_not():
+    """A partition naming a joint the robot lacks passes the field checks and fails where the
+    robot is built; a size-K beyond the agents fails against a given robot, not a new one."""
+    cfg = TrainConfig(partition=(("bthigh",), ("nope",)))
+    assert cfg.validate_fields() is cfg
+    with pytest.raises(ConfigError, match="nope") as e:
+        cfg.checked_env()
+    assert e.value.flag == "--partition"
+    env = TrainConfig().checked_env()
+    with pytest.raises(ConfigError, match="size-K"):
+        TrainConfig(semivalue="size-6").validate(env=env)
+
+
+def test_one_cli_run_builds_the_robot_once(monkeypatch, tmp_path):
+    """`python -m mbca_jax.train` builds the MuJoCo robot once: parsing checks the fields,
+    the run builds the robot, validates against it and hands it to the trainer."""
+    built, handed = [], []
+    real_make = envs.make
+
+    def counting_make(*args, **kw):
+        built.append(args)
+        return real_make(*args, **kw)
+
+    class Stop(Exception):
+        pass
+
+    def trainer_stub(cfg, env=None):
+        handed.append(env)
+        algorithm.make_trainer(cfg, env)  # validates against env; compiles nothing
+        raise Stop
+
+    monkeypatch.setattr(envs, "make", counting_make)
+    monkeypatch.setattr(runner, "make_trainer", trainer_stub)
+    with pytest.raises(Stop):
+        train.main(["--env", "ant", "--out", str(tmp_path / "run"), "--quiet"])
+    assert len(built) == 1 and handed[0] is not None
+    assert handed[0].n_agents == 8
