@@ -29,7 +29,7 @@ import pytest
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
 from mbca_jax import runner, train
-from mbca_jax.config import ConfigError, TrainConfig
+from mbca_jax.config import ConfigError, TrainConfig, semivalue_p
 
 CREDITS = ("model", "q", "shared")
 # Credit variants beyond the paper that the learning test also trains (label -> fields).
@@ -670,7 +670,9 @@ def test_credit_lambda_adds_the_observed_trace_to_the_grand_coalition():
     credit = jax.jit(tr.phases["credit"])
     key = jax.random.PRNGKey(5)
     with_trace, _ = credit(ts, key, d)
-    without, _ = credit(ts, key, d._replace(trace=None))
+    # The same credit mode without the trace piece (credit_lambda 0) on the same data.
+    plain = train.make_trainer(dataclasses.replace(cfg, credit_lambda=0.0))
+    without, _ = jax.jit(plain.phases["credit"])(ts, key, d)
 
     # The trace by brute force: sum_k>=1 (γλ)^k δ_{t+k}, stopped after an episode's last step.
     v = np.asarray(tr.value(ts, batch.state), np.float64)
@@ -702,7 +704,7 @@ def test_credit_lambda_adds_the_observed_trace_to_the_grand_coalition():
     )
 
     size0 = dataclasses.replace(cfg, semivalue="size-0")
-    assert train.semivalue_p(size0.semivalue, n)[n - 1] == 0.0  # its credit ignores v(N)
+    assert semivalue_p(size0.semivalue, n)[n - 1] == 0.0  # its credit ignores v(N)
     for bad in (dict(credit_lambda=-0.1), dict(credit_lambda=1.5), dict(credit="shared")):
         with pytest.raises(ConfigError, match="--credit-lambda"):
             dataclasses.replace(cfg, **bad).validate()
