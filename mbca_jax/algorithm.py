@@ -29,7 +29,7 @@ from mbca_jax import credit as credit_lib
 from mbca_jax import credit_modes, ppo, rollout
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
-from mbca_jax.config import TrainConfig, semivalue_p
+from mbca_jax.config import TrainConfig
 from mbca_jax.envs import EnvState, MultiAgentEnv
 from mbca_jax.rollout import Batch
 from mbca_jax.train_state import Derived, TrainState
@@ -70,7 +70,6 @@ class Setup(NamedTuple):
 
 def make_setup(cfg: TrainConfig, env: MultiAgentEnv) -> Setup:
     """The setup of a validated `cfg` on its robot `env`."""
-    p = None if cfg.credit == "shared" else semivalue_p(cfg.semivalue, env.n_agents)
     clipped_adam = lambda lr: optax.chain(
         optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr)
     )
@@ -78,7 +77,7 @@ def make_setup(cfg: TrainConfig, env: MultiAgentEnv) -> Setup:
         cfg=cfg,
         env=env,
         act_mask=jnp.asarray(env.action_mask, jnp.float32),
-        mode=credit_modes.make(cfg, env, p),
+        mode=credit_modes.make(cfg, env),
         actor_tx=clipped_adam(cfg.actor_lr),
         critic_tx=clipped_adam(cfg.critic_lr),
         model_tx=optax.adam(cfg.model_lr),
@@ -384,12 +383,11 @@ class Trainer(NamedTuple):
 
 
 def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
-    """The algorithm's functions bound to `cfg` (validated here, against `env` when given,
-    else against the robot it builds)."""
+    """The algorithm's functions bound to `cfg`. Without `env`, `cfg` is validated and its
+    robot built here; `env` is the robot of a `cfg` already validated with it
+    (`env = cfg.checked_env()`, as `runner.run` does), used as it is."""
     if env is None:
         env = cfg.checked_env()
-    else:
-        cfg.validate(env=env)
     setup = make_setup(cfg, env)
     bind = lambda f: functools.partial(f, setup)
     init_seeds = lambda key: jax.vmap(bind(init))(jax.random.split(key, cfg.seeds))

@@ -737,11 +737,11 @@ def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentPar
 
 
 def parse_args(
-    argv: Sequence[str] | None = None, *, robot: bool = True
+    argv: Sequence[str] | None = None, *, validate: bool = True
 ) -> tuple[TrainConfig, argparse.Namespace]:
     """Parses flags into a validated TrainConfig (exits with status 2 on a bad value). With
-    `robot=False` only the fields are checked, not what needs the robot built (the trainer's
-    CLI builds it once, in `runner.run`)."""
+    `validate=False` the config is returned as given (the trainer's CLI validates it once,
+    with `checked_env`, and trains on the robot that builds)."""
     parser = build_parser()
     ns = parser.parse_args(argv)
     given = {
@@ -751,7 +751,8 @@ def parse_args(
     }
     try:
         cfg = TrainConfig(**given)
-        cfg = cfg.validate() if robot else cfg.validate_fields()
+        if validate:
+            cfg.validate()
     except ConfigError as e:
         parser.error(str(e))
     return cfg, ns

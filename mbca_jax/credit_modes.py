@@ -29,6 +29,7 @@ import jax.numpy as jnp
 from mbca_jax import credit as credit_lib
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
+from mbca_jax.config import semivalue_p
 from mbca_jax.train_state import Derived, TrainState
 
 Array = jax.Array
@@ -201,12 +202,13 @@ def shared_advantage(n: int) -> AdvantageFn:
     return lambda ts, key, d, value: jnp.broadcast_to(d.gae_adv[:, None], (d.gae_adv.shape[0], n))
 
 
-def make(cfg: Any, env: Any, p: Array | None) -> CreditMode:
-    """The credit mode of `cfg` (validated) on `env`, with its options composed; `p` (n,) is
-    the semivalue's size distribution (None for shared)."""
+def make(cfg: Any, env: Any) -> CreditMode:
+    """The credit mode of `cfg` (validated) on `env`, with its options composed: the one
+    place the trainer reads `credit`."""
     n = env.n_agents
     if cfg.credit == "shared":
         return CreditMode(init=lambda key: {}, fit_loss=None, advantage=shared_advantage(n))
+    p = semivalue_p(cfg.semivalue, n)
     if cfg.credit == "model":
         init, fit_loss = _model_init(cfg, env), _model_loss
         game = model_game(cfg.gamma, cfg.credit_horizon, cfg.credit_termination, env)

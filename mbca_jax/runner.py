@@ -345,6 +345,7 @@ def run(
     log: Callable[[str], None] | None = None,
     tensorboard: bool = False,
     devices: int | None = None,
+    env: Any = None,
 ) -> dict:
     """Trains `cfg`, writing OUT/config.json, metrics.jsonl, checkpoints/ and actors.msgpack
     (and OUT/tensorboard/ event files with `tensorboard`).
@@ -354,16 +355,18 @@ def run(
     uninterrupted run). Progress goes to `log` (default: stdout, with a progress bar when
     stdout is a terminal, plain lines otherwise). `devices` > 1 shards the seeds and envs over
     that many devices (mbca_jax.parallel); None uses as many of them as the batch divides into.
-    The robot is built once, here.
+    `env` is the robot of a `cfg` validated with it (`cfg.checked_env()`); without it, `cfg`
+    is validated and its robot built here, once for the whole run.
     """
     bar = _ProgressBar(sys.stdout) if log is None and not quiet and sys.stdout.isatty() else None
     log = log or (bar.line if bar else (lambda s: print(s, flush=True)))
     say = (lambda s: None) if quiet else log
     out = out or default_out(cfg)
-    try:
-        env = cfg.checked_env()
-    except ConfigError as e:
-        raise RunError(str(e)) from None
+    if env is None:
+        try:
+            env = cfg.checked_env()
+        except ConfigError as e:
+            raise RunError(str(e)) from None
     num_devices = _num_devices(cfg, devices)
     _prepare_out(cfg, out, resume)
     trainer = make_trainer(cfg, env)

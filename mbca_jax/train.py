@@ -77,7 +77,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             cfg = load_run_config(ns.resume)
             if ns.total_steps is not None:
                 cfg = dataclasses.replace(cfg, total_steps=ns.total_steps)
-            cfg.validate_fields()
         except (RunError, ConfigError) as e:
             parser.error(str(e))
         given = [
@@ -89,12 +88,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"--resume uses the run's own config.json; drop {given}")
         out, resume = ns.resume, True
     else:
-        cfg, ns = parse_args(argv, robot=False)  # the robot is built once, by run()
+        cfg, ns = parse_args(argv, validate=False)
         out, resume = cfg.out, False
+    try:  # the one validation, with the one robot the run uses
+        env = cfg.checked_env()
+    except ConfigError as e:
+        parser.error(str(e))
     try:
         result = run(
-            cfg, out, resume=resume, quiet=ns.quiet, tensorboard=ns.tensorboard, devices=ns.devices
-        )
+            cfg, out, resume=resume, quiet=ns.quiet, tensorboard=ns.tensorboard,
+            devices=ns.devices, env=env,
+        )  # fmt: skip
     except RunError as e:
         parser.error(str(e))
     print(

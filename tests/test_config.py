@@ -63,11 +63,15 @@ def test_robot_checks_need_the_robot_and_fields_do_not():
         TrainConfig(semivalue="size-6").validate(env=env)
 
 
-def test_one_cli_run_builds_the_robot_once(monkeypatch, tmp_path):
-    """`python -m mbca_jax.train` builds the MuJoCo robot once: parsing checks the fields,
-    the run builds the robot, validates against it and hands it to the trainer."""
-    built, handed = [], []
-    real_make = envs.make
+def test_one_cli_run_validates_once_and_builds_the_robot_once(monkeypatch, tmp_path):
+    """`python -m mbca_jax.train` checks the config once and builds the MuJoCo robot once:
+    the robot it validated against is the one the trainer gets."""
+    built, handed, checked = [], [], []
+    real_make, real_fields = envs.make, TrainConfig.validate_fields
+
+    def counting_fields(self):
+        checked.append(self)
+        return real_fields(self)
 
     def counting_make(*args, **kw):
         built.append(args)
@@ -82,8 +86,9 @@ def test_one_cli_run_builds_the_robot_once(monkeypatch, tmp_path):
         raise Stop
 
     monkeypatch.setattr(envs, "make", counting_make)
+    monkeypatch.setattr(TrainConfig, "validate_fields", counting_fields)
     monkeypatch.setattr(runner, "make_trainer", trainer_stub)
     with pytest.raises(Stop):
         train.main(["--env", "ant", "--out", str(tmp_path / "run"), "--quiet"])
-    assert len(built) == 1 and handed[0] is not None
+    assert len(built) == 1 and len(checked) == 1 and handed[0] is not None
     assert handed[0].n_agents == 8

@@ -95,8 +95,7 @@ def test_shared_advantage_broadcasts_gae():
 def test_make_gives_each_mode_its_learned_functions(fields, learns):
     cfg = dataclasses.replace(CFG, **fields)
     env = cfg.checked_env()
-    p = None if cfg.credit == "shared" else semivalue_p(cfg.semivalue, env.n_agents)
-    mode = credit_modes.make(cfg, env, p)
+    mode = credit_modes.make(cfg, env)
     assert set(mode.init(jax.random.PRNGKey(0))) == learns
     assert (mode.fit_loss is None) == (not learns)
 
@@ -119,7 +118,7 @@ def test_the_papers_model_credit_is_the_plain_composition():
         trace=None,
     )
     p = semivalue_p(cfg.semivalue, n)
-    mode = credit_modes.make(cfg, env, p)
+    mode = credit_modes.make(cfg, env)
     value = lambda s: trainer.value(ts, s)
     got = mode.advantage(ts, jax.random.PRNGKey(3), d, value)
     dstats = credit_modes.model_stats(ts, ts.delta_stats)
