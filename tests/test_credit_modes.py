@@ -103,33 +103,40 @@ def test_make_gives_each_mode_its_learned_functions(fields, learns):
 def test_the_papers_model_credit_is_the_plain_composition():
     """With no option beyond the paper, `make` values coalitions exactly as
     credit.model_coalition_values and credits them with credit.semivalue_credit."""
-    from mbca_jax import train
+    from mbca_jax import algorithm
+    from mbca_jax import networks as nets
+    from mbca_jax import normalization as norm
+    from mbca_jax.train_state import TrainState
 
-    cfg = dataclasses.replace(CFG, samples=0)
-    trainer = train.make_trainer(cfg)
-    ts = jax.jit(trainer.init)(jax.random.PRNGKey(1))
-    env = trainer.env
+    cfg = dataclasses.replace(CFG, samples=0, dynamics_hidden=(16,), reward_hidden=(16,))
+    env = cfg.checked_env()
+    setup = algorithm.make_setup(cfg, env)
     n, a_dim, s_dim = env.n_agents, env.act_dim, env.state_dim
-    k = jax.random.split(jax.random.PRNGKey(2), 3)
+    k = jax.random.split(jax.random.PRNGKey(2), 6)
     d = _derived()._replace(
         s=jax.random.normal(k[0], (B, s_dim)),
         a_env=jax.random.uniform(k[1], (B, n, a_dim), minval=-1, maxval=1),
         not_terminal=(jax.random.uniform(k[2], (B,)) > 0.3).astype(jnp.float32),
         trace=None,
     )
-    p = semivalue_p(cfg.semivalue, n)
-    mode = credit_modes.make(cfg, env)
-    value = lambda s: trainer.value(ts, s)
-    got = mode.advantage(ts, jax.random.PRNGKey(3), d, value)
+    stats = lambda x: norm.update_stats(norm.init_stats(x.shape[1:]), x, axes=(0,))
+    ts = TrainState(  # what the credit reads: the learned functions and their normalisers
+        actor=None, actor_opt=None, critic=nets.critic_init(k[3], s_dim, (8,)), critic_opt=None,
+        model=setup.mode.init(k[4]), model_opt=None, obs_stats=None, state_stats=stats(d.s),
+        delta_stats=stats(jax.random.normal(k[5], (B, s_dim))), reward_stats=stats(d.ret),
+        return_stats=stats(d.gae_adv), env=None, full_episode=None, key=None, iteration=None,
+    )  # fmt: skip
+    value = lambda s: algorithm.value(setup, ts, ts.critic, s)
+    got = setup.mode.advantage(ts, jax.random.PRNGKey(3), d, value)
     dstats = credit_modes.model_stats(ts, ts.delta_stats)
     rstats = credit_modes.model_stats(ts, ts.reward_stats)
-    from mbca_jax import networks as nets
-
     f_r = lambda s, a: nets.reward_apply(ts.model["reward"], s, a, rstats)
     f_s = lambda s, a: nets.dynamics_apply(ts.model["dynamics"], s, a, dstats)
     fn = lambda s, a, x, masks: credit_lib.model_coalition_values(
         f_r, f_s, value, s, a, masks, cfg.gamma, x["not_terminal"], x["default"]
     )
     extra = {"not_terminal": d.not_terminal, "default": None}
+    p = semivalue_p(cfg.semivalue, n)
     want = credit_lib.semivalue_credit(fn, jax.random.PRNGKey(3), d.s, d.a_env, extra, p, 0)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    assert float(jnp.std(want)) > 1e-3  # a game in which the agents' credits differ
