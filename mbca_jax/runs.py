@@ -173,14 +173,6 @@ def rollout(cfg, env, actor, obs_stats, steps: int, key: Any):
     return rollout_lib.rollout(cfg, env, actor, obs_stats, steps, key)
 
 
-def __getattr__(name: str) -> Any:  # `runs.Rollout` without importing JAX with this module
-    if name == "Rollout":
-        from mbca_jax.rollout import Rollout
-
-        return Rollout
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
 # -- the trainer's state ----------------------------------------------------------------------
 def restore_train_state(run_dir: str, trainer) -> Any:
     """The final TrainState (leading seed axis) of RUN_DIR/checkpoints, restored as

@@ -28,16 +28,7 @@ from mbca_jax import parallel
 from mbca_jax.algorithm import PHASES, Setup, Trainer, make_setup, make_trainer
 from mbca_jax.config import ConfigError, TrainConfig, parse_args
 from mbca_jax.rollout import Batch
-from mbca_jax.runner import (
-    RunError,
-    _chunk_record,
-    _first_nonfinite,
-    _ProgressBar,
-    default_out,
-    load_run_config,
-    run,
-    save_actors,
-)
+from mbca_jax.runner import RunError, default_out, load_run_config, run, save_actors
 from mbca_jax.train_state import Derived, TrainState
 
 __all__ = [
@@ -55,9 +46,6 @@ __all__ = [
     "load_run_config",
     "save_actors",
     "main",
-    "_chunk_record",
-    "_first_nonfinite",
-    "_ProgressBar",
 ]
 
 

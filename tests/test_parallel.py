@@ -25,7 +25,7 @@ _SCRIPT = textwrap.dedent(
     """
     import dataclasses, json, sys, time
     import jax, numpy as np
-    from mbca_jax import parallel, train
+    from mbca_jax import parallel, runner, train
     from mbca_jax.config import TrainConfig
 
     cfg = TrainConfig.from_json(json.loads(sys.argv[1]))
@@ -45,7 +45,7 @@ _SCRIPT = textwrap.dedent(
     for c in range(cfg.num_chunks):
         ts1, m1 = one.chunk(ts1)
         m1 = jax.device_get(m1)
-        records_one.append(train._chunk_record(cfg, m1, c))
+        records_one.append(runner._chunk_record(cfg, m1, c))
         if c >= 2:
             continue
         ts4, m4 = four.chunk(ts4)

@@ -438,7 +438,7 @@ def test_progress_bar_keeps_the_bar_below_the_log_lines():
     import io
 
     s = io.StringIO()
-    bar = train._ProgressBar(s, width=10)
+    bar = runner._ProgressBar(s, width=10)
     bar.show(3, 10, 75.0)
     bar.line("[4/10] steps 128")
     bar.show(4, 10, 60.0)
