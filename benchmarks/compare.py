@@ -7,7 +7,8 @@
       env count (`brax-ppo`, at --brax-n-envs: 4096, the README's GPU command) and once on
       Brax's own physics and published env count (`brax-ppo-default`);
   (3) mbca_jax's trainer per credit method (`trainer_throughput.measure`): shared (MAPPO),
-      model-M (MB-Shapley, M samples, 0 = exact), q-1 (Q-Shapley),
+      model-M (MB-Shapley, M samples, 0 = exact), q-1 (Q-Shapley), one seed at figure 1's
+      learning settings unless told (model minibatches 8192, automatic PPO minibatches),
 
 then the ratios (3)/(1) and (3)/(2) and a table.
 
@@ -18,11 +19,14 @@ then the ratios (3)/(1) and (3)/(2) and a table.
 
 Records ({card, jax, date, env, partition, n_envs, method, steps_per_sec, compile_s,
 peak_mem_gb, raw_steps_per_sec, brax_ppo_steps_per_sec} and extras, one per card / env /
-partition / env count / method, `method` being "raw", "brax-ppo", "brax-ppo-default" or a
-credit method) replace older ones with the same key in --out; the derived fields of every
-record of the card are recomputed after each measurement. `--skip-existing` measures only
-what --out lacks and `--deadline-s` skips what would not finish in time (estimated from the
-longest measurement of the same kind so far), so a part cut short can be run again to finish.
+partition / env count / method / trainer settings (seeds, model and PPO minibatches), `method`
+being "raw", "brax-ppo", "brax-ppo-default" or a credit method) replace older ones with the
+same key in --out. Each record names its `run` (start time and host of one compare.py
+process), and its derived fields (the ratios) are computed from that run's raw and Brax rows
+alone, so every ratio compares measurements of one machine, back to back. `--skip-existing`
+measures only what --out lacks (in any run) and `--deadline-s` skips what would not finish in
+time (estimated from the longest measurement of the same kind so far), so a part cut short can
+be run again to finish; a row whose reference was measured in another run gets no ratio.
 
 Brax is timed without its evaluator by default (`--brax-evals` to keep it): the trainer's
 numbers have no evaluation in them either. On a GPU, JAX's preallocation is turned off here
@@ -36,6 +40,7 @@ import os
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 import argparse  # noqa: E402
+import platform  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -54,9 +59,11 @@ import env_throughput  # noqa: E402
 import trainer_throughput as tt  # noqa: E402
 from records import load, save  # noqa: E402
 
+from mbca_jax.config import TrainConfig  # noqa: E402
 from mbca_jax.envs import DEFAULT_PARTITION, SOLVER_DEFAULTS  # noqa: E402
 
-KEY = ("card", "env", "partition", "n_envs", "method")
+SETTINGS = ("seeds", "model_minibatch_size", "ppo_minibatches")  # a trainer record's (raw: None)
+KEY = ("card", "run", "env", "partition", "n_envs", "method", *SETTINGS)
 SINGLE = "single-agent"
 GUESS_S = {"raw": 30.0, "brax": 90.0, "trainer": 45.0}  # before any measurement of a kind
 
@@ -85,17 +92,19 @@ def _ratio(a: float | None, b: float | None) -> float | None:
     return a / b if a and b else None
 
 
-def fill_derived(records: list[dict[str, Any]], card: str) -> None:
+def fill_derived(records: list[dict[str, Any]], card: str, run: str | None = None) -> None:
     """Set raw_steps_per_sec, brax_ppo_steps_per_sec (mbca_jax physics; the same env count
     where measured, else the env count it was measured at, brax_ppo_n_envs),
-    brax_ppo_default_steps_per_sec and the ratios on every record of `card`."""
+    brax_ppo_default_steps_per_sec and the ratios on every record of `card` made in `run`
+    (one compare.py process), from that run's references only."""
     for r in records:
-        if r.get("card") != card:
+        if r.get("card") != card or r.get("run") != run:
             continue
-        raw = find(records, card=card, env=r["env"], n_envs=r["n_envs"], method="raw")
-        brax = find(records, card=card, env=r["env"], n_envs=r["n_envs"], method="brax-ppo")
-        brax = brax or find(records, card=card, env=r["env"], method="brax-ppo")
-        default = find(records, card=card, env=r["env"], method="brax-ppo-default")
+        same = {"card": card, "run": run, "env": r["env"]}
+        raw = find(records, **same, n_envs=r["n_envs"], method="raw")
+        brax = find(records, **same, n_envs=r["n_envs"], method="brax-ppo")
+        brax = brax or find(records, **same, method="brax-ppo")
+        default = find(records, **same, method="brax-ppo-default")
         raw_rate = raw and raw["steps_per_sec"]
         if r["method"] == "brax-ppo-default":
             raw_rate = r.get("brax_raw_steps_per_sec")  # Brax's env, physics and env count
@@ -173,8 +182,8 @@ def brax_record(
     return {**r, **common(env, SINGLE, n, method), "jax": r["jax"], "date": r["date"]}
 
 
-def trainer_record(env: str, n_envs: int, method: str, args: argparse.Namespace) -> dict:
-    """(3): mbca_jax's trainer with credit `method`."""
+def trainer_config(env: str, n_envs: int, method: str, args: argparse.Namespace) -> TrainConfig:
+    """The config (3) times for credit `method`."""
     base = tt.base_config(
         env,
         n_envs,
@@ -183,9 +192,23 @@ def trainer_record(env: str, n_envs: int, method: str, args: argparse.Namespace)
         args.iterations,
         args.model_minibatch_size,
         args.credit_chunk,
+        args.num_minibatches,
     )
-    cfg = tt.method_config(base, method)
+    return tt.method_config(base, method)
+
+
+def trainer_record(env: str, n_envs: int, method: str, args: argparse.Namespace) -> dict:
+    """(3): mbca_jax's trainer with credit `method`."""
+    cfg = trainer_config(env, n_envs, method, args)
     return tt.record(cfg, method, tt.measure(cfg, args.warmup, args.repeats))
+
+
+def settings_of(kind: str, env: str, n_envs: int, method: str, args) -> dict[str, Any]:
+    """The SETTINGS fields a record of this item has (None for raw stepping and Brax)."""
+    if kind != "trainer":
+        return dict.fromkeys(SETTINGS)
+    rec = tt.record(trainer_config(env, n_envs, method, args), method, {})
+    return {k: rec[k] for k in SETTINGS}
 
 
 class Deadline:
@@ -219,7 +242,7 @@ def plan(args: argparse.Namespace) -> list[tuple[str, str, int, str]]:
             if not args.no_brax and str(n) in args.brax_n_envs.split(","):
                 items.append(("brax", env, n, "brax-ppo"))
             items += [("trainer", env, n, m) for m in args.methods.split(",") if m]
-        if not args.no_brax:
+        if not (args.no_brax or args.no_brax_default):
             items.append(("brax", env, default_brax_envs(env, args), "brax-ppo-default"))
     return items
 
@@ -239,30 +262,45 @@ def run_item(
         return makers[kind]()
     except Exception as e:  # noqa: BLE001 - record the failure and go on
         part = SINGLE if kind == "brax" else DEFAULT_PARTITION[env]
-        return {**common(env, part, n, method), "steps_per_sec": None, "error": repr(e)}
+        rec = {**common(env, part, n, method), **settings_of(kind, env, n, method, args)}
+        return {**rec, "steps_per_sec": None, "error": repr(e)}
 
 
 def _num(x: float | None, spec: str) -> str:
     return "–" if x is None else format(x, spec)
 
 
-def table(records: list[dict[str, Any]], card: str) -> str:
-    """Markdown table of `card`'s records."""
+def runs(records: list[dict[str, Any]]) -> list[tuple[str, str | None]]:
+    """The (card, run) pairs of `records`, in file order."""
+    return list(dict.fromkeys((r["card"], r.get("run")) for r in records))
+
+
+def table(records: list[dict[str, Any]], card: str, run: str | None = None) -> str:
+    """Markdown table of `card`'s records made in `run`."""
     lines = [
-        f"{card}",
+        f"{card}, run {run or 'unrecorded (ratios as stored)'}",
         "",
-        "| env | n_envs | method | env-steps/s | × raw | × Brax PPO | compile s | peak GB |",
-        "|---|---|---|---|---|---|---|---|",
+        "| env | n_envs | method | PPO / model minibatches | env-steps/s | × raw | × Brax PPO"
+        " | compile s | peak GB |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     order = {"raw": 0, "brax-ppo": 1, "brax-ppo-default": 2}
     rows = sorted(
-        (r for r in records if r.get("card") == card),
-        key=lambda r: (r["env"], r["n_envs"], order.get(r["method"], 3), r["method"]),
-    )
+        (r for r in records if r.get("card") == card and r.get("run") == run),
+        key=lambda r: (
+            r["env"], r["n_envs"], order.get(r["method"], 3), r["method"],
+            r.get("ppo_minibatches") or 0, r.get("model_minibatch_size") or 0,
+        ),
+    )  # fmt: skip
     for r in rows:
         rate = _num(r.get("steps_per_sec"), ",.0f") if not r.get("error") else "failed"
+        mb = (
+            f"{r['ppo_minibatches']} / {r['model_minibatch_size']}"
+            if r.get("ppo_minibatches")
+            else ""
+        )
         lines.append(
-            f"| {r['env']} | {r['n_envs']:,} | {r['method']} | {rate}"
+            f"| {r['env']} | {r['n_envs']:,} | {r['method']} | {mb} | {rate}"
             f" | {_num(r.get('ratio_to_raw'), '.2f')}"
             f" | {_num(r.get('ratio_to_brax_ppo'), '.2f')}"
             f" | {_num(r.get('compile_s'), '.1f')} | {_num(r.get('peak_mem_gb'), '.2f')} |"
@@ -284,12 +322,16 @@ def parse_args() -> argparse.Namespace:
     ap.add_argument("--methods", default=",".join(tt.METHODS), help="'' for none")
     ap.add_argument("--no-raw", action="store_true")
     ap.add_argument("--no-brax", action="store_true")
+    ap.add_argument(
+        "--no-brax-default", action="store_true", help="no Brax PPO on Brax's own physics"
+    )
     ap.add_argument("--raw-steps", type=int, default=100, help="control steps per raw call")
     ap.add_argument("--rollout-length", type=int, default=16)
     ap.add_argument("--iterations", type=int, default=4, help="iterations per timed chunk")
     ap.add_argument("--warmup", type=int, default=1, help="untimed chunk calls after compile")
     ap.add_argument("--repeats", type=int, default=2, help="timed chunk calls (best counts)")
-    ap.add_argument("--model-minibatch-size", type=int, default=2048)
+    ap.add_argument("--model-minibatch-size", type=int, default=tt.MODEL_MINIBATCH_SIZE)
+    ap.add_argument("--num-minibatches", type=int, default=0, help="PPO's; 0: automatic")
     ap.add_argument("--credit-chunk", type=int, default=0)
     ap.add_argument(
         "--brax-n-envs",
@@ -318,32 +360,35 @@ def main() -> None:
     args = parse_args()
     if args.table:
         records = load(args.table)
-        for card in dict.fromkeys(r["card"] for r in records):
-            fill_derived(records, card)
-            print(table(records, card), end="\n\n")
+        for card, run in runs(records):
+            if run is not None:
+                fill_derived(records, card, run)
+            print(table(records, card, run), end="\n\n")
         return
     out = args.out or default_out()
     tt.use_compile_cache(args.cache_dir or tempfile.mkdtemp(prefix="mbca_cc_"))
     card = tt.card_name()
-    print(f"{card}, jax {jax.__version__}; writing {out}", flush=True)
+    run = f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {platform.node()}"  # ratios stay within it
+    print(f"{card}, jax {jax.__version__}, run {run}; writing {out}", flush=True)
     records = load(out)
     deadline = Deadline(args.deadline_s)
     for kind, env, n, method in plan(args):
         part = SINGLE if kind == "brax" else DEFAULT_PARTITION[env]
         label = f"{env:11s} {n:6d} {method:16s}"
         if args.skip_existing and find(
-            records, card=card, env=env, partition=part, n_envs=n, method=method
-        ):
+            records, card=card, env=env, partition=part, n_envs=n, method=method,
+            **settings_of(kind, env, n, method, args),
+        ):  # fmt: skip
             print(f"{label} (already in {os.path.basename(out)})", flush=True)
             continue
         if not deadline.fits(kind):
             print(f"{label} skipped (deadline): {deadline.left():.0f}s left", flush=True)
             continue
         t = time.perf_counter()
-        rec = run_item(kind, env, n, method, args, deadline.left())
+        rec = {**run_item(kind, env, n, method, args, deadline.left()), "run": run}
         deadline.done(kind, time.perf_counter() - t)
         upsert(records, rec)
-        fill_derived(records, card)
+        fill_derived(records, card, run)
         save(out, records)
         rate = _num(rec.get("steps_per_sec"), ",.0f")
         extra = rec.get("error") or (
@@ -354,7 +399,7 @@ def main() -> None:
         )
         print(f"{label} {rate:>11s} steps/s  {extra}  [{time.perf_counter() - t:.0f}s]", flush=True)
     print()
-    print(table(records, card))
+    print(table(records, card, run))
 
 
 if __name__ == "__main__":

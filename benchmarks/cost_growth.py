@@ -35,7 +35,7 @@ import trainer_throughput as tt  # noqa: E402
 PARTITIONS = ("2x4", "4x2", "8x1")
 METHODS = ("shared", "model-1", "model-3", "model-5", "model-0")
 MATCH = ("card", "env", "partition", "n_envs", "method", "rollout_length")
-MATCH_CFG = ("iterations_per_chunk", "model_minibatch_size")
+MATCH_CFG = ("seeds", "iterations_per_chunk", "model_minibatch_size", "ppo_minibatches")
 
 
 def reusable(records: list[dict[str, Any]], want: dict[str, Any]) -> dict[str, Any] | None:
@@ -59,7 +59,13 @@ def point(
 ) -> dict[str, Any]:
     """One point: reused from `old` when it holds it, else measured."""
     base = tt.base_config(
-        env, n_envs, partition, args.rollout_length, args.iterations, args.model_minibatch_size
+        env,
+        n_envs,
+        partition,
+        args.rollout_length,
+        args.iterations,
+        args.model_minibatch_size,
+        num_minibatches=args.num_minibatches,
     )
     cfg = tt.method_config(base, method)
     n_agents = cfg.make_env().n_agents
@@ -143,7 +149,8 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=4, help="iterations per timed chunk")
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--model-minibatch-size", type=int, default=2048)
+    ap.add_argument("--model-minibatch-size", type=int, default=tt.MODEL_MINIBATCH_SIZE)
+    ap.add_argument("--num-minibatches", type=int, default=0, help="PPO's; 0: automatic")
     ap.add_argument("--reuse", default=None, help="records to take matching points from")
     ap.add_argument("--deadline-s", type=float, default=0.0, help="0: no deadline")
     ap.add_argument("--out", default=os.path.join(HERE, "results", f"cost_growth{suffix}.json"))

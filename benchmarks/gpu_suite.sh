@@ -48,9 +48,13 @@
 #   brax-envcounts (6, ~9 min, any card: raw rows come first where the card lacks them):
 #           Brax PPO on mbca_jax's physics at 1024 and 16384 envs, Ant's model-1/0 and q-1 at
 #           1024, model-3/5 on Ant at 1024 and 16384.
+#   figure1 (7, ~9 min): at figure 1's learning settings (model minibatches 8192, automatic
+#           PPO minibatches: 32 at 4096 envs x 16), both robots at 4096 envs back to back in
+#           one compare.py run: raw, Brax PPO on mbca_jax's physics, MAPPO, MB-Shapley M=1
+#           (every ratio from this run); then one phase profile per robot at those settings.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
-USAGE="usage: bash benchmarks/gpu_suite.sh quick4096|all4096|envcounts|kernels-fidelity|ant-raw-fidelity|ant-vs-brax|brax-envcounts (or 0-6)"
+USAGE="usage: bash benchmarks/gpu_suite.sh quick4096|all4096|envcounts|kernels-fidelity|ant-raw-fidelity|ant-vs-brax|brax-envcounts|figure1 (or 0-7)"
 case "${1:?$USAGE}" in  # the numbers are aliases of the names
 0) PART=quick4096 ;;
 1) PART=all4096 ;;
@@ -59,6 +63,7 @@ case "${1:?$USAGE}" in  # the numbers are aliases of the names
 4) PART=ant-raw-fidelity ;;
 5) PART=ant-vs-brax ;;
 6) PART=brax-envcounts ;;
+7) PART=figure1 ;;
 *) PART=$1 ;;
 esac
 OUT=${OUT:-benchmarks/results}
@@ -79,9 +84,12 @@ step() {  # step RESERVE_S CMD...: run CMD with a hard stop RESERVE_S before the
     echo "== $(left)s left: $*"
     timeout "$t" "$@" 2>&1 | quiet
 }
+# The settings the suite's trainer rows were recorded at (the scripts' defaults are figure 1's:
+# model minibatches 8192, automatic PPO minibatches); a later --model-minibatch-size wins.
+PIN="--num-minibatches 4 --model-minibatch-size 2048"
 TT="$OUT/trainer_throughput.json"
 MB8192="$OUT/trainer_throughput_mb8192_gpu.json"  # model-1 with 8192-transition model minibatches
-CMP="benchmarks/compare.py --skip-existing --out $TT"
+CMP="benchmarks/compare.py $PIN --skip-existing --out $TT"
 {
     nvidia-smi --query-gpu=name,memory.total --format=csv
     python3 -c "import jax, brax, mujoco; print('jax', jax.__version__, jax.devices(), 'brax', brax.__version__, 'mujoco', mujoco.__version__)"
@@ -95,7 +103,7 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
         # what quick4096 measured is skipped (its records are in benchmarks/results/)
         step 400 python3 $CMP --n-envs 4096 --no-brax --methods shared,model-1 \
             --deadline-s "$(left 410)"
-        step 300 python3 benchmarks/compare.py --skip-existing --no-raw --no-brax \
+        step 300 python3 benchmarks/compare.py $PIN --skip-existing --no-raw --no-brax \
             --methods model-1 --n-envs 4096 --model-minibatch-size 8192 \
             --out "$MB8192" --deadline-s "$(left 310)"
         step 200 python3 benchmarks/semivalue_kernels.py --out "$OUT/semivalue_kernels_gpu.json"
@@ -109,7 +117,7 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
         step 10 python3 $CMP --n-envs 4096 --deadline-s "$(left 420)"
         step 10 python3 $CMP --n-envs 16384,1024 --no-brax --methods shared,model-1,model-0,q-1 \
             --deadline-s "$(left 200)"
-        step 10 python3 benchmarks/cost_growth.py --n-envs 4096 --reuse "$TT" \
+        step 10 python3 benchmarks/cost_growth.py $PIN --n-envs 4096 --reuse "$TT" \
             --out "$OUT/cost_growth.json" --deadline-s "$(left 90)"
         step 10 python3 $CMP --n-envs 16384,1024 --no-brax --no-raw --methods model-5,model-3 \
             --deadline-s "$(left 60)"
@@ -120,7 +128,7 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
         # this card lacks of them), the kernels' exact + plain and bf16 rows, physics
         # fidelity, raw stepping at 1024/16384/65536 envs
         step 420 python3 $CMP --n-envs 4096 --no-brax --methods shared --deadline-s "$(left 430)"
-        step 330 python3 benchmarks/compare.py --skip-existing --no-raw --no-brax \
+        step 330 python3 benchmarks/compare.py $PIN --skip-existing --no-raw --no-brax \
             --methods model-1 --n-envs 4096 --model-minibatch-size 8192 \
             --out "$MB8192" --deadline-s "$(left 340)"
         step 250 python3 benchmarks/semivalue_kernels.py --samples 0 --out "$OUT/semivalue_kernels_gpu.json"
@@ -139,7 +147,7 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
             "$OUT/" 2>/dev/null
         step 200 python3 benchmarks/env_throughput.py --envs ant --batch 1024,16384,65536 --steps 100 \
             --solver 2:4 --out "$OUT/env_throughput_gpu.json"
-        step 110 python3 benchmarks/compare.py --skip-existing --no-brax --envs ant \
+        step 110 python3 benchmarks/compare.py $PIN --skip-existing --no-brax --envs ant \
             --methods shared,model-1 --n-envs 4096 --model-minibatch-size 8192 \
             --out "$MB8192" --deadline-s "$(left 120)"
         PF="$OUT/physics_fidelity_precision_gpu.json"
@@ -154,19 +162,19 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
         # it ran out of memory), then model-3/5 at 1024 and on Ant at 16384, and model-1
         # at 16384 envs with 32768-transition model minibatches
         B2B="$OUT/trainer_throughput_ant_b2b_gpu.json"
-        step 330 python3 benchmarks/compare.py --skip-existing --envs ant --n-envs 4096 \
+        step 330 python3 benchmarks/compare.py $PIN --skip-existing --envs ant --n-envs 4096 \
             --methods shared,model-1 --model-minibatch-size 8192 --out "$B2B" \
             --deadline-s "$(left 340)"
         step 250 python3 $CMP --envs ant --n-envs 4096,1024 --no-brax --no-raw \
             --methods q-1,model-1,model-0 --deadline-s "$(left 260)"
-        step 150 python3 benchmarks/compare.py --skip-existing --envs ant --n-envs 16384 \
+        step 150 python3 benchmarks/compare.py $PIN --skip-existing --envs ant --n-envs 16384 \
             --no-raw --no-brax --methods model-0 --credit-chunk 16384 \
             --out "$OUT/trainer_throughput_chunked_gpu.json" --deadline-s "$(left 160)"
         step 75 python3 $CMP --n-envs 1024,16384 --no-brax --no-raw --methods model-3,model-5 \
             --deadline-s "$(left 85)"
         # at 16384 envs MB-Shapley fell to 0.57 x raw with 2048-transition model minibatches:
         # do 32768-transition ones (8 sequential Adam steps an epoch, as 8192 at 4096) win it back?
-        step 5 python3 benchmarks/compare.py --skip-existing --envs halfcheetah,ant --n-envs 16384 \
+        step 5 python3 benchmarks/compare.py $PIN --skip-existing --envs halfcheetah,ant --n-envs 16384 \
             --no-brax --methods model-1 --model-minibatch-size 32768 \
             --out "$OUT/trainer_throughput_mb32768_gpu.json" --deadline-s "$(left 15)"
         ;;
@@ -180,8 +188,16 @@ CMP="benchmarks/compare.py --skip-existing --out $TT"
         step 5 python3 $CMP --envs ant --n-envs 1024,16384 --no-brax --methods model-3,model-5 \
             --deadline-s "$(left 15)"
         ;;
+    figure1)  # ~9 min: the same-call ratios at the settings the 10 M-step runs learn with
+        step 130 python3 benchmarks/compare.py --skip-existing --n-envs 4096 \
+            --methods shared,model-1 --no-brax-default --out "$TT" --deadline-s "$(left 140)"
+        for env in halfcheetah ant; do
+            step 5 python3 benchmarks/phase_profile.py --env $env --n-envs 4096 --rollout-length 16 \
+                --credit model --samples 1 --repeats 3 --out "$OUT/phase_profile_gpu.json"
+        done
+        ;;
     *) echo "$USAGE" >&2; exit 2 ;;
     esac
-    python3 benchmarks/compare.py --table "$TT"
+    python3 benchmarks/compare.py $PIN --table "$TT"
     echo "part $PART done in $((SECONDS - START))s"
 } 2>&1 | tee "$OUT/gpu_suite_$PART.log"

@@ -68,7 +68,8 @@ def main() -> None:
     ap.add_argument("--credit", default="model")
     ap.add_argument("--semivalue", default="shapley")
     ap.add_argument("--samples", type=int, default=1)
-    ap.add_argument("--model-minibatch-size", type=int, default=64)
+    ap.add_argument("--model-minibatch-size", type=int, default=8192, help="figure 1's")
+    ap.add_argument("--num-minibatches", type=int, default=0, help="PPO's; 0: automatic")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -80,7 +81,8 @@ def main() -> None:
         semivalue=args.semivalue,
         samples=args.samples,
         model_minibatch_size=min(args.model_minibatch_size, args.n_envs * args.rollout_length),
-        num_minibatches=4,  # as in the recorded profiles (fixed, not the trainer's automatic count)
+        num_minibatches=args.num_minibatches,
+        seeds=1,
         total_steps=1,
     )
     r = profile(cfg, args.repeats)
@@ -104,6 +106,7 @@ def main() -> None:
         "credit": args.credit,
         "samples": args.samples,
         "model_minibatch_size": cfg.model_minibatch_size,
+        "ppo_minibatches": cfg.ppo_minibatches,
         **r,
     }
     out = args.out or f"benchmarks/results/phase_profile_{jax.devices()[0].platform}.json"

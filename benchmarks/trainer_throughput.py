@@ -33,6 +33,7 @@ from mbca_jax.envs import DEFAULT_PARTITION
 from mbca_jax.train import make_trainer
 
 METHODS = ("shared", "model-1", "model-3", "model-5", "model-0", "q-1")
+MODEL_MINIBATCH_SIZE = 8192  # figure 1's (experiments/gpu_overall.sh)
 
 
 def card_name() -> str:
@@ -62,21 +63,25 @@ def base_config(
     partition: str | None = None,
     rollout_length: int = 16,
     iterations: int = 4,
-    model_minibatch_size: int = 2048,
+    model_minibatch_size: int = MODEL_MINIBATCH_SIZE,
     credit_chunk: int = 0,
+    num_minibatches: int = 0,
+    seeds: int = 1,
 ) -> TrainConfig:
-    """The benchmark's training config (model minibatches capped at one iteration's batch).
-    PPO minibatches stay at 4, the count every recorded row was measured with (the trainer's
-    automatic count would give 32 at 4096 envs x 16 steps)."""
+    """The benchmark's training config: one seed of `n_envs` envs (the batch raw stepping is
+    timed at) and figure 1's learning settings, model minibatches of 8192 (capped at one
+    iteration's batch) and the trainer's automatic PPO minibatch count (`num_minibatches` 0:
+    32 at 4096 envs x 16 steps)."""
     return TrainConfig(
         env=env,
         partition=partition,
+        seeds=seeds,
         num_envs=n_envs,
         rollout_length=rollout_length,
         iterations_per_chunk=iterations,
         model_minibatch_size=min(model_minibatch_size, n_envs * rollout_length),
         credit_chunk=credit_chunk,
-        num_minibatches=4,
+        num_minibatches=num_minibatches,
         total_steps=1,
     )
 
@@ -175,9 +180,11 @@ def record(cfg: TrainConfig, method: str, r: dict[str, Any]) -> dict[str, Any]:
     part = part if isinstance(part, str) else json.dumps(part)
     return {
         **key_fields(cfg.env, part, cfg.num_envs, method),
+        "seeds": cfg.seeds,
         "rollout_length": cfg.rollout_length,
         "iterations_per_chunk": cfg.iterations_per_chunk,
         "model_minibatch_size": cfg.model_minibatch_size,
+        "ppo_minibatches": cfg.ppo_minibatches,
         "credit_chunk": cfg.credit_chunk,  # states per credit pass (0: all at once)
         **r,
     }
@@ -207,7 +214,8 @@ def main() -> None:
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--rollout-length", type=int, default=16)
     ap.add_argument("--iterations", type=int, default=4, help="iterations per timed chunk")
-    ap.add_argument("--model-minibatch-size", type=int, default=2048)
+    ap.add_argument("--model-minibatch-size", type=int, default=MODEL_MINIBATCH_SIZE)
+    ap.add_argument("--num-minibatches", type=int, default=0, help="PPO's; 0: automatic")
     ap.add_argument("--credit-chunk", type=int, default=0)
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -223,6 +231,7 @@ def main() -> None:
                 args.iterations,
                 args.model_minibatch_size,
                 args.credit_chunk,
+                args.num_minibatches,
             )
             raw = env_throughput.measure(
                 env,

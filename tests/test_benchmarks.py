@@ -1,0 +1,87 @@
+"""The throughput comparison (benchmarks/compare.py): ratios only within one run, records
+keyed by the trainer settings they were measured at, and the CPU path end to end."""
+
+import importlib
+import json
+import os
+import sys
+
+import pytest
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(os.path.dirname(HERE), "benchmarks"))
+compare = importlib.import_module("compare")
+tt = importlib.import_module("trainer_throughput")
+
+
+def _rec(run, method, rate, **kw):
+    rec = {"card": "cpu: X", "run": run, "env": "ant", "partition": "8x1", "n_envs": 16}
+    return {**rec, "method": method, "steps_per_sec": rate, **dict.fromkeys(compare.SETTINGS), **kw}
+
+
+def test_ratios_come_from_the_records_own_run():
+    settings = {"seeds": 1, "model_minibatch_size": 64, "ppo_minibatches": 4}
+    old = _rec(None, "shared", 50.0, ratio_to_raw=0.25, **settings)  # stored, from no known run
+    records = [
+        _rec(None, "raw", 200.0),
+        old,
+        _rec("a", "raw", 100.0),
+        _rec("b", "raw", 400.0),
+        _rec("b", "brax-ppo", 160.0),
+        _rec("a", "shared", 80.0, **settings),
+        _rec("b", "shared", 80.0, **settings),
+    ]
+    compare.fill_derived(records, "cpu: X", "a")
+    compare.fill_derived(records, "cpu: X", "b")
+    a, b = records[-2], records[-1]
+    assert a["ratio_to_raw"] == pytest.approx(0.8) and a["ratio_to_brax_ppo"] is None
+    assert b["ratio_to_raw"] == pytest.approx(0.2) and b["ratio_to_brax_ppo"] == pytest.approx(0.5)
+    assert old["ratio_to_raw"] == 0.25  # a record of no run keeps what it stored
+    assert compare.runs(records) == [("cpu: X", None), ("cpu: X", "a"), ("cpu: X", "b")]
+
+
+def test_records_of_other_settings_are_kept_and_not_skipped():
+    ns = _namespace(["--n-envs", "16", "--num-minibatches", "4", "--model-minibatch-size", "64"])
+    four = compare.settings_of("trainer", "halfcheetah", 16, "shared", ns)
+    assert four == {"seeds": 1, "model_minibatch_size": 64, "ppo_minibatches": 4}
+    auto = compare.settings_of(
+        "trainer", "halfcheetah", 16, "shared", _namespace(["--n-envs", "16"])
+    )
+    # figure 1's defaults: model minibatches 8192 capped at the batch (16 x 16), automatic PPO count
+    assert auto["model_minibatch_size"] == 256 and auto["ppo_minibatches"] == 4
+    assert compare.settings_of("raw", "halfcheetah", 16, "raw", ns) == dict.fromkeys(
+        compare.SETTINGS
+    )
+    records = [_rec("a", "shared", 1.0, **four)]
+    compare.upsert(records, _rec("a", "shared", 2.0, **{**four, "ppo_minibatches": 8}))
+    assert [r["steps_per_sec"] for r in records] == [1.0, 2.0]  # another key: both kept
+    compare.upsert(records, _rec("a", "shared", 3.0, **four))
+    assert sorted(r["steps_per_sec"] for r in records) == [2.0, 3.0]  # same key: replaced
+
+
+def _namespace(argv):
+    old = sys.argv
+    sys.argv = ["compare.py", *argv]
+    try:
+        return compare.parse_args()
+    finally:
+        sys.argv = old
+
+
+def test_compare_measures_raw_and_trainer_on_cpu(tmp_path, monkeypatch):
+    """The CPU path, CI-sized: raw stepping and MAPPO's chunk, one run, ratio from it."""
+    out = tmp_path / "tp.json"
+    cache = os.environ.get("MBCA_JAX_CACHE", os.path.join(os.path.dirname(HERE), ".jax_cache"))
+    argv = [
+        "--envs", "halfcheetah", "--n-envs", "4", "--methods", "shared", "--no-brax",
+        "--rollout-length", "4", "--iterations", "1", "--raw-steps", "4", "--repeats", "1",
+        "--cache-dir", cache, "--out", str(out),
+    ]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", ["compare.py", *argv])
+    compare.main()
+    raw, shared = json.loads(out.read_text())
+    assert raw["method"] == "raw" and shared["method"] == "shared"
+    assert raw["run"] == shared["run"] and "error" not in shared
+    assert shared["seeds"] == 1 and shared["model_minibatch_size"] == 16
+    assert shared["ratio_to_raw"] == pytest.approx(shared["steps_per_sec"] / raw["steps_per_sec"])
+    assert shared["finite"] is True
