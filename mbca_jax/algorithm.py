@@ -321,6 +321,7 @@ def _metrics(setup, ts, batch, adv, credit_abs, model_info, actor_info, critic_i
     done = (batch.done & batch.full_episode).astype(jnp.float32)
     a_real = jnp.abs(jnp.clip(batch.action, -1.0, 1.0)) * act_mask
     nan = jnp.float32(jnp.nan)
+    below, above = env.height_outside(batch.next_state)
     return {
         "episode_return_sum": jnp.sum(batch.episode_return * done),
         "episodes": jnp.sum(done),
@@ -328,6 +329,10 @@ def _metrics(setup, ts, batch, adv, credit_abs, model_info, actor_info, critic_i
         # Ant's healthy reward alone earns ~1 per step standing still: forward motion on its
         # own says whether the robot walks.
         "mean_forward_reward": jnp.mean(env.forward_reward(batch.reward, batch.action)),
+        # Episodes ended per env step by the torso below / above the healthy range (Ant: a
+        # fall, or leaving the range upwards); 0 for a task without one.
+        "terminated_below": jnp.mean(batch.terminated & below),
+        "terminated_above": jnp.mean(batch.terminated & above),
         "mean_abs_action": jnp.sum(a_real) / (jnp.sum(act_mask) * batch.reward.size),
         "credit_abs_mean": credit_abs,
         "policy_std": jnp.mean(jnp.exp(ts.actor.log_std)),

@@ -68,6 +68,7 @@ def _namespace(argv):
         sys.argv = old
 
 
+@pytest.mark.slow  # two cold compiles: 2-3 min on 2 cores (`python -m pytest -m slow ...`)
 def test_compare_measures_raw_and_trainer_on_cpu(tmp_path, monkeypatch):
     """The CPU path, CI-sized: raw stepping and MAPPO's chunk, one run, ratio from it."""
     out = tmp_path / "tp.json"

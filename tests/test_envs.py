@@ -558,8 +558,16 @@ def test_ant_terminates_out_of_healthy_range_and_auto_resets():
     np.testing.assert_array_equal(
         np.asarray(env.healthy_state(probe)), [True, True, False, False, False]
     )
+    below, above = (np.asarray(x) for x in env.height_outside(probe))
+    np.testing.assert_array_equal(below, [False, False, True, False, False])
+    np.testing.assert_array_equal(above, [False, False, False, True, False])
+    below, above = (np.asarray(x) for x in env.height_outside(out.next_global_obs))
+    np.testing.assert_array_equal(below, [True, False, False])  # the upside-down drop
+    np.testing.assert_array_equal(above, [False, True, False])  # the torso set at 1.3
     cheetah = _robot("halfcheetah")
     assert not cheetah.env.terminates
+    below, above = cheetah.env.height_outside(np.zeros((2, cheetah.env.state_dim)) - 100.0)
+    assert below.shape == (2,) and not np.asarray(below | above).any()  # no height rule
     far = np.asarray(cheetah.reset(jax.random.PRNGKey(0)).global_obs) + 100.0
     assert bool(cheetah.env.healthy_state(far))  # no height rule: any finite state is healthy
 

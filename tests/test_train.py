@@ -131,6 +131,10 @@ def test_every_credit_mode_runs_with_finite_metrics(env, credit):
     floor = task.ctrl_cost_weight * trainer.env.action_mask.sum() * m["mean_abs_action"] ** 2
     assert np.all(ctrl >= floor * (1 - 1e-4) - 1e-5)
     assert np.all(np.isfinite(m["credit_abs_mean"]) & (m["credit_abs_mean"] > 0))
+    ended = m["terminated_below"] + m["terminated_above"]  # per env step, <= 1 in all
+    assert np.all((m["terminated_below"] >= 0) & (m["terminated_above"] >= 0) & (ended <= 1))
+    if not trainer.env.terminates:
+        assert not ended.any()
     assert np.all(m["episodes"].sum(axis=(0, 2)) > 0), "no episode finished"
     assert np.all(np.isfinite(m["episode_return_sum"]))
     assert np.all(np.asarray(ts.iteration) == cfg.num_iterations)

@@ -225,6 +225,18 @@ class MultiAgentEnv:
             healthy = healthy & self._height_ok(global_state[..., self._z_state])
         return healthy
 
+    def height_outside(self, global_state: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Which end of the task's healthy height range global states (..., S) are beyond:
+        (below, above), each (...,) bool; all False for a task without the range (what a
+        terminating step ended on: a fall, or the torso leaving the range upwards)."""
+        chex.assert_axis_dimension(global_state, -1, self.state_dim)
+        if self.task.healthy_z_range is None or self._z_state < 0:
+            none = jnp.zeros(global_state.shape[:-1], bool)
+            return none, none
+        lo, hi = self.task.healthy_z_range
+        z = global_state[..., self._z_state]
+        return z < lo, z > hi
+
     def _height_ok(self, z: jax.Array) -> jax.Array:
         """The root's height z (...,) inside the task's healthy range (both ends included)."""
         lo, hi = self.task.healthy_z_range
