@@ -313,7 +313,8 @@ def default_out() -> str:
     return os.path.join(HERE, "results", f"trainer_throughput{suffix}.json")
 
 
-def parse_args() -> argparse.Namespace:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The command line (`argv`, default sys.argv[1:])."""
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -353,7 +354,7 @@ def parse_args() -> argparse.Namespace:
     ap.add_argument("--cache-dir", default=None, help="compilation cache (default: fresh tmp)")
     ap.add_argument("--out", default=None, help="default: results/trainer_throughput[_cpu].json")
     ap.add_argument("--table", default=None, metavar="JSON", help="only print JSON's table")
-    return ap.parse_args()
+    return ap.parse_args(argv)
 
 
 def main() -> None:

@@ -198,6 +198,6 @@ CMP="benchmarks/compare.py $PIN --skip-existing --out $TT"
         ;;
     *) echo "$USAGE" >&2; exit 2 ;;
     esac
-    python3 benchmarks/compare.py $PIN --table "$TT"
+    python3 benchmarks/compare.py --table "$TT"
     echo "part $PART done in $((SECONDS - START))s"
 } 2>&1 | tee "$OUT/gpu_suite_$PART.log"

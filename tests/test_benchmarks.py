@@ -41,11 +41,13 @@ def test_ratios_come_from_the_records_own_run():
 
 
 def test_records_of_other_settings_are_kept_and_not_skipped():
-    ns = _namespace(["--n-envs", "16", "--num-minibatches", "4", "--model-minibatch-size", "64"])
+    ns = compare.parse_args(
+        ["--n-envs", "16", "--num-minibatches", "4", "--model-minibatch-size", "64"]
+    )
     four = compare.settings_of("trainer", "halfcheetah", 16, "shared", ns)
     assert four == {"seeds": 1, "model_minibatch_size": 64, "ppo_minibatches": 4}
     auto = compare.settings_of(
-        "trainer", "halfcheetah", 16, "shared", _namespace(["--n-envs", "16"])
+        "trainer", "halfcheetah", 16, "shared", compare.parse_args(["--n-envs", "16"])
     )
     # figure 1's defaults: model minibatches 8192 capped at the batch (16 x 16), automatic PPO count
     assert auto["model_minibatch_size"] == 256 and auto["ppo_minibatches"] == 4
@@ -57,15 +59,6 @@ def test_records_of_other_settings_are_kept_and_not_skipped():
     assert [r["steps_per_sec"] for r in records] == [1.0, 2.0]  # another key: both kept
     compare.upsert(records, _rec("a", "shared", 3.0, **four))
     assert sorted(r["steps_per_sec"] for r in records) == [2.0, 3.0]  # same key: replaced
-
-
-def _namespace(argv):
-    old = sys.argv
-    sys.argv = ["compare.py", *argv]
-    try:
-        return compare.parse_args()
-    finally:
-        sys.argv = old
 
 
 @pytest.mark.slow  # two cold compiles: 2-3 min on 2 cores (`python -m pytest -m slow ...`)

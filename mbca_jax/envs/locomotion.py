@@ -206,13 +206,14 @@ class MultiAgentEnv:
         return reward - self.task.healthy_reward + self.ctrl_cost(actions)
 
     @property
+    def _has_height_range(self) -> bool:
+        """Whether the task has a healthy height range and the global state holds the root's z."""
+        return self.task.healthy_z_range is not None and self._z_state >= 0
+
+    @property
     def terminates(self) -> bool:
         """Whether an unhealthy state ends the episode (Ant: torso height out of range)."""
-        return bool(
-            self.task.terminate_when_unhealthy
-            and self.task.healthy_z_range is not None
-            and self._z_state >= 0
-        )
+        return bool(self.task.terminate_when_unhealthy and self._has_height_range)
 
     def healthy_state(self, global_state: jax.Array) -> jax.Array:
         """The task's health rule on global states (..., S) -> (...,) bool: finite and, where
@@ -221,7 +222,7 @@ class MultiAgentEnv:
         from qpos); on a model's predicted state it is the termination the model predicts."""
         chex.assert_axis_dimension(global_state, -1, self.state_dim)
         healthy = jnp.all(jnp.isfinite(global_state), axis=-1)
-        if self.task.healthy_z_range is not None and self._z_state >= 0:
+        if self._has_height_range:
             healthy = healthy & self._height_ok(global_state[..., self._z_state])
         return healthy
 
@@ -230,7 +231,7 @@ class MultiAgentEnv:
         (below, above), each (...,) bool; all False for a task without the range (what a
         terminating step ended on: a fall, or the torso leaving the range upwards)."""
         chex.assert_axis_dimension(global_state, -1, self.state_dim)
-        if self.task.healthy_z_range is None or self._z_state < 0:
+        if not self._has_height_range:
             none = jnp.zeros(global_state.shape[:-1], bool)
             return none, none
         lo, hi = self.task.healthy_z_range
