@@ -7,6 +7,17 @@ For every input file (one figure on one robot): a PNG of episode return against 
 the first episode ends), mean |action| (paper figure 2) and, where a file's runs logged it
 (`mean_forward_reward`), the forward-velocity part of the reward per step; appends
 records to experiments/results/summary.json and prints a markdown table (final return, AUC).
+
+    python experiments/plot_figures.py experiments/results/brax_ppo_reference.json
+    python experiments/plot_figures.py experiments/results/overall_ant.json \
+        --reference experiments/results/brax_ppo_reference.json
+
+A `benchmarks/brax_ppo.py --seeds ...` output (a JSON list, one record per seed) gives the
+reference rows instead: Brax's single-agent PPO with the full observation, on mbca_jax's physics
+(figure `overall`) or Brax's own (`overall-brax-physics`). Its final return is each seed's last
+evaluation (Brax's deterministic policy, mean over its evaluation envs' 1000-step episodes), not
+the training episodes the trainer's rows average, so its AUC is left empty. `--reference` also
+draws those evaluations (markers, dashed) in the return panel of the same robot's figure.
 """
 
 from __future__ import annotations
@@ -90,7 +101,69 @@ def forward_reward(metrics: list[dict], tail: int) -> float | None:
     return float(np.mean([m[FWD] for m in last])) if logged(last, FWD) else None
 
 
-def plot(result: dict, path: str) -> None:
+REFERENCE = "Brax PPO (single agent, full observation)"
+
+
+def is_reference(data: object) -> bool:
+    """Whether a loaded JSON is brax_ppo.py's output (a list of records) rather than a
+    run_figure.py result (a dict)."""
+    return isinstance(data, list)
+
+
+def reference_curves(records: list[dict], env: str, physics: str = "mbca"):
+    """env_steps (P,), eval returns (P, S) of the records of `env` on `physics`, one column per
+    seed (the evaluations of every seed share their steps: the same schedule); None if none."""
+    recs = [r for r in records if r["env"] == env and r["physics"] == physics]
+    if not recs:
+        return None
+    curves = [np.asarray(r["eval_curve"], dtype=float) for r in recs]
+    steps = curves[0][:, 0]
+    for c in curves[1:]:
+        if c.shape != curves[0].shape or not np.array_equal(c[:, 0], steps):
+            raise ValueError(f"{env}: the seeds' evaluations are at different env steps")
+    return steps, np.stack([c[:, 1] for c in curves], axis=1)
+
+
+def reference_rows(records: list[dict]) -> list[dict]:
+    """Summary rows of brax_ppo.py records: one per robot, physics and card over its seeds.
+
+    Final return: each seed's last evaluation return, mean ± std over seeds."""
+    rows = []
+    groups = sorted({(r["env"], r["physics"], r["card"]) for r in records})
+    for env, physics, card in groups:
+        recs = [r for r in records if (r["env"], r["physics"], r["card"]) == (env, physics, card)]
+        steps, vals = reference_curves(recs, env, physics)
+        seeds = [r["seed"] for r in recs]
+        if len(set(seeds)) != len(seeds):
+            raise ValueError(f"{env} {physics} {card}: seed repeated in {seeds}")
+        final = vals[-1]
+        rows.append(
+            {
+                "figure": "overall" if physics == "mbca" else "overall-brax-physics",
+                "env": env,
+                "partition": "single agent",
+                "method": REFERENCE,
+                "credit": "brax-ppo",
+                "semivalue": None,
+                "samples": None,
+                "seeds": len(recs),
+                "seed_values": seeds,
+                "env_steps": int(steps[-1]),
+                "final_return_mean": float(np.mean(final)),
+                "final_return_std": float(np.std(final)),
+                "final_return_per_seed": [float(v) for v in final],
+                "auc_mean": None,  # evaluations, not training episodes: not comparable
+                "mean_abs_action": None,
+                "mean_forward_reward": None,
+                "steps_per_sec": float(np.median([r["steps_per_sec"] for r in recs])),
+                "card": card,
+                "reference": True,
+            }
+        )
+    return rows
+
+
+def plot(result: dict, path: str, reference: list[dict] | None = None) -> None:
     figure = result["figure"]
     has_fwd = any(logged(r["metrics"], FWD) for r in result["runs"])
     ncols = (4 if has_fwd else 3) if figure.startswith("overall") else 1
@@ -119,6 +192,13 @@ def plot(result: dict, path: str) -> None:
             if ncols == 4 and logged(run["metrics"], FWD):
                 fwd = [m[FWD] for m in run["metrics"]]
                 axes[0, 3].plot(steps, fwd, color=line.get_color(), label=run["label"])
+    ref = reference_curves(reference, result["env"]) if reference else None
+    if ref is not None:
+        rsteps, rvals = ref
+        rmu, rsd = rvals.mean(axis=1), rvals.std(axis=1)
+        axes[0, 0].errorbar(
+            rsteps, rmu, yerr=rsd, fmt="o--", color="k", capsize=3, label=f"{REFERENCE}, eval"
+        )
     axes[0, 0].set(xlabel="env steps", ylabel="episode return", title=f"{result['env']}: {figure}")
     axes[0, 0].legend(fontsize=8)
     if ncols >= 3:
@@ -135,32 +215,48 @@ def plot(result: dict, path: str) -> None:
     plt.close(fig)
 
 
+def fmt(x: float | None, spec: str) -> str:
+    """`x` formatted, or an empty cell for None."""
+    return "" if x is None else format(x, spec)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("results", nargs="+")
     ap.add_argument("--summary", default="experiments/results/summary.json")
+    ap.add_argument(
+        "--reference", default=None, help="brax_ppo.py output drawn in each figure's return panel"
+    )
     args = ap.parse_args()
     summary = json.load(open(args.summary)) if os.path.exists(args.summary) else []
+    reference = json.load(open(args.reference)) if args.reference else None
+    if reference is not None and not is_reference(reference):
+        ap.error(f"--reference {args.reference}: not a brax_ppo.py output (a JSON list)")
     for path in args.results:
         result = json.load(open(path))
-        png = os.path.splitext(path)[0] + ".png"
-        plot(result, png)
-        rows = [
-            summarise(r, result["figure"], result["env"], run_card(r, result))
-            for r in result["runs"]
-        ]
+        if is_reference(result):
+            rows = reference_rows(result)
+            png = None
+        else:
+            png = os.path.splitext(path)[0] + ".png"
+            plot(result, png, reference)
+            rows = [
+                summarise(r, result["figure"], result["env"], run_card(r, result))
+                for r in result["runs"]
+            ]
         keyf = lambda r: (r["figure"], r["env"], r["method"], r["card"], r["env_steps"])
         new = {keyf(r) for r in rows}
         summary = [r for r in summary if keyf(r) not in new] + rows
-        print(f"\n{png}\n")
+        print(f"\n{png or path}\n")
         print("| method | seeds | env steps | final return | AUC (mean return) | mean abs action |")
         print("|---|---|---|---|---|---|")
         for r in rows:
             print(
-                f"| {r['method']} | {r['seeds']} | {r['env_steps']:,} | {r['final_return_mean']:.1f} ± "
-                f"{r['final_return_std']:.1f} | {r['auc_mean']:.1f} | {r['mean_abs_action']:.3f} |"
+                f"| {r['method']}{' (' + r['env'] + ')' if png is None else ''} | {r['seeds']} "
+                f"| {r['env_steps']:,} | {r['final_return_mean']:.1f} ± {r['final_return_std']:.1f} "
+                f"| {fmt(r['auc_mean'], '.1f')} | {fmt(r['mean_abs_action'], '.3f')} |"
             )
     with open(args.summary, "w") as f:
         json.dump(summary, f, indent=1)

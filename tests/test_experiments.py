@@ -150,3 +150,70 @@ def test_run_figure_out_joins_only_a_file_of_its_own_figure_and_robot(tmp_path, 
     for figure, env in (("overall", "halfcheetah"), ("sizes", "ant")):
         with pytest.raises(SystemExit, match="pass another --out"):
             run_figure.load_results(path, figure, env)
+
+
+def _brax_record(env, physics, seed, evals, card="test card"):
+    """A brax_ppo.py record: evaluations [step, return] after each epoch (the first at 0)."""
+    curve = [[1000 * i, float(v)] for i, v in enumerate(evals)]
+    return {
+        "env": env,
+        "physics": physics,
+        "seed": seed,
+        "card": card,
+        "eval_curve": curve,
+        "eval_episode_reward": curve[-1][1],
+        "steps_per_sec": 10.0 * (seed + 1),
+    }
+
+
+def test_brax_reference_rows_and_panel(tmp_path, monkeypatch, capsys):
+    """brax_ppo.py output -> one row per robot and physics (final = each seed's last
+    evaluation, mean ± std), the reference drawn in the figure of the same robot."""
+    records = [
+        _brax_record("ant", "mbca", 1, [-50, 800, 2000]),
+        _brax_record("ant", "mbca", 2, [-60, 700, 3000]),
+        _brax_record("ant", "brax", 1, [-40, 900, 4000]),
+        _brax_record("halfcheetah", "mbca", 1, [0, 100, 200]),
+    ]
+    ref = tmp_path / "brax_ppo_reference.json"
+    ref.write_text(json.dumps(records))
+    result = {"figure": "overall", "env": "ant", "card": "test card"}
+    result["runs"] = [_run("MAPPO", "shared", [[2.0, 4.0], [2.0, 4.0]])]
+    fig = tmp_path / "overall_ant.json"
+    fig.write_text(json.dumps(result))
+    summary = tmp_path / "summary.json"
+    argv = ["plot_figures", str(ref), str(fig), "--summary", str(summary), "--reference", str(ref)]
+    monkeypatch.setattr(sys, "argv", argv)
+    plot_figures.main()
+
+    rows = json.loads(summary.read_text())
+    refs = {(r["env"], r["figure"]): r for r in rows if r.get("reference")}
+    assert set(refs) == {
+        ("ant", "overall"),
+        ("ant", "overall-brax-physics"),
+        ("halfcheetah", "overall"),
+    }
+    ant = refs["ant", "overall"]
+    assert FIELDS <= set(ant), FIELDS - set(ant)
+    assert ant["seeds"] == 2 and ant["seed_values"] == [1, 2] and ant["env_steps"] == 2000
+    assert ant["final_return_mean"] == pytest.approx(2500.0)
+    assert ant["final_return_std"] == pytest.approx(500.0)
+    assert ant["auc_mean"] is None and ant["steps_per_sec"] == pytest.approx(25.0)
+    assert refs["ant", "overall-brax-physics"]["final_return_mean"] == pytest.approx(4000.0)
+    assert [r["method"] for r in rows if not r.get("reference")] == ["MAPPO"]
+    out = capsys.readouterr().out
+    assert f"| {plot_figures.REFERENCE} (ant) | 2 | 2,000 | 2500.0 ± 500.0 |  |  |" in out
+    # The figure's panel holds MAPPO's line and the reference's errorbar (its label in the
+    # legend); drawn from the records of the figure's robot on mbca_jax's physics only.
+    steps, vals = plot_figures.reference_curves(records, "ant")
+    assert steps.tolist() == [0, 1000, 2000] and vals[:, 1].tolist() == [-60, 700, 3000]
+    assert (tmp_path / "overall_ant.png").exists()
+
+    with pytest.raises(ValueError, match="seed repeated"):
+        plot_figures.reference_rows(records[:1] * 2)
+    shifted = _brax_record("ant", "mbca", 3, [0, 1, 2, 3])
+    with pytest.raises(ValueError, match="different env steps"):
+        plot_figures.reference_rows([records[0], shifted])
+    monkeypatch.setattr(sys, "argv", ["plot_figures", str(fig), "--reference", str(fig)])
+    with pytest.raises(SystemExit):
+        plot_figures.main()
