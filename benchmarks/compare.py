@@ -354,7 +354,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--cache-dir", default=None, help="compilation cache (default: fresh tmp)")
     ap.add_argument("--out", default=None, help="default: results/trainer_throughput[_cpu].json")
     ap.add_argument("--table", default=None, metavar="JSON", help="only print JSON's table")
-    return ap.parse_args(argv)
+    args = ap.parse_args(argv)
+    for method in filter(None, args.methods.split(",")):
+        try:
+            tt.parse_method(method)
+        except ValueError as e:
+            ap.error(f"--methods: {e}")
+    return args
 
 
 def main() -> None:

@@ -86,12 +86,25 @@ def base_config(
     )
 
 
+def parse_method(method: str) -> tuple[str, int]:
+    """(credit, samples) of a method name: "shared" -> ("shared", 1), "model-M" / "q-M" ->
+    (credit, M) with M >= 0 (0: exact); ValueError naming the accepted forms otherwise."""
+    if method == "shared":
+        return "shared", 1
+    credit, _, m = method.partition("-")
+    if credit in ("model", "q") and m.isdigit():
+        return credit, int(m)
+    raise ValueError(
+        f"method {method!r}: expected shared, model-M or q-M (M coalitions per agent, 0 = exact)"
+    )
+
+
 def method_config(base: TrainConfig, method: str) -> TrainConfig:
     """`base` with the credit method `method` ("shared", "model-M", "q-M")."""
-    if method == "shared":
+    credit, samples = parse_method(method)
+    if credit == "shared":
         return dataclasses.replace(base, credit="shared")
-    credit, m = method.split("-")
-    return dataclasses.replace(base, credit=credit, samples=int(m))
+    return dataclasses.replace(base, credit=credit, samples=samples)
 
 
 def program_mem_gb(compiled: Any) -> float | None:
@@ -219,6 +232,11 @@ def main() -> None:
     ap.add_argument("--credit-chunk", type=int, default=0)
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    for method in args.methods.split(","):
+        try:
+            parse_method(method)
+        except ValueError as e:
+            ap.error(f"--methods: {e}")
     out = args.out or f"benchmarks/results/trainer_throughput_{jax.devices()[0].platform}.json"
     records = results.load(out)
     for env in args.envs.split(","):

@@ -79,3 +79,16 @@ def test_compare_measures_raw_and_trainer_on_cpu(tmp_path, monkeypatch):
     assert shared["seeds"] == 1 and shared["model_minibatch_size"] == 16
     assert shared["ratio_to_raw"] == pytest.approx(shared["steps_per_sec"] / raw["steps_per_sec"])
     assert shared["finite"] is True
+
+
+def test_a_bad_method_name_is_refused_before_anything_runs(capsys):
+    assert compare.tt.parse_method("model-3") == ("model", 3)
+    assert compare.tt.parse_method("q-0") == ("q", 0)
+    assert compare.tt.parse_method("shared") == ("shared", 1)
+    for bad in ("model", "model-x", "mappo", "q-1-2"):
+        with pytest.raises(ValueError, match="expected shared, model-M or q-M"):
+            compare.tt.parse_method(bad)
+    with pytest.raises(SystemExit):
+        compare.parse_args(["--methods", "shared,model-one"])
+    assert "--methods: method 'model-one'" in capsys.readouterr().err
+    assert compare.parse_args(["--methods", ""]).methods == ""  # none: raw and Brax only
