@@ -422,6 +422,30 @@ def test_action_padding_is_ignored():
             )
 
 
+def test_reset_sets_qpos_with_a_unit_root_quaternion_and_qvel_only(robot):
+    """reset = Brax's noise on qpos0 and qvel, the free joint's quaternion made unit (what
+    mjx.forward wrote back into qpos before reset stopped calling it); nothing else is
+    computed: mjx.step derives the rest from qpos and qvel. (That the trajectory is unchanged
+    bit for bit is pinned by tests/test_golden.py.)"""
+    env, key = robot.env, jax.random.PRNGKey(7)
+    s = robot.reset(key)
+    qpos, qvel = env._initial_qpos_qvel(jax.random.split(key)[1])
+    qpos, qvel, got = np.asarray(qpos), np.asarray(qvel), np.asarray(s.data.qpos)
+    # (jitted against eager: the noise agrees to float rounding, not bit for bit)
+    np.testing.assert_allclose(np.asarray(s.data.qvel), qvel, rtol=1e-6, atol=1e-7)
+    m = env.mj_model
+    free = [int(m.jnt_qposadr[j]) + 3 for j in range(m.njnt) if m.jnt_type[j] == 0]
+    quat = np.zeros(m.nq, bool)
+    for adr in free:
+        quat[adr : adr + 4] = True
+        q = qpos[adr : adr + 4].astype(np.float64)
+        np.testing.assert_allclose(got[adr : adr + 4], q / np.linalg.norm(q), atol=1e-6)
+        assert abs(np.linalg.norm(got[adr : adr + 4].astype(np.float64)) - 1.0) < 1e-6
+    np.testing.assert_allclose(got[~quat], qpos[~quat], rtol=1e-6, atol=1e-7)
+    assert len(free) == (1 if robot.name == "ant" else 0)  # halfcheetah's root is planar
+    assert float(np.abs(np.asarray(s.data.qacc_warmstart)).max()) == 0.0
+
+
 def test_shapes_and_dtypes_under_vmap(robot):
     env = robot.env
     zeros = np.zeros((B, env.n_agents, env.act_dim), np.float32)

@@ -153,13 +153,35 @@ class MultiAgentEnv:
         qvel = s * jax.random.normal(k2, (self.mj_model.nv,))
         return qpos, qvel
 
+    def _unit_quaternions(self, qpos: jax.Array) -> jax.Array:
+        """qpos (nq,) with the quaternion of every free and ball joint divided by its norm, by
+        MJX's formula (`mjx._src.math.normalize`, as its kinematics applies it)."""
+        m = self.mj_model
+        for j in range(m.njnt):
+            adr = int(m.jnt_qposadr[j])
+            if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
+                adr += 3
+            elif m.jnt_type[j] != mujoco.mjtJoint.mjJNT_BALL:
+                continue
+            q = qpos[adr : adr + 4]
+            is_zero = jnp.allclose(q, 0.0)
+            n = jnp.where(is_zero, 0.0, jnp.linalg.norm(jnp.where(is_zero, 1.0, q)))
+            qpos = qpos.at[adr : adr + 4].set(q / (n + 1e-6 * (n == 0.0)))
+        return qpos
+
     # -- API --------------------------------------------------------------------------------
     def reset(self, key: jax.Array) -> EnvState:
-        """A fresh episode: qpos = qpos0 + U(-0.1, 0.1), qvel = 0.1 N(0, 1) (Brax's reset)."""
+        """A fresh episode: qpos = qpos0 + U(-0.1, 0.1), qvel = 0.1 N(0, 1) (Brax's reset).
+
+        Only qpos (its root quaternion made unit, as `mjx.forward` would) and qvel are set:
+        `mjx.step` computes every derived quantity from them, as after `step`'s auto-reset, so
+        the trajectory is what calling `mjx.forward` here gave, and the reset compiles in a
+        fraction of the time (forward is most of a physics step's program: ~25 s to compile on
+        a 2-core CPU)."""
         key, init_key = jax.random.split(key)
         qpos, qvel = self._initial_qpos_qvel(init_key)
+        qpos = self._unit_quaternions(qpos)  # what mjx.forward writes back into qpos
         data = mjx.make_data(self.mjx_model).replace(qpos=qpos, qvel=qvel)
-        data = mjx.forward(self.mjx_model, data)
         src = self._source(data.qpos, data.qvel, jnp.zeros((self.mj_model.nbody, 6)))
         obs, gobs = self._observe(src)
         f32 = jnp.zeros((), jnp.float32)
