@@ -355,11 +355,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--out", default=None, help="default: results/trainer_throughput[_cpu].json")
     ap.add_argument("--table", default=None, metavar="JSON", help="only print JSON's table")
     args = ap.parse_args(argv)
-    for method in filter(None, args.methods.split(",")):
-        try:
-            tt.parse_method(method)
-        except ValueError as e:
-            ap.error(f"--methods: {e}")
+    tt.check_methods(ap, args.methods)
     return args
 
 

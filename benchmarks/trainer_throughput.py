@@ -99,6 +99,16 @@ def parse_method(method: str) -> tuple[str, int]:
     )
 
 
+def check_methods(ap: argparse.ArgumentParser, methods: str) -> None:
+    """Exit through `ap.error` naming the first bad name of a comma list of methods ('' or
+    empty items allowed: none)."""
+    for method in filter(None, methods.split(",")):
+        try:
+            parse_method(method)
+        except ValueError as e:
+            ap.error(f"--methods: {e}")
+
+
 def method_config(base: TrainConfig, method: str) -> TrainConfig:
     """`base` with the credit method `method` ("shared", "model-M", "q-M")."""
     credit, samples = parse_method(method)
@@ -232,11 +242,7 @@ def main() -> None:
     ap.add_argument("--credit-chunk", type=int, default=0)
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
-    for method in args.methods.split(","):
-        try:
-            parse_method(method)
-        except ValueError as e:
-            ap.error(f"--methods: {e}")
+    check_methods(ap, args.methods)
     out = args.out or f"benchmarks/results/trainer_throughput_{jax.devices()[0].platform}.json"
     records = results.load(out)
     for env in args.envs.split(","):
