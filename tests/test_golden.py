@@ -5,8 +5,12 @@ must keep these passing.
 
 The references were recorded on one CPU type; another rounds floats differently (XLA's CPU
 code generation), which a few training iterations with contacts amplify, so values are compared
-to a relative 2e-3 (absolute 1e-4) rather than bit for bit. A behavioural change (another key
-split, a term dropped or added) moves them far more.
+to a relative 2e-3 (absolute 1e-4) rather than bit for bit. The episode returns are compared to
+a relative 1e-2: they average the few episodes that finished in a chunk, so an episode that ends
+one step apart moves them in a jump (model_horizon3's second seed: -1.3909 on a 2-core AMD EPYC
+with AVX-512, family 26, against -1.3875 recorded; every other field of every case stayed within
+2e-3 there). A behavioural change (another key split, a term dropped or added) moves them far
+more, and moves the losses and actors too.
 """
 
 import json
@@ -18,16 +22,22 @@ from golden.record import CASES, case_config, outputs, path
 from mbca_jax.config import TrainConfig
 
 RTOL, ATOL = 2e-3, 1e-4
+EPISODE_RTOL = 1e-2
+EPISODE_FIELDS = ("episode_return", "episode_return_per_seed")
 
 
-def _close(a, b) -> bool:
+def _close(a, b, rtol: float = RTOL) -> bool:
     if a is None or b is None:
         return a is None and b is None
     if isinstance(a, list):
-        return len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b, strict=True))
+        return len(a) == len(b) and all(_close(x, y, rtol) for x, y in zip(a, b, strict=True))
     if isinstance(a, bool | str) or isinstance(b, bool | str):
         return a == b
-    return bool(np.isclose(a, b, rtol=RTOL, atol=ATOL, equal_nan=True))
+    return bool(np.isclose(a, b, rtol=rtol, atol=ATOL, equal_nan=True))
+
+
+def _rtol(key: str) -> float:
+    return EPISODE_RTOL if key in EPISODE_FIELDS else RTOL
 
 
 @pytest.mark.parametrize("label", list(CASES))
@@ -41,7 +51,7 @@ def test_trainer_matches_its_recorded_outputs(label):
     assert len(got["records"]) == len(ref["records"])
     for i, (g, r) in enumerate(zip(got["records"], ref["records"], strict=True)):
         assert set(g) == set(r), (i, sorted(set(g) ^ set(r)))
-        bad = {k: (g[k], r[k]) for k in r if not _close(g[k], r[k])}
+        bad = {k: (g[k], r[k]) for k in r if not _close(g[k], r[k], _rtol(k))}
         assert not bad, (label, i, bad)
     for j, (g, r) in enumerate(zip(got["actor_leaves"], ref["actor_leaves"], strict=True)):
         np.testing.assert_allclose(g, r, rtol=RTOL, atol=ATOL, err_msg=f"{label} actor leaf {j}")
