@@ -33,7 +33,7 @@ import time
 
 import jax
 
-from mbca_jax.config import TrainConfig
+from mbca_jax.config import ConfigError, TrainConfig
 from mbca_jax.train import run
 
 METHODS = {
@@ -67,6 +67,23 @@ def method_config(base: TrainConfig, fields: dict, extra: dict) -> tuple[TrainCo
     overridden = sorted(k for k in extra if k in fields and extra[k] != fields[k])
     cfg = TrainConfig.from_json({**base.to_json(), **fields, **extra})  # lists → tuples
     return cfg.validate(), overridden
+
+
+def method_configs(
+    base: TrainConfig, methods: dict[str, dict], extra: dict
+) -> dict[str, tuple[TrainConfig, list[str]]]:
+    """`method_config` of every method, all checked before any trains: a `--set` that one of
+    them rejects (a credit-only field with MAPPO, say) stops the whole command at once, naming
+    each method and its config error, rather than after the methods before it have trained."""
+    out, bad = {}, []
+    for label, fields in methods.items():
+        try:
+            out[label] = method_config(base, fields, extra)
+        except ConfigError as e:
+            bad.append(f"{label}: {e}")
+    if bad:
+        raise SystemExit("--set does not suit every method; nothing ran:\n  " + "\n  ".join(bad))
+    return out
 
 
 def figure_methods(figure: str, n_agents: int) -> dict[str, dict]:
@@ -185,8 +202,7 @@ def main() -> None:
     results = load_results(args.out, args.figure, args.env)
     card = jax.devices()[0].device_kind
     results.update(figure=args.figure, env=args.env, card=card)
-    for label, fields in methods.items():
-        cfg, overridden = method_config(base, fields, extra)
+    for label, (cfg, overridden) in method_configs(base, methods, extra).items():
         if overridden:
             print(f"{label}: --set overrides the method's {', '.join(overridden)}", flush=True)
         tmp = tempfile.mkdtemp()

@@ -140,6 +140,23 @@ def test_run_figure_set_overrides_the_method_and_scales_differ():
     assert sizes == {"gpu": (4096, 16), "proxy": (256, 16), "cpu": (16, 64)}
 
 
+def test_run_figure_checks_every_methods_config_before_any_trains():
+    """A --set field one method rejects stops the command before the first method trains,
+    naming that method; fields every method takes give every method's config."""
+    base = run_figure.TrainConfig(env="halfcheetah", **run_figure.SCALES["cpu"])
+    methods = {k: run_figure.METHODS[k] for k in ("MB-Loo", "MB-Shapley", "MAPPO")}
+    with pytest.raises(SystemExit, match=r"nothing ran:\n  MAPPO: --credit-grand") as e:
+        run_figure.method_configs(base, methods, {"credit_grand": "observed"})
+    assert "MB-Loo" not in str(e.value) and "MB-Shapley" not in str(e.value)
+    got = run_figure.method_configs(base, methods, {"gamma": 0.97})
+    assert list(got) == list(methods)
+    assert {label: (cfg.credit, cfg.gamma) for label, (cfg, _) in got.items()} == {
+        "MB-Loo": ("model", 0.97),
+        "MB-Shapley": ("model", 0.97),
+        "MAPPO": ("shared", 0.97),
+    }
+
+
 def test_run_figure_out_joins_only_a_file_of_its_own_figure_and_robot(tmp_path, capsys):
     path = str(tmp_path / "overall_ant.json")
     assert run_figure.load_results(path, "overall", "ant") == {"runs": []}
