@@ -83,15 +83,15 @@ class TrainConfig:
     credit_termination: str = "observed"  # bootstrap cut in v(C): observed end | model's state
     credit_grand: str = "model"  # v(N): the model's (or Q's) value | the observed λ-return
     # Scale
-    # The CPU defaults are the README's demo: 2 seeds x 64 envs x 16-step rollouts, 0.3 M steps
+    # The CPU defaults are the README's demo: 2 seeds x 64 envs x 16-step rollouts, 0.41 M steps
     # per seed, ~3 min on 2 CPU cores, in which MB-Shapley's printed HalfCheetah return rises
-    # from about -250 to about +200..+500 (tests/test_demo.py; 16 envs x 64 steps, 1 seed,
-    # 0.2 M steps rose on an Intel Xeon and not on an AMD EPYC).
+    # from about -200 to about +300..+1000 (tests/test_demo.py, for XLA's code for this CPU and
+    # for AVX2; at 0.31 M steps one AVX2 seed pair rose by only 203).
     seeds: int = 2
     seed: int = 0
     num_envs: int = 64
     rollout_length: int = 16
-    total_steps: int = 307_200  # env steps per seed
+    total_steps: int = 409_600  # env steps per seed
     iterations_per_chunk: int = 5  # iterations per scanned chunk (one log line per chunk)
     # PPO
     gamma: float = 0.99

@@ -1,20 +1,35 @@
 """The README's first command, `python -m mbca_jax.train --env halfcheetah --semivalue shapley`,
-visibly learns: the return it prints rises clearly over the run, for several base seeds.
+visibly learns: the return it prints rises clearly over the run, for several base seeds and
+under two kinds of CPU code generation.
 
-Slow (one run is the whole demo, ~3 min on 2 CPU cores), so it is left out of the default
-suite; run it with `python -m pytest -m slow tests/test_demo.py -n 0`.
+Slow (one run is the whole demo, ~3 min on 2 CPU cores; 6 runs here), so it is left out of the
+default suite; run it with `python -m pytest -m slow tests/test_demo.py -n 0`.
 
 The printed return of a chunk is the mean over the run's seeds of the episodes that chunk
 finished (`metrics.jsonl`'s `episode_return`). "Rises clearly" is the mean of the last 10
-chunks' returns against the mean of the first 3 chunks that finished episodes. Measured on a
-2-core AMD EPYC (the demo's defaults, base seeds 0, 1, 2): -253 -> +448, -212 -> +406,
--244 -> +282 (rises of 701, 618, 526). Per seed, last 10 chunks: 893 and 4, 609 and 204,
--72 and 637: one seed in a pair may barely move at this length, so the margin is set for a pair
-whose other seed learns. The CPU defaults before
-(16 envs x 64 steps, 1 seed, 0.2 M steps) went -235 -> -193 on this machine.
+chunks' returns against the mean of the first 3 chunks that finished episodes.
+
+Another CPU type rounds floats differently, and over a few hundred iterations with contacts that
+gives another run. Most of that difference is XLA's CPU code generation, which follows the
+vector instructions the CPU has, so each base seed runs twice: as XLA compiles for this CPU, and
+limited to AVX2 (`XLA_FLAGS=--xla_cpu_max_isa=AVX2`: 256-bit vectors, as on an AMD EPYC before
+Zen 4 or an Intel CPU without AVX-512), in a subprocess because XLA reads its flags once. On a
+CPU without AVX-512 the two coincide. Measured on a 2-core AMD EPYC with AVX-512 (family 26),
+rise of the printed return (last 10 chunks over the first 3 with episodes), base seeds 0, 1, 2:
+
+    409,600 steps (the demo):  this CPU's code 957, 705, 994;  AVX2 1250, 460, 977
+    307,200 steps (before):    this CPU's code 906, 462, 748;  AVX2  749, 203, 665
+
+so at 307,200 steps one AVX2 pair barely passed (one seed of a pair may barely move at this
+length); the margin is set for a pair whose other seed learns.
 """
 
 import dataclasses
+import json
+import os
+import subprocess
+import sys
+import textwrap
 
 import numpy as np
 import pytest
@@ -25,6 +40,17 @@ from mbca_jax.runs import read_metrics
 
 DEMO = TrainConfig(env="halfcheetah", semivalue="shapley")  # the CLI's defaults
 MIN_RISE = 200.0  # printed return, last 10 chunks over the first 3 with episodes
+CODEGEN = {"this-cpu": None, "avx2": "AVX2"}  # --xla_cpu_max_isa (None: XLA's own choice)
+
+_RUN = textwrap.dedent(
+    """
+    import json, sys
+    from mbca_jax import train
+    from mbca_jax.config import TrainConfig
+    cfg = TrainConfig.from_json(json.loads(sys.argv[1]))
+    assert train.run(cfg, sys.argv[2], quiet=True)["status"] == "completed"
+    """
+)
 
 
 def printed_returns(out: str) -> list[float]:
@@ -32,13 +58,26 @@ def printed_returns(out: str) -> list[float]:
     return [r["episode_return"] for r in read_metrics(out) if r["episode_return"] is not None]
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_the_readme_demo_visibly_learns(seed, tmp_path):
-    out = str(tmp_path / "demo")
-    assert train.run(dataclasses.replace(DEMO, seed=seed), out, quiet=True)["status"] == (
-        "completed"
+def run_demo(cfg: TrainConfig, out: str, max_isa: str | None) -> None:
+    """`train.run(cfg, out)`, here, or in a subprocess whose XLA compiles for `max_isa`."""
+    if max_isa is None:
+        assert train.run(cfg, out, quiet=True)["status"] == "completed"
+        return
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_cpu_max_isa={max_isa}".strip()
+    subprocess.run(
+        [sys.executable, "-c", _RUN, json.dumps(cfg.to_json()), out],
+        env={**os.environ, "XLA_FLAGS": flags},
+        check=True,
+        timeout=1800,
     )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("codegen", list(CODEGEN))
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_readme_demo_visibly_learns(seed, codegen, tmp_path):
+    out = str(tmp_path / "demo")
+    run_demo(dataclasses.replace(DEMO, seed=seed), out, CODEGEN[codegen])
     ret = printed_returns(out)
     assert len(ret) >= 20, ret
     first, last = float(np.mean(ret[:3])), float(np.mean(ret[-10:]))

@@ -328,7 +328,7 @@ def test_cli_help_documents_the_flags():
     # each flag's default is stated once, as the config's value (not argparse's None)
     assert "(default: None)" not in out
     assert "Failed to import" not in out  # mujoco-mjx's warp notice is filtered
-    assert out.count("(default: 16)") == 1 and "(default: 307200)" in out
+    assert out.count("(default: 16)") == 1 and "(default: 409600)" in out
 
 
 BAD_VALUES = [
