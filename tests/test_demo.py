@@ -13,9 +13,10 @@ Another CPU type rounds floats differently, and over a few hundred iterations wi
 gives another run. Most of that difference is XLA's CPU code generation, which follows the
 vector instructions the CPU has, so each base seed runs twice: as XLA compiles for this CPU, and
 limited to AVX2 (`XLA_FLAGS=--xla_cpu_max_isa=AVX2`: 256-bit vectors, as on an AMD EPYC before
-Zen 4 or an Intel CPU without AVX-512), in a subprocess because XLA reads its flags once. On a
-CPU without AVX-512 the two coincide. Measured on a 2-core AMD EPYC with AVX-512 (family 26),
-rise of the printed return (last 10 chunks over the first 3 with episodes), base seeds 0, 1, 2:
+Zen 4 or an Intel CPU without AVX-512), each as the README's command in a subprocess, because
+XLA reads its flags once. On a CPU without AVX-512 the two coincide. Measured on a 2-core AMD
+EPYC with AVX-512 (family 26), rise of the printed return (last 10 chunks over the first 3
+with episodes), base seeds 0, 1, 2:
 
     409,600 steps (the demo):  this CPU's code 957, 705, 994;  AVX2 1250, 460, 977
     307,200 steps (before):    this CPU's code 906, 462, 748;  AVX2  749, 203, 665
@@ -24,33 +25,18 @@ so at 307,200 steps one AVX2 pair barely passed (one seed of a pair may barely m
 length); the margin is set for a pair whose other seed learns.
 """
 
-import dataclasses
-import json
 import os
 import subprocess
 import sys
-import textwrap
 
 import numpy as np
 import pytest
 
-from mbca_jax import train
-from mbca_jax.config import TrainConfig
 from mbca_jax.runs import read_metrics
 
-DEMO = TrainConfig(env="halfcheetah", semivalue="shapley")  # the CLI's defaults
+README_COMMAND = ("-m", "mbca_jax.train", "--env", "halfcheetah", "--semivalue", "shapley")
 MIN_RISE = 200.0  # printed return, last 10 chunks over the first 3 with episodes
 CODEGEN = {"this-cpu": None, "avx2": "AVX2"}  # --xla_cpu_max_isa (None: XLA's own choice)
-
-_RUN = textwrap.dedent(
-    """
-    import json, sys
-    from mbca_jax import train
-    from mbca_jax.config import TrainConfig
-    cfg = TrainConfig.from_json(json.loads(sys.argv[1]))
-    assert train.run(cfg, sys.argv[2], quiet=True)["status"] == "completed"
-    """
-)
 
 
 def printed_returns(out: str) -> list[float]:
@@ -58,18 +44,14 @@ def printed_returns(out: str) -> list[float]:
     return [r["episode_return"] for r in read_metrics(out) if r["episode_return"] is not None]
 
 
-def run_demo(cfg: TrainConfig, out: str, max_isa: str | None) -> None:
-    """`train.run(cfg, out)`, here, or in a subprocess whose XLA compiles for `max_isa`."""
-    if max_isa is None:
-        assert train.run(cfg, out, quiet=True)["status"] == "completed"
-        return
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_cpu_max_isa={max_isa}".strip()
-    subprocess.run(
-        [sys.executable, "-c", _RUN, json.dumps(cfg.to_json()), out],
-        env={**os.environ, "XLA_FLAGS": flags},
-        check=True,
-        timeout=1800,
-    )
+def run_demo(seed: int, out: str, max_isa: str | None) -> None:
+    """The README's command with `--seed seed --out out`, in a subprocess (XLA reads its flags
+    once per process) whose XLA compiles for `max_isa`."""
+    env = dict(os.environ)
+    if max_isa is not None:
+        env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_cpu_max_isa={max_isa}".strip()
+    args = [*README_COMMAND, "--seed", str(seed), "--out", out, "--quiet"]
+    subprocess.run([sys.executable, *args], env=env, check=True, timeout=1800)
 
 
 @pytest.mark.slow
@@ -77,7 +59,7 @@ def run_demo(cfg: TrainConfig, out: str, max_isa: str | None) -> None:
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_the_readme_demo_visibly_learns(seed, codegen, tmp_path):
     out = str(tmp_path / "demo")
-    run_demo(dataclasses.replace(DEMO, seed=seed), out, CODEGEN[codegen])
+    run_demo(seed, out, CODEGEN[codegen])
     ret = printed_returns(out)
     assert len(ret) >= 20, ret
     first, last = float(np.mean(ret[:3])), float(np.mean(ret[-10:]))
