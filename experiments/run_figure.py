@@ -141,7 +141,10 @@ def load_results(path: str, figure: str, env: str) -> dict:
     for key, want in (("figure", figure), ("env", env)):
         have = results.get(key)
         if have is not None and have != want:
-            raise SystemExit(f"--out {path} holds {key} {have!r}, not {want!r}: pass another --out")
+            raise SystemExit(
+                f"--out {path} holds {key} {have!r}, not {want!r}: pass another --out"
+                + (" or --record-as " + have if key == "figure" else "")
+            )
     labels = [r["label"] for r in results.get("runs", [])]
     if labels:
         print(f"--out {path} already holds {', '.join(labels)}; new runs join them", flush=True)
@@ -182,8 +185,16 @@ def main() -> None:
         help="appended to every method's label (e.g. ' mb32' for a --set variant), so variants "
         "and the library defaults can share one results file and one plot",
     )
+    ap.add_argument(
+        "--record-as",
+        default=None,
+        help="the figure name the results file (and summary.json) records, default --figure: "
+        "e.g. overall-solver-proxy for a study run with figure 1's methods, so its runs stay "
+        "out of figure 1's table and later runs of the study join the same file",
+    )
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
+    record_as = args.record_as or args.figure
     scale = args.scale or ("gpu" if jax.default_backend() == "gpu" else "cpu")
     sizes = {
         k: v if getattr(args, k) is None else getattr(args, k) for k, v in SCALES[scale].items()
@@ -199,9 +210,9 @@ def main() -> None:
             raise SystemExit(f"unknown methods {unknown}; {args.figure} has: {', '.join(methods)}")
         methods = {k: methods[k] for k in chosen}
     methods = {label + args.label_suffix: fields for label, fields in methods.items()}
-    results = load_results(args.out, args.figure, args.env)
+    results = load_results(args.out, record_as, args.env)
     card = jax.devices()[0].device_kind
-    results.update(figure=args.figure, env=args.env, card=card)
+    results.update(figure=record_as, env=args.env, card=card)
     for label, (cfg, overridden) in method_configs(base, methods, extra).items():
         if overridden:
             print(f"{label}: --set overrides the method's {', '.join(overridden)}", flush=True)

@@ -244,12 +244,13 @@ def fit_model(setup: Setup, ts: TrainState, key: Array, d: Derived) -> tuple[Tra
 
 
 def credit(setup: Setup, ts: TrainState, key: Array, d: Derived) -> tuple[Array, Array]:
-    """Per-agent advantages (B, N) of the credit mode (Alg. 1 lines 8-13), normalised per
-    agent with `adv_norm`, and their mean |.| before normalisation."""
+    """Per-agent advantages (B, N) of the credit mode (Alg. 1 lines 8-13), normalised with
+    `adv_norm` (per agent or for the team: `adv_norm_scope`), and their mean |.| before
+    normalisation."""
     adv = setup.mode.advantage(ts, key, d, lambda s: value(setup, ts, ts.critic, s))
     credit_abs = jnp.mean(jnp.abs(adv))
     if setup.cfg.adv_norm:
-        adv = ppo.normalize_advantages(adv, axis=0)
+        adv = ppo.normalize_advantages(adv, axis=0, scope=setup.cfg.adv_norm_scope)
     return adv, credit_abs
 
 

@@ -29,6 +29,7 @@ DEFAULT_ACTIONS = ("zeros", "mean")
 CREDIT_TRACES = ("grand", "shared")
 CREDIT_TERMINATIONS = ("observed", "model")
 CREDIT_GRANDS = ("model", "observed")
+ADV_NORM_SCOPES = ("agent", "team")
 _SEMIVALUE_RE = re.compile(r"^(shapley|banzhaf|loo|size-(\d+))$")
 _NUMBER = r"\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*"
 _P_VECTOR_RE = re.compile(rf"^{_NUMBER}(,{_NUMBER})*$")  # a user's own p: "0.5,0,0,0,0,0.5"
@@ -108,6 +109,7 @@ class TrainConfig:
     fixed_std: bool = False
     obs_norm: bool = True
     adv_norm: bool = True
+    adv_norm_scope: str = "agent"  # one std per agent | one for the team (keeps credit shares)
     value_norm: bool = False  # critic regresses λ-returns normalised by their running stats
     actor_warmup_iterations: int = 0  # first iterations fit only model and critic
     # Models (f_s, f_r, Q)
@@ -322,7 +324,7 @@ FIELD_GROUPS: dict[str, tuple[str, ...]] = {
     "ppo": (
         "gamma", "gae_lambda", "clip_eps", "ppo_epochs", "num_minibatches", "entropy_coef",
         "actor_lr", "critic_lr", "critic_epochs", "max_grad_norm", "init_log_std", "fixed_std",
-        "obs_norm", "adv_norm", "value_norm", "actor_warmup_iterations", "actor_hidden",
+        "obs_norm", "adv_norm", "adv_norm_scope", "value_norm", "actor_warmup_iterations", "actor_hidden",
         "critic_hidden",
     ),
     "run": (
@@ -413,6 +415,11 @@ def _check_ppo(c: TrainConfig) -> None:
             raise ConfigError(flag, f"must be a positive finite number, got {v}")
     if c.entropy_coef < 0:
         raise ConfigError("--entropy-coef", f"must be >= 0, got {c.entropy_coef}")
+    _one_of("--adv-norm-scope", c.adv_norm_scope, ADV_NORM_SCOPES)
+    if c.adv_norm_scope != "agent" and not c.adv_norm:
+        raise ConfigError(
+            "--adv-norm-scope", "only means something with advantage normalisation on"
+        )
     _hidden_sizes({"--actor-hidden": c.actor_hidden, "--critic-hidden": c.critic_hidden})
 
 
@@ -648,6 +655,10 @@ _HELP = {
     "running mean/std (as MAPPO implementations' value normalisation), its loss in those units; "
     "V(s) is mapped back to raw returns wherever it is used (GAE, model credit)",
     "adv_norm": "normalise each agent's advantages (zero mean, unit std) per iteration",
+    "adv_norm_scope": "beyond the paper: with advantage normalisation, agent: each agent's "
+    "advantages get unit std of their own; team: every agent's are centred and divided by one "
+    "std (the root mean of the agents' variances), so an agent whose semivalue is small keeps "
+    "small updates (the same as agent for MAPPO's shared advantage)",
     "actor_warmup_iterations": "iterations at the start that fit only the model and critic "
     "(the actors act but are not updated)",
     "model_lr": "dynamics/reward/Q model Adam learning rate (paper: 1e-3)",

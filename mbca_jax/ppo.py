@@ -159,17 +159,29 @@ def ppo_actor_loss(
 
 
 def normalize_advantages(
-    adv: Array, axis: int | Sequence[int] | None = None, eps: float = 1e-8
+    adv: Array,
+    axis: int | Sequence[int] | None = None,
+    eps: float = 1e-8,
+    scope: str = "agent",
 ) -> Array:
-    """Per-agent normalisation of adv (..., N): zero mean, unit std of each agent column.
+    """Normalisation of adv (..., N): each agent column gets zero mean, and
+
+    - scope "agent": unit std of its own, a_i <- (a_i - mean a_i) / std a_i (the default);
+    - scope "team": one std for all columns, the root mean of the agents' variances, so the
+      team's advantages have unit variance and agent i keeps its share of the credit
+      (std a_i / std a_j is unchanged). With one advantage for all agents (MAPPO) both agree.
 
     `axis` are the batch axes reduced over; None = all axes but the last (agent) one.
     """
+    if scope not in ("agent", "team"):
+        raise ValueError(f"scope must be 'agent' or 'team', got {scope!r}")
     if axis is None:
         axis = tuple(range(adv.ndim - 1))
-    mean = jnp.mean(adv, axis=axis, keepdims=True)
-    std = jnp.std(adv, axis=axis, keepdims=True)
-    return (adv - mean) / (std + eps)
+    centred = adv - jnp.mean(adv, axis=axis, keepdims=True)
+    var = jnp.mean(jnp.square(centred), axis=axis, keepdims=True)  # (1.., N)
+    if scope == "team":
+        var = jnp.mean(var, axis=-1, keepdims=True)
+    return centred / (jnp.sqrt(var) + eps)
 
 
 def value_loss(pred: Array, target: Array) -> Array:

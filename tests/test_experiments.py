@@ -169,6 +169,35 @@ def test_run_figure_out_joins_only_a_file_of_its_own_figure_and_robot(tmp_path, 
             run_figure.load_results(path, figure, env)
 
 
+def test_run_figure_record_as_names_the_study_its_runs_join(tmp_path, monkeypatch, capsys):
+    """--record-as: the file records that figure name (a study of figure 1's methods stays out
+    of figure 1's table), a later run of the study joins it, and a run without it is told to
+    pass it. The trainer is a stand-in that writes one metrics record."""
+
+    def fake_run(cfg, out, log):
+        os.makedirs(out)
+        with open(os.path.join(out, "metrics.jsonl"), "w") as f:
+            f.write(json.dumps({"env_steps": 1024, "episode_return": float(cfg.seed)}) + "\n")
+        return {"status": "completed", "compile_s": 0.0}
+
+    monkeypatch.setattr(run_figure, "run", fake_run)
+    path = str(tmp_path / "solver_ant.json")
+    base = ["run_figure", "--env", "ant", "--methods", "MAPPO", "--scale", "cpu", "--out", path]
+    study = ["--record-as", "overall-solver-proxy", "--set", "solver_iterations=4"]
+    for extra in (["--label-suffix", " 4/4"], ["--label-suffix", " 4/4 base 2", "--set", "seed=2"]):
+        monkeypatch.setattr(sys, "argv", base + study + extra)
+        run_figure.main()
+    with open(path) as f:
+        results = json.load(f)
+    assert (results["figure"], results["env"]) == ("overall-solver-proxy", "ant")
+    assert [r["label"] for r in results["runs"]] == ["MAPPO 4/4", "MAPPO 4/4 base 2"]
+    assert [r["config"]["solver_iterations"] for r in results["runs"]] == [4, 4]
+    assert [r["metrics"][0]["episode_return"] for r in results["runs"]] == [0.0, 2.0]
+    monkeypatch.setattr(sys, "argv", base)
+    with pytest.raises(SystemExit, match="--record-as overall-solver-proxy"):
+        run_figure.main()
+
+
 def _brax_record(env, physics, seed, evals, card="test card"):
     """A brax_ppo.py record: evaluations [step, return] after each epoch (the first at 0)."""
     curve = [[1000 * i, float(v)] for i, v in enumerate(evals)]

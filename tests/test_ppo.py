@@ -179,6 +179,31 @@ def test_normalize_advantages_per_agent():
     np.testing.assert_allclose(out0.std(0), 1.0, rtol=1e-4)
 
 
+def test_normalize_advantages_team_scope_keeps_each_agents_share():
+    """scope "team": each column centred, all divided by sqrt(mean_i var_i), by brute force;
+    the ratio of two agents' stds survives, and a shared advantage (MAPPO) comes out as
+    with the per-agent scope."""
+    rng = _rng(4)
+    scale = np.array([1.0, 10.0, 0.1])
+    adv = rng.normal(size=(8, 5, 3)) * scale + np.array([3.0, -2.0, 0.0])
+    out = np.asarray(ppo.normalize_advantages(jnp.asarray(adv, jnp.float32), scope="team"))
+    centred = adv - adv.mean((0, 1))
+    want = centred / np.sqrt(np.mean([np.mean(centred[..., i] ** 2) for i in range(3)]))
+    np.testing.assert_allclose(out, want, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(out.mean((0, 1)), 0.0, atol=1e-5)
+    np.testing.assert_allclose(np.mean(out.var((0, 1))), 1.0, rtol=1e-4)
+    s_in, s_out = adv.std((0, 1)), out.std((0, 1))
+    np.testing.assert_allclose(s_out / s_out[0], s_in / s_in[0], rtol=1e-4)
+    shared = np.repeat(adv[..., :1], 3, axis=-1).astype(np.float32)
+    np.testing.assert_allclose(
+        ppo.normalize_advantages(jnp.asarray(shared), scope="team"),
+        ppo.normalize_advantages(jnp.asarray(shared), scope="agent"),
+        rtol=1e-5, atol=1e-6,
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="scope"):
+        ppo.normalize_advantages(jnp.asarray(adv), scope="seed")
+
+
 def test_value_loss():
     np.testing.assert_allclose(ppo.value_loss(jnp.array([1.0, 2.0]), jnp.array([0.0, 0.0])), 1.25)
 

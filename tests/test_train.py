@@ -717,6 +717,36 @@ def test_credit_lambda_adds_the_observed_trace_to_the_grand_coalition():
             dataclasses.replace(cfg, **bad).validate()
 
 
+def test_adv_norm_scope_team_divides_every_agents_credit_by_one_std():
+    """--adv-norm-scope team: the credit phase returns the raw semivalues (those of
+    --no-adv-norm on the same data and key), each agent's centred, divided by one std for
+    the team; the default scope gives each agent unit std. Misuse is refused."""
+    cfg = dataclasses.replace(TINY, credit="model", semivalue="loo")
+    tr = {
+        s: train.make_trainer(dataclasses.replace(cfg, adv_norm_scope=s)) for s in ("agent", "team")
+    }
+    raw_tr = train.make_trainer(dataclasses.replace(cfg, adv_norm=False))
+    ts = jax.jit(raw_tr.init)(jax.random.PRNGKey(3))
+    _, shapes = jax.eval_shape(raw_tr.phases["collect"], ts, jax.random.PRNGKey(4))
+    keys = iter(jax.random.split(jax.random.PRNGKey(7), len(shapes)))
+    batch = jax.tree.map(lambda x: jax.random.normal(next(keys), x.shape).astype(x.dtype), shapes)
+    batch = batch._replace(
+        terminated=np.zeros(batch.reward.shape, bool), truncated=np.zeros(batch.reward.shape, bool)
+    )
+    ts, d = jax.jit(raw_tr.phases["prepare"])(ts, batch)
+    key = jax.random.PRNGKey(5)
+    raw = np.asarray(jax.jit(raw_tr.phases["credit"])(ts, key, d)[0], np.float64)
+    team = np.asarray(jax.jit(tr["team"].phases["credit"])(ts, key, d)[0])
+    agent = np.asarray(jax.jit(tr["agent"].phases["credit"])(ts, key, d)[0])
+    centred = raw - raw.mean(0)
+    assert centred.std(0).max() > 1.5 * centred.std(0).min()  # agents' credits differ in scale
+    np.testing.assert_allclose(team, centred / np.sqrt(centred.var(0).mean()), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(agent, centred / centred.std(0), rtol=1e-4, atol=1e-5)
+    for bad in (dict(adv_norm_scope="seed"), dict(adv_norm_scope="team", adv_norm=False)):
+        with pytest.raises(ConfigError, match="--adv-norm-scope"):
+            dataclasses.replace(cfg, **bad).validate()
+
+
 def test_credit_termination_model_cuts_each_coalitions_bootstrap_by_its_predicted_state():
     """--credit-termination model applies Ant's health rule to s + f_s(s, ã) of every
     coalition. With the torso height far out of range in a batch (and not changing, so the
