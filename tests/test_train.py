@@ -651,6 +651,17 @@ def test_credit_horizon_changes_the_credit_not_the_data():
             dataclasses.replace(TINY, **bad).validate()
 
 
+def _random_batch(tr, ts, seed: int, live: bool = False):
+    """A random batch of collect's shapes (no physics to compile); live: no episode ends."""
+    _, shapes = jax.eval_shape(tr.phases["collect"], ts, jax.random.PRNGKey(4))
+    keys = iter(jax.random.split(jax.random.PRNGKey(seed), len(shapes)))
+    batch = jax.tree.map(lambda x: jax.random.normal(next(keys), x.shape).astype(x.dtype), shapes)
+    if live:
+        none = np.zeros(batch.reward.shape, bool)
+        batch = batch._replace(terminated=none, truncated=none)
+    return batch
+
+
 def test_credit_lambda_adds_the_observed_trace_to_the_grand_coalition():
     """--credit-lambda λ: each agent's credit gains p_(n-1) · γλ A^λ_{t+1}, the λ-trace of
     the observed TD errors after step t (cut at episode ends), checked against a loop over
@@ -660,10 +671,7 @@ def test_credit_lambda_adds_the_observed_trace_to_the_grand_coalition():
     cfg = dataclasses.replace(TINY, credit="model", credit_lambda=lam, adv_norm=False)
     tr = train.make_trainer(cfg)
     ts = jax.jit(tr.init)(jax.random.PRNGKey(3))
-    # A random batch of collect's shapes (no physics to compile), with episode ends inside it.
-    _, shapes = jax.eval_shape(tr.phases["collect"], ts, jax.random.PRNGKey(4))
-    keys = iter(jax.random.split(jax.random.PRNGKey(4), len(shapes)))
-    batch = jax.tree.map(lambda x: jax.random.normal(next(keys), x.shape).astype(x.dtype), shapes)
+    batch = _random_batch(tr, ts, 4)  # with episode ends put inside it:
     ends = np.zeros(batch.reward.shape, bool)
     ends[2, 0] = ends[5, 1] = ends[0, 3] = True
     batch = batch._replace(
@@ -727,13 +735,7 @@ def test_adv_norm_scope_team_divides_every_agents_credit_by_one_std():
     }
     raw_tr = train.make_trainer(dataclasses.replace(cfg, adv_norm=False))
     ts = jax.jit(raw_tr.init)(jax.random.PRNGKey(3))
-    _, shapes = jax.eval_shape(raw_tr.phases["collect"], ts, jax.random.PRNGKey(4))
-    keys = iter(jax.random.split(jax.random.PRNGKey(7), len(shapes)))
-    batch = jax.tree.map(lambda x: jax.random.normal(next(keys), x.shape).astype(x.dtype), shapes)
-    batch = batch._replace(
-        terminated=np.zeros(batch.reward.shape, bool), truncated=np.zeros(batch.reward.shape, bool)
-    )
-    ts, d = jax.jit(raw_tr.phases["prepare"])(ts, batch)
+    ts, d = jax.jit(raw_tr.phases["prepare"])(ts, _random_batch(raw_tr, ts, 7, live=True))
     key = jax.random.PRNGKey(5)
     raw = np.asarray(jax.jit(raw_tr.phases["credit"])(ts, key, d)[0], np.float64)
     team = np.asarray(jax.jit(tr["team"].phases["credit"])(ts, key, d)[0])
@@ -758,12 +760,7 @@ def test_credit_termination_model_cuts_each_coalitions_bootstrap_by_its_predicte
     observed = train.make_trainer(cfg)
     model = train.make_trainer(dataclasses.replace(cfg, credit_termination="model"))
     ts = jax.jit(observed.init)(jax.random.PRNGKey(3))
-    _, shapes = jax.eval_shape(observed.phases["collect"], ts, jax.random.PRNGKey(4))
-    keys = iter(jax.random.split(jax.random.PRNGKey(6), len(shapes)))
-    batch = jax.tree.map(lambda x: jax.random.normal(next(keys), x.shape).astype(x.dtype), shapes)
-    batch = batch._replace(
-        terminated=np.zeros(batch.reward.shape, bool), truncated=np.zeros(batch.reward.shape, bool)
-    )
+    batch = _random_batch(observed, ts, 6, live=True)
     gz = observed.env.layout.state_index.tolist().index(observed.env.layout.z_qpos)
     prepare = jax.jit(observed.phases["prepare"])
     credit_obs, credit_model = jax.jit(observed.phases["credit"]), jax.jit(model.phases["credit"])
