@@ -33,7 +33,10 @@ from mbca_jax.config import ConfigError, TrainConfig, semivalue_p
 
 CREDITS = ("model", "q", "shared")
 # Credit variants beyond the paper that the learning test also trains (label -> fields).
-VARIANTS = {"loo-observed-grand": dict(credit="model", semivalue="loo", credit_grand="observed")}
+VARIANTS = {
+    "loo-observed-grand": dict(credit="model", semivalue="loo", credit_grand="observed"),
+    "model-team-adv-norm": dict(credit="model", adv_norm_scope="team"),
+}
 
 # Plumbing: the smallest networks and batches the checks need; episodes of 10 steps finish.
 TINY = TrainConfig(
@@ -174,8 +177,8 @@ def test_seeds_give_distinct_results():
 # On a 2-core AMD EPYC (same packages, other float rounding), the default key only:
 #   q 0.903 and 0.439 with Q fitted like the other learned functions (normalised input and
 #   target, the critic's step count; the raw-target Q with f_s/f_r's steps rose 0.16 .. 0.29 on
-#   the Xeon, 0.272 and 0.003 here); loo-observed-grand 0.689 and 0.563; model and shared kept
-#   every seed above 0.05.
+#   the Xeon, 0.272 and 0.003 here); loo-observed-grand 0.689 and 0.563; model-team-adv-norm
+#   0.496 and 0.515; model and shared kept every seed above 0.05.
 MIN_RISE_MEAN = 0.12  # mean over the 2 seeds: ~4 sd of the no-learning pair mean above it
 MIN_RISE_EACH = 0.05  # and every seed improves by more than a fixed policy's scatter
 
