@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 
 import matplotlib
 
@@ -163,12 +164,56 @@ def reference_rows(records: list[dict]) -> list[dict]:
     return rows
 
 
+BASE_SEED = re.compile(r" base seed \d+$")
+PER_SEED = ("episode_return_per_seed", "mean_reward_per_seed")
+MEANS = ("mean_abs_action", "mean_reward", FWD)
+
+
+def pool_base_seeds(runs: list[dict]) -> list[dict]:
+    """Runs whose labels differ only by a " base seed K" suffix (the same method on other
+    seeds, `--set seed=K`) as one run of all their seeds, for one line per method in a plot.
+    Per-seed metrics are concatenated, the others averaged weighted by seeds; runs whose log
+    points differ, or that lack a field, stay apart."""
+    groups: dict[str, list[dict]] = {}
+    for run in runs:
+        groups.setdefault(BASE_SEED.sub("", run["label"]), []).append(run)
+    out = []
+    for label, group in groups.items():
+        steps = [[m["env_steps"] for m in r["metrics"]] for r in group]
+        fields = [k for k in (*PER_SEED, *MEANS) if all(logged(r["metrics"], k) for r in group)]
+        if len(group) == 1 or any(st != steps[0] for st in steps) or PER_SEED[0] not in fields:
+            out += group
+            continue
+        n = [len(r["metrics"][0][PER_SEED[0]]) for r in group]
+        metrics = []
+        for points in zip(*(r["metrics"] for r in group), strict=True):
+            m = {"env_steps": points[0]["env_steps"]}
+            for k in fields:
+                if k in PER_SEED:
+                    m[k] = [v for p in points for v in p[k]]
+                else:
+                    m[k] = float(np.average([p[k] for p in points], weights=n))
+            metrics.append(m)
+        seeds = sorted(r["config"]["seed"] for r in group)
+        out.append(
+            {**group[0], "label": f"{label} ({sum(n)} seeds, base {seeds})", "metrics": metrics}
+        )
+    return out
+
+
 def plot(result: dict, path: str, reference: list[dict] | None = None) -> None:
     figure = result["figure"]
-    has_fwd = any(logged(r["metrics"], FWD) for r in result["runs"])
+    runs = pool_base_seeds(result["runs"])
+    has_fwd = any(logged(r["metrics"], FWD) for r in runs)
     ncols = (4 if has_fwd else 3) if figure.startswith("overall") else 1
-    fig, axes = plt.subplots(1, ncols, figsize=(6 * ncols, 4), squeeze=False)
-    for run in result["runs"]:
+    # Many lines: the legend goes below the panels, in columns, and the figure grows for it.
+    below = len(runs) > 6
+    legend_rows = -(-len(runs) // min(ncols, 3)) if below else 0
+    fig, axes = plt.subplots(1, ncols, figsize=(6 * ncols, 4 + 0.22 * legend_rows), squeeze=False)
+    if len(runs) > 10:  # more lines than the default colour cycle has colours
+        for ax in axes[0]:
+            ax.set_prop_cycle(color=plt.cm.tab20(np.arange(20)))
+    for run in runs:
         steps, vals = seed_curves(run["metrics"])
         vals = smooth_ffill(vals)
         mu, sd = np.nanmean(vals, axis=1), np.nanstd(vals, axis=1)
@@ -188,7 +233,7 @@ def plot(result: dict, path: str, reference: list[dict] | None = None) -> None:
                 r = [m["mean_reward"] for m in run["metrics"]]
                 axes[0, 1].plot(steps, r, color=line.get_color(), label=run["label"])
             a = [m["mean_abs_action"] for m in run["metrics"]]
-            axes[0, 2].plot(steps, a, label=run["label"])
+            axes[0, 2].plot(steps, a, color=line.get_color(), label=run["label"])
             if ncols == 4 and logged(run["metrics"], FWD):
                 fwd = [m[FWD] for m in run["metrics"]]
                 axes[0, 3].plot(steps, fwd, color=line.get_color(), label=run["label"])
@@ -200,7 +245,11 @@ def plot(result: dict, path: str, reference: list[dict] | None = None) -> None:
             rsteps, rmu, yerr=rsd, fmt="o--", color="k", capsize=3, label=f"{REFERENCE}, eval"
         )
     axes[0, 0].set(xlabel="env steps", ylabel="episode return", title=f"{result['env']}: {figure}")
-    axes[0, 0].legend(fontsize=8)
+    if below:
+        handles, labels = axes[0, 0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="lower center", ncol=min(ncols, 3), fontsize=8)
+    else:
+        axes[0, 0].legend(fontsize=8)
     if ncols >= 3:
         axes[0, 1].set(xlabel="env steps", ylabel="mean reward per step", title="reward")
         axes[0, 2].set(xlabel="env steps", ylabel="mean |action|", title="average actions")
@@ -210,7 +259,9 @@ def plot(result: dict, path: str, reference: list[dict] | None = None) -> None:
         )
     cards = sorted({run_card(r, result) for r in result["runs"]})
     fig.suptitle(f"mean ± std over seeds, {' + '.join(cards)}", fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(
+        rect=(0, (0.22 * legend_rows + 0.3) / fig.get_figheight() if below else 0, 1, 1)
+    )
     fig.savefig(path, dpi=110)
     plt.close(fig)
 

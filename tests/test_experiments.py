@@ -114,6 +114,33 @@ run_figure = importlib.util.module_from_spec(_rf_spec)
 _rf_spec.loader.exec_module(run_figure)
 
 
+def test_plot_pools_the_base_seeds_of_one_method(tmp_path):
+    """Runs that differ only by " base seed K" become one line of all their seeds (per-seed
+    metrics joined, the others averaged by seeds); other methods and runs logged at other
+    steps stay apart; the plot of many lines is written."""
+    a0 = _run("MB mb32", "model", [[1.0, 2.0], [3.0, 4.0]], reward_per_seed=True)
+    a2 = _run("MB mb32 base seed 2", "model", [[5.0, 6.0], [7.0, None]], reward_per_seed=True)
+    a2["metrics"][1]["mean_abs_action"] = 0.9
+    a0["config"]["seed"], a2["config"]["seed"] = 0, 2
+    other = _run("MAPPO mb32 base seed 2", "shared", [[0.0, 0.0], [1.0, 1.0]])
+    longer = _run("MAPPO mb32", "shared", [[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]])
+    pooled = plot_figures.pool_base_seeds([a0, a2, other, longer])
+    assert [r["label"] for r in pooled] == [
+        "MB mb32 (4 seeds, base [0, 2])", "MAPPO mb32 base seed 2", "MAPPO mb32",
+    ]  # fmt: skip
+    got = pooled[0]["metrics"]
+    assert [m["episode_return_per_seed"] for m in got] == [
+        [1.0, 2.0, 5.0, 6.0],
+        [3.0, 4.0, 7.0, None],
+    ]
+    assert got[1]["mean_reward_per_seed"] == [0.05, 0.15, 0.05, 0.15]
+    assert got[1]["mean_abs_action"] == pytest.approx(0.7)  # (0.5 * 2 + 0.9 * 2) / 4
+    runs = [_run(f"M{i}", "shared", [[1.0, 2.0], [3.0, 4.0]], True) for i in range(12)]
+    result = {"figure": "overall-study", "env": "ant", "card": "cpu", "runs": runs}
+    plot_figures.plot(result, str(tmp_path / "many.png"))
+    assert Image.open(tmp_path / "many.png").size[1] > 440  # grown for the legend below
+
+
 def test_run_figure_set_overrides_the_method_and_scales_differ():
     """--set wins over a method's own fields (a semivalue variant of MB-Shapley), says which it
     changed, and rejects unknown fields; the scale presets are the sizes the docstring states."""
