@@ -19,7 +19,6 @@ import argparse
 import datetime
 import itertools
 import os
-import platform
 import statistics
 import sys
 import time
@@ -32,6 +31,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from records import load, save  # noqa: E402
 
 from mbca_jax import semivalues as sv  # noqa: E402
+from mbca_jax.hardware import card_name, cpu_model  # noqa: E402
 
 STATE_DIM = {6: 17, 8: 27}
 GAMMA = 0.99
@@ -102,19 +102,10 @@ def matmul_tflops(size: int, repeats: int) -> float:
 
 
 def device_name() -> str:
-    dev = jax.devices()[0]
-    if dev.platform != "cpu":
-        return dev.device_kind
-    model = platform.processor() or "cpu"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    model = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f"{model} ({os.cpu_count()} cores)"
+    """The accelerator's name, or the CPU's model and core count."""
+    if jax.devices()[0].platform != "cpu":
+        return card_name()
+    return f"{cpu_model()} ({os.cpu_count()} cores)"
 
 
 def main() -> None:

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import platform
 import time
 from typing import Any
 
@@ -30,24 +29,11 @@ import jax.numpy as jnp
 from mbca_jax.cache import enable_compile_cache
 from mbca_jax.config import TrainConfig
 from mbca_jax.envs import DEFAULT_PARTITION
+from mbca_jax.hardware import card_name  # noqa: F401  (the benchmarks' card, re-exported)
 from mbca_jax.train import make_trainer
 
 METHODS = ("shared", "model-1", "model-3", "model-5", "model-0", "q-1")
 MODEL_MINIBATCH_SIZE = 8192  # figure 1's (experiments/gpu_overall.sh)
-
-
-def card_name() -> str:
-    """The accelerator's name (`device_kind`, e.g. "NVIDIA H200"), or "cpu: <processor>"."""
-    dev = jax.devices()[0]
-    if dev.platform != "cpu":
-        return dev.device_kind
-    name = platform.processor() or dev.device_kind
-    try:
-        with open("/proc/cpuinfo") as f:
-            name = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"cpu: {name}"
 
 
 def use_compile_cache(path: str) -> None:

@@ -34,6 +34,7 @@ import time
 import jax
 
 from mbca_jax.config import ConfigError, TrainConfig
+from mbca_jax.hardware import card_name
 from mbca_jax.train import run
 
 METHODS = {
@@ -211,7 +212,7 @@ def main() -> None:
         methods = {k: methods[k] for k in chosen}
     methods = {label + args.label_suffix: fields for label, fields in methods.items()}
     results = load_results(args.out, record_as, args.env)
-    card = jax.devices()[0].device_kind
+    card = card_name()
     results.update(figure=record_as, env=args.env, card=card)
     for label, (cfg, overridden) in method_configs(base, methods, extra).items():
         if overridden:

@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from mbca_jax import hardware
+
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _spec = importlib.util.spec_from_file_location(
     "plot_figures", os.path.join(_ROOT, "experiments", "plot_figures.py")
@@ -217,6 +219,8 @@ def test_run_figure_record_as_names_the_study_its_runs_join(tmp_path, monkeypatc
     with open(path) as f:
         results = json.load(f)
     assert (results["figure"], results["env"]) == ("overall-solver-proxy", "ant")
+    cards = {r["card"] for r in results["runs"]}
+    assert cards == {results["card"]} == {f"cpu: {hardware.cpu_model()}"}  # JAX on the CPU here
     assert [r["label"] for r in results["runs"]] == ["MAPPO 4/4", "MAPPO 4/4 base 2"]
     assert [r["config"]["solver_iterations"] for r in results["runs"]] == [4, 4]
     assert [r["metrics"][0]["episode_return"] for r in results["runs"]] == [0.0, 2.0]
@@ -290,3 +294,22 @@ def test_brax_reference_rows_and_panel(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(sys, "argv", ["plot_figures", str(fig), "--reference", str(fig)])
     with pytest.raises(SystemExit):
         plot_figures.main()
+
+
+def test_cpu_model_reads_proc_cpuinfo_or_falls_back(monkeypatch, tmp_path):
+    """The CPU's model line of /proc/cpuinfo; without one, platform.processor(), else
+    "unknown"."""
+    import builtins
+
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nmodel name\t: Test CPU 9000\nflags\t: avx\n")
+    real_open = builtins.open
+
+    def fake_open(path, *a, **k):
+        return real_open(info if path == "/proc/cpuinfo" else path, *a, **k)
+
+    monkeypatch.setattr(builtins, "open", fake_open)
+    assert hardware.cpu_model() == "Test CPU 9000"
+    info.write_text("processor\t: 0\n")
+    monkeypatch.setattr(hardware.platform, "processor", lambda: "")
+    assert hardware.cpu_model() == "unknown"
