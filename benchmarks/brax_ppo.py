@@ -310,7 +310,8 @@ def run(
 def meta() -> dict[str, Any]:
     """Card, versions and date of this run."""
     import brax
-    from trainer_throughput import card_name
+
+    from mbca_jax.hardware import card_name
 
     return {
         "card": card_name(),

@@ -61,6 +61,7 @@ from records import load, save  # noqa: E402
 
 from mbca_jax.config import TrainConfig  # noqa: E402
 from mbca_jax.envs import DEFAULT_PARTITION, SOLVER_DEFAULTS  # noqa: E402
+from mbca_jax.hardware import card_name  # noqa: E402
 
 SETTINGS = ("seeds", "model_minibatch_size", "ppo_minibatches")  # a trainer record's (raw: None)
 KEY = ("card", "run", "env", "partition", "n_envs", "method", *SETTINGS)
@@ -370,7 +371,7 @@ def main() -> None:
         return
     out = args.out or default_out()
     tt.use_compile_cache(args.cache_dir or tempfile.mkdtemp(prefix="mbca_cc_"))
-    card = tt.card_name()
+    card = card_name()
     run = f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {platform.node()}"  # ratios stay within it
     print(f"{card}, jax {jax.__version__}, run {run}; writing {out}", flush=True)
     records = load(out)

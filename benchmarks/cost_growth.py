@@ -32,6 +32,8 @@ sys.path.insert(0, os.path.dirname(HERE))
 import compare  # noqa: E402
 import trainer_throughput as tt  # noqa: E402
 
+from mbca_jax.hardware import card_name  # noqa: E402
+
 PARTITIONS = ("2x4", "4x2", "8x1")
 METHODS = ("shared", "model-1", "model-3", "model-5", "model-0")
 MATCH = ("card", "env", "partition", "n_envs", "method", "rollout_length")
@@ -159,7 +161,7 @@ def main() -> None:
     old = compare.load(args.reuse) if args.reuse else []
     records = compare.load(args.out)
     deadline = compare.Deadline(args.deadline_s)
-    card = tt.card_name()
+    card = card_name()
     print(f"{card}, jax {jax.__version__}; {args.env}, {args.n_envs} envs", flush=True)
     for part in args.partitions.split(","):
         for method in args.methods.split(","):

@@ -103,9 +103,9 @@ def matmul_tflops(size: int, repeats: int) -> float:
 
 def device_name() -> str:
     """The accelerator's name, or the CPU's model and core count."""
-    if jax.devices()[0].platform != "cpu":
-        return card_name()
-    return f"{cpu_model()} ({os.cpu_count()} cores)"
+    if jax.devices()[0].platform == "cpu":
+        return f"{cpu_model()} ({os.cpu_count()} cores)"
+    return card_name()
 
 
 def main() -> None:

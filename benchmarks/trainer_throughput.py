@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from mbca_jax.cache import enable_compile_cache
 from mbca_jax.config import TrainConfig
 from mbca_jax.envs import DEFAULT_PARTITION
-from mbca_jax.hardware import card_name  # noqa: F401  (the benchmarks' card, re-exported)
+from mbca_jax.hardware import card_name
 from mbca_jax.train import make_trainer
 
 METHODS = ("shared", "model-1", "model-3", "model-5", "model-0", "q-1")

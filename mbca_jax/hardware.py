@@ -9,11 +9,11 @@ import jax
 __all__ = ["card_name", "cpu_model"]
 
 
-def cpu_model() -> str:
-    """The CPU's model name from /proc/cpuinfo (e.g. "AMD EPYC"), else `platform.processor()`,
+def cpu_model(cpuinfo: str = "/proc/cpuinfo") -> str:
+    """The CPU's model name from `cpuinfo` (e.g. "AMD EPYC"), else `platform.processor()`,
     else "unknown"."""
     try:
-        with open("/proc/cpuinfo") as f:
+        with open(cpuinfo) as f:
             for line in f:
                 if line.startswith("model name"):
                     return line.split(":", 1)[1].strip()

@@ -299,17 +299,10 @@ def test_brax_reference_rows_and_panel(tmp_path, monkeypatch, capsys):
 def test_cpu_model_reads_proc_cpuinfo_or_falls_back(monkeypatch, tmp_path):
     """The CPU's model line of /proc/cpuinfo; without one, platform.processor(), else
     "unknown"."""
-    import builtins
-
     info = tmp_path / "cpuinfo"
     info.write_text("processor\t: 0\nmodel name\t: Test CPU 9000\nflags\t: avx\n")
-    real_open = builtins.open
-
-    def fake_open(path, *a, **k):
-        return real_open(info if path == "/proc/cpuinfo" else path, *a, **k)
-
-    monkeypatch.setattr(builtins, "open", fake_open)
-    assert hardware.cpu_model() == "Test CPU 9000"
+    assert hardware.cpu_model(str(info)) == "Test CPU 9000"
     info.write_text("processor\t: 0\n")
     monkeypatch.setattr(hardware.platform, "processor", lambda: "")
-    assert hardware.cpu_model() == "unknown"
+    assert hardware.cpu_model(str(info)) == "unknown"
+    assert hardware.cpu_model(str(tmp_path / "missing")) == "unknown"
