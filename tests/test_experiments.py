@@ -306,3 +306,88 @@ def test_cpu_model_reads_proc_cpuinfo_or_falls_back(monkeypatch, tmp_path):
     monkeypatch.setattr(hardware.platform, "processor", lambda: "")
     assert hardware.cpu_model(str(info)) == "unknown"
     assert hardware.cpu_model(str(tmp_path / "missing")) == "unknown"
+
+
+_spec_st = importlib.util.spec_from_file_location(
+    "study_table", os.path.join(_ROOT, "experiments", "study_table.py")
+)
+study_table = importlib.util.module_from_spec(_spec_st)
+_spec_st.loader.exec_module(study_table)
+
+
+def test_mann_whitney_greater_against_every_permutation():
+    """The exact one-sided p equals the share of all relabellings of the pooled values whose U
+    is at least the observed one (ties count half), counted over permutations."""
+    import itertools
+
+    def by_permutations(x, y):
+        pooled = list(x) + list(y)
+
+        def u(a, b):
+            return sum((p > q) + 0.5 * (p == q) for p in a for q in b)
+
+        obs = u(x, y)
+        perms = list(itertools.permutations(pooled))
+        return sum(u(p[: len(x)], p[len(x) :]) >= obs - 1e-9 for p in perms) / len(perms)
+
+    mw = study_table.mann_whitney_greater
+    for x, y in [([3.0, 5.0, 1.0], [2.0, 4.0]), ([1.0, 1.0, 2.0], [1.0, 0.5]), ([0.0], [1.0, 2.0])]:
+        assert mw(x, y) == pytest.approx(by_permutations(x, y))
+    assert mw([9, 8, 7, 6], [1, 2, 3, 4, 5, 0]) == pytest.approx(1 / 210)  # every seed above
+    assert mw([0, 1], [2, 3]) == 1.0
+    assert mw([1.0, 1.0], [1.0, 1.0]) == 1.0
+
+
+def test_study_table_pools_base_seeds_and_pairs_each_method_with_its_mappo(tmp_path, capsys):
+    """Rows pool a method's base seeds; each MB row is tested against the MAPPO of the same
+    settings on the base seeds both have; a credit field (credit_lambda) does not split
+    settings, a physics one (solver_iterations) does; runs below the scale are left out; a run
+    recorded twice counts once; the CLI prints one table per robot and names a missing file."""
+
+    def run(label, credit, seed, finals, **cfg):
+        r = _run(label, credit, [finals] * 10)
+        for i, m in enumerate(r["metrics"]):
+            m["env_steps"] = 10_240 * (i + 1)  # 102,400 at the end: the cpu scale
+        r["config"].update(num_envs=16, rollout_length=64, num_minibatches=4, seed=seed, **cfg)
+        return r
+
+    s4 = {"solver_iterations": 4}
+    runs = [
+        run("MAPPO", "shared", 0, [10.0, 11.0]),
+        run("MAPPO base seed 2", "shared", 2, [12.0, 13.0]),
+        run("MB", "model", 0, [20.0, 21.0], credit_lambda=0.95),
+        run("MAPPO s4", "shared", 0, [30.0, 31.0], **s4),
+        run("MB s4", "model", 0, [1.0, 2.0], **s4),
+        run("MB s4 base seed 4", "model", 4, [3.0, 4.0], **s4),  # no MAPPO on base seed 4
+    ]
+    short = run("MB short", "model", 0, [5.0, 5.0])
+    short["metrics"] = short["metrics"][:5]
+    paths = []
+    for name, rs in [("a.json", runs), ("b.json", [runs[2], short])]:  # runs[2] twice
+        paths.append(str(tmp_path / name))
+        with open(paths[-1], "w") as f:
+            json.dump({"figure": "overall", "env": "ant", "card": "cpu", "runs": rs}, f)
+    rows = {r["method"]: r for r in study_table.load_rows(paths, "cpu")}
+    assert sorted(rows) == ["MAPPO", "MAPPO s4", "MB", "MB s4"]
+    assert rows["MAPPO"]["final"] == [10.0, 11.0, 12.0, 13.0]
+    assert rows["MB"]["mappo"] == "MAPPO" and rows["MB"]["n"] == (2, 2)  # base seed 0 only
+    assert rows["MB"]["p_final"] == pytest.approx(1 / 6) and rows["MB"]["mappo_final"] == 10.5
+    assert rows["MB s4"]["final"] == [1.0, 2.0, 3.0, 4.0]
+    assert rows["MB s4"]["mappo"] == "MAPPO s4" and rows["MB s4"]["p_final"] == 1.0
+    assert rows["MAPPO"]["p_final"] is None
+    assert study_table.differs(rows["MB s4"], "cpu") == "solver_iterations=4"
+    assert study_table.differs(rows["MB"], "cpu") == ""
+
+    argv = sys.argv
+    try:
+        sys.argv = ["study_table.py", *paths, "--scale", "cpu", "--out", str(tmp_path / "t.json")]
+        study_table.main()
+        out = capsys.readouterr().out
+        assert "| ant, cpu scale |" in out and "| MB s4 | solver_iterations=4 |" in out
+        assert len(json.load(open(tmp_path / "t.json"))) == 4
+        sys.argv = ["study_table.py", str(tmp_path / "none.json")]
+        with pytest.raises(SystemExit):
+            study_table.main()
+        assert "no such file" in capsys.readouterr().err
+    finally:
+        sys.argv = argv

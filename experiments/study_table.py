@@ -1,0 +1,249 @@
+"""Every run of a scale in one table per robot, each method against MAPPO on the same settings.
+
+    python experiments/study_table.py experiments/results/*.json --scale paper
+    python experiments/study_table.py experiments/results/solver_*_cpu.json --scale proxy \
+        --out experiments/results/study_proxy.json
+
+A row is one method: the runs (of any input file) with the same label up to a " base seed K"
+suffix, robot and settings, their seeds pooled. Settings are every TrainConfig field that is
+not the credit's (`CREDIT_FIELDS`) or bookkeeping (`IGNORED_FIELDS`); the column "settings"
+lists those that differ from TrainConfig's defaults. Its MAPPO is the run of `credit=shared`
+with the same robot and settings, restricted to the base seeds the row has (so both sides ran
+on the same seeds); p is the exact one-sided Mann–Whitney probability that MAPPO's seeds rank
+at least as low as they do if the row's method were no better (small p: the row is higher).
+Final return and AUC are plot_figures.py's (mean of the last 10 % of log points; mean over all).
+A run recorded twice (the same robot and per-seed returns, in two files or under two labels)
+counts once, under the label met first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import json
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from plot_figures import BASE_SEED, run_card, seed_curves, smooth_ffill  # noqa: E402
+
+from mbca_jax.config import TrainConfig  # noqa: E402
+
+# What makes a credit method; a MAPPO run differs from the row's method only in these.
+CREDIT_FIELDS = frozenset(
+    {
+        "credit", "semivalue", "samples", "credit_chunk", "default_action", "credit_horizon",
+        "credit_lambda", "credit_trace", "credit_termination", "credit_grand", "adv_norm_scope",
+        "model_lr", "model_epochs", "model_minibatch_size", "dynamics_hidden", "reward_hidden",
+        "q_hidden",
+    }
+)  # fmt: skip
+# Not settings of the learning problem: the base seed, logging, checkpoints, the step cap
+# (runs stop at their rollout multiple), the seed count.
+IGNORED_FIELDS = frozenset(
+    {"seed", "seeds", "out", "checkpoint_every", "keep_checkpoints", "iterations_per_chunk"}
+)
+# Each scale's batch (`run_figure.py --scale`) and smallest env steps per seed of its runs.
+SCALES = {
+    "paper": ({"num_envs": 4096, "rollout_length": 16, "num_minibatches": 32}, 10_000_000),
+    "proxy": ({"num_envs": 256, "rollout_length": 16, "num_minibatches": 32}, 500_000),
+    "cpu": ({"num_envs": 16, "rollout_length": 64, "num_minibatches": 4}, 100_000),
+}
+DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+
+
+def _hashable(v: object) -> object:
+    return tuple(_hashable(x) for x in v) if isinstance(v, (list, tuple)) else v
+
+
+def settings(config: dict) -> tuple[tuple[str, object], ...]:
+    """The run's learning settings (defaults filled in for fields newer than the run; an
+    automatic PPO minibatch count, 0, as the count it makes at the run's batch)."""
+    full = {**DEFAULTS, **config}
+    if not full["num_minibatches"]:
+        batch = dataclasses.replace(
+            TrainConfig(), num_envs=full["num_envs"], rollout_length=full["rollout_length"]
+        )
+        full["num_minibatches"] = batch.ppo_minibatches
+    return tuple(
+        (k, _hashable(full[k]))
+        for k in sorted(DEFAULTS)
+        if k not in CREDIT_FIELDS and k not in IGNORED_FIELDS
+    )
+
+
+def mann_whitney_greater(x: list[float], y: list[float]) -> float:
+    """Exact one-sided p = P(U >= U_obs) of the Mann–Whitney U of x over y under the null of
+    exchangeability (every split of the pooled values equally likely; ties count half)."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if len(x) == 0 or len(y) == 0:
+        return float("nan")
+    pooled = np.concatenate([x, y])
+
+    def u(idx: tuple[int, ...]) -> float:
+        a = pooled[list(idx)]
+        b = np.delete(pooled, list(idx))
+        return float((a[:, None] > b[None]).sum() + 0.5 * (a[:, None] == b[None]).sum())
+
+    observed = u(tuple(range(len(x))))
+    splits = list(itertools.combinations(range(len(pooled)), len(x)))
+    return sum(u(s) >= observed - 1e-9 for s in splits) / len(splits)
+
+
+def run_scores(run: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Per-seed final return (mean of the last 10 % of log points) and AUC, (S,) each."""
+    steps, vals = seed_curves(run["metrics"])
+    vals = smooth_ffill(vals)
+    tail = max(1, len(steps) // 10)
+    return np.nanmean(vals[-tail:], axis=0), np.nanmean(vals, axis=0)
+
+
+def load_rows(paths: list[str], scale: str) -> list[dict]:
+    """One row per method and settings, base seeds pooled, of the runs at `scale`."""
+    batch, min_steps = SCALES[scale]
+    groups: dict[tuple, dict] = {}
+    seen: set[tuple] = set()
+    for path in paths:
+        with open(path) as f:
+            result = json.load(f)
+        if not isinstance(result, dict) or "runs" not in result:
+            continue  # a Brax reference list, or another kind of file
+        for run in result["runs"]:
+            if "config" not in run or "label" not in run:
+                continue  # not a trainer run (credit_fidelity.py's records)
+            cfg = {**DEFAULTS, **run["config"]}
+            if run.get("status", "completed") != "completed" or not run.get("metrics"):
+                continue
+            if cfg["num_envs"] != batch["num_envs"] or run["metrics"][-1]["env_steps"] < min_steps:
+                continue
+            final, auc = run_scores(run)
+            label = BASE_SEED.sub("", run["label"])
+            once = (result["env"], tuple(np.round(final, 6)), tuple(np.round(auc, 6)))
+            if once in seen:
+                continue
+            seen.add(once)
+            key = (result["env"], label, settings(cfg))
+            row = groups.setdefault(
+                key,
+                {
+                    "env": result["env"],
+                    "method": label,
+                    "credit": cfg["credit"],
+                    "settings": key[2],
+                    "cards": [],
+                    "files": [],
+                    "by_base_seed": {},
+                },
+            )
+            card = run_card(run, result)
+            if card not in row["cards"]:
+                row["cards"].append(card)
+            if os.path.basename(path) not in row["files"]:
+                row["files"].append(os.path.basename(path))
+            base = row["by_base_seed"].setdefault(cfg["seed"], {"final": [], "auc": []})
+            base["final"] += final.tolist()
+            base["auc"] += auc.tolist()
+    rows = list(groups.values())
+    for row in rows:
+        row["final"] = [
+            v for b in sorted(row["by_base_seed"]) for v in row["by_base_seed"][b]["final"]
+        ]
+        row["auc"] = [v for b in sorted(row["by_base_seed"]) for v in row["by_base_seed"][b]["auc"]]
+    for row in rows:
+        row.update(against_mappo(row, rows))
+    return rows
+
+
+def against_mappo(row: dict, rows: list[dict]) -> dict:
+    """MAPPO's seeds on the row's robot, settings and base seeds, and the two p values."""
+    if row["credit"] == "shared":
+        return {"mappo": None, "p_final": None, "p_auc": None}
+    for other in rows:
+        if other["credit"] != "shared" or other["env"] != row["env"]:
+            continue
+        if other["settings"] != row["settings"]:
+            continue
+        bases = [b for b in sorted(row["by_base_seed"]) if b in other["by_base_seed"]]
+        if not bases:
+            continue
+        mine = {k: [v for b in bases for v in row["by_base_seed"][b][k]] for k in ("final", "auc")}
+        theirs = {
+            k: [v for b in bases for v in other["by_base_seed"][b][k]] for k in ("final", "auc")
+        }
+        return {
+            "mappo": other["method"],
+            "mappo_final": float(np.mean(theirs["final"])),
+            "n": (len(mine["final"]), len(theirs["final"])),
+            "p_final": mann_whitney_greater(mine["final"], theirs["final"]),
+            "p_auc": mann_whitney_greater(mine["auc"], theirs["auc"]),
+        }
+    return {"mappo": None, "p_final": None, "p_auc": None}
+
+
+def differs(row: dict, scale: str) -> str:
+    """The row's settings that are neither the scale's batch nor TrainConfig's defaults."""
+    batch = SCALES[scale][0]
+    out = []
+    for k, v in row["settings"]:
+        if k in ("env", "total_steps") or v == batch.get(k, _hashable(DEFAULTS[k])):
+            continue
+        out.append(f"{k}={list(v) if isinstance(v, tuple) else v}")
+    return " ".join(out)
+
+
+def table(rows: list[dict], env: str, scale: str) -> str:
+    """One robot's rows as markdown, each settings block with its MAPPO first."""
+    head = (
+        f"| {env}, {scale} scale | settings | card | seeds | final return | per seed | AUC "
+        "| MAPPO's final on its seeds | p (final / AUC) |\n|---|---|---|---|---|---|---|---|---|\n"
+    )
+    lines = []
+    for r in sorted(
+        (r for r in rows if r["env"] == env),
+        key=lambda r: (differs(r, scale), r["credit"] != "shared", r["method"]),
+    ):
+        vs, p = "", ""
+        if r["p_final"] is not None:
+            vs = f"{r['mappo_final']:.1f} ({r['n'][1]} seeds)"
+            p = f"{r['p_final']:.3f} / {r['p_auc']:.3f}"
+        lines.append(
+            f"| {r['method']} | {differs(r, scale)} | {', '.join(r['cards'])} | {len(r['final'])} "
+            f"| {np.mean(r['final']):.1f} ± {np.std(r['final']):.1f} "
+            f"| {', '.join(f'{v:.0f}' for v in r['final'])} | {np.mean(r['auc']):.1f} | {vs} | {p} |"
+        )
+    return head + "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("paths", nargs="+", help="run_figure.py result files")
+    ap.add_argument("--scale", choices=sorted(SCALES), default="paper")
+    ap.add_argument("--out", help="write the rows as JSON here")
+    args = ap.parse_args()
+    missing = [p for p in args.paths if not os.path.isfile(p)]
+    if missing:
+        ap.error(f"no such file: {', '.join(missing)}")
+    rows = load_rows(args.paths, args.scale)
+    if not rows:
+        ap.error(f"no completed {args.scale}-scale runs in {', '.join(args.paths)}")
+    for env in sorted({r["env"] for r in rows}):
+        print(table(rows, env, args.scale))
+    if args.out:
+        keep = ("env", "method", "credit", "cards", "files", "final", "auc", "mappo")
+        keep += ("mappo_final", "p_final", "p_auc")
+        with open(args.out, "w") as f:
+            json.dump(
+                [{**{k: r.get(k) for k in keep}, "settings": differs(r, args.scale)} for r in rows],
+                f,
+                indent=1,
+            )
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
