@@ -12,7 +12,8 @@ with the same robot and settings, restricted to the base seeds the row has (so b
 on the same seeds); p is the exact one-sided Mann–Whitney probability that MAPPO's seeds rank
 at least as low as they do if the row's method were no better (small p: the row is higher).
 Final return and AUC are plot_figures.py's (mean of the last 10 % of log points; mean over all).
-A run recorded twice (the same robot and per-seed returns, in two files or under two labels)
+A run counts once it logged its scale's steps, whatever its status (one stopped after its
+last log point has all its data). A run recorded twice (the same robot and per-seed returns, in two files or under two labels)
 counts once, under the label met first.
 """
 
@@ -115,7 +116,7 @@ def load_rows(paths: list[str], scale: str) -> list[dict]:
             if "config" not in run or "label" not in run:
                 continue  # not a trainer run (credit_fidelity.py's records)
             cfg = {**DEFAULTS, **run["config"]}
-            if run.get("status", "completed") != "completed" or not run.get("metrics"):
+            if not run.get("metrics"):
                 continue
             if cfg["num_envs"] != batch["num_envs"] or run["metrics"][-1]["env_steps"] < min_steps:
                 continue
