@@ -15,6 +15,8 @@ import chex
 import jax
 import jax.numpy as jnp
 
+from mbca_jax.config import ADV_NORM_SCOPES
+
 Array = jax.Array
 PyTree = Any
 
@@ -173,8 +175,8 @@ def normalize_advantages(
 
     `axis` are the batch axes reduced over; None = all axes but the last (agent) one.
     """
-    if scope not in ("agent", "team"):
-        raise ValueError(f"scope must be 'agent' or 'team', got {scope!r}")
+    if scope not in ADV_NORM_SCOPES:
+        raise ValueError(f"scope must be one of {ADV_NORM_SCOPES}, got {scope!r}")
     if axis is None:
         axis = tuple(range(adv.ndim - 1))
     centred = adv - jnp.mean(adv, axis=axis, keepdims=True)
