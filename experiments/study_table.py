@@ -7,14 +7,15 @@
 A row is one method: the runs (of any input file) with the same label up to a " base seed K"
 suffix, robot and settings, their seeds pooled. Settings are every TrainConfig field that is
 not the credit's (`CREDIT_FIELDS`) or bookkeeping (`IGNORED_FIELDS`); the column "settings"
-lists those that differ from TrainConfig's defaults. Its MAPPO is the run of `credit=shared`
-with the same robot and settings, restricted to the base seeds the row has (so both sides ran
-on the same seeds); p is the exact one-sided Mann–Whitney probability that MAPPO's seeds rank
-at least as low as they do if the row's method were no better (small p: the row is higher).
+lists those that differ from both the scale's batch and TrainConfig's defaults. Its MAPPO is
+the run of `credit=shared` with the same robot and settings, restricted to the base seeds the
+row has (so both sides ran on the same seeds); p is the one-sided Mann–Whitney probability that
+MAPPO's seeds rank at least as low as they do if the row's method were no better (small p: the
+row is higher), exact up to 100,000 splits of the pooled seeds, else from that many random ones.
 Final return and AUC are plot_figures.py's (mean of the last 10 % of log points; mean over all).
-A run counts once it logged its scale's steps, whatever its status (one stopped after its
-last log point has all its data). A run recorded twice (the same robot and per-seed returns, in two files or under two labels)
-counts once, under the label met first.
+A run counts once it logged its scale's steps, whatever its status (one stopped after its last
+log point has all its data). A run recorded twice (the same robot and per-seed returns, in two
+files or under two labels) counts once, under the label met first.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import argparse
 import dataclasses
 import itertools
 import json
+import math
 import os
 import sys
 
@@ -76,9 +78,10 @@ def settings(config: dict) -> tuple[tuple[str, object], ...]:
     )
 
 
-def mann_whitney_greater(x: list[float], y: list[float]) -> float:
-    """Exact one-sided p = P(U >= U_obs) of the Mann–Whitney U of x over y under the null of
-    exchangeability (every split of the pooled values equally likely; ties count half)."""
+def mann_whitney_greater(x: list[float], y: list[float], max_splits: int = 100_000) -> float:
+    """One-sided p = P(U >= U_obs) of the Mann–Whitney U of x over y under the null of
+    exchangeability (every split of the pooled values equally likely; ties count half): exact
+    over all splits when there are at most `max_splits`, else over that many random ones."""
     x, y = np.asarray(x, float), np.asarray(y, float)
     if len(x) == 0 or len(y) == 0:
         return float("nan")
@@ -90,8 +93,13 @@ def mann_whitney_greater(x: list[float], y: list[float]) -> float:
         return float((a[:, None] > b[None]).sum() + 0.5 * (a[:, None] == b[None]).sum())
 
     observed = u(tuple(range(len(x))))
-    splits = list(itertools.combinations(range(len(pooled)), len(x)))
-    return sum(u(s) >= observed - 1e-9 for s in splits) / len(splits)
+    if math.comb(len(pooled), len(x)) <= max_splits:
+        splits = itertools.combinations(range(len(pooled)), len(x))
+    else:
+        rng = np.random.default_rng(0)
+        splits = (tuple(rng.permutation(len(pooled))[: len(x)]) for _ in range(max_splits))
+    hits = [u(s) >= observed - 1e-9 for s in splits]
+    return sum(hits) / len(hits)
 
 
 def run_scores(run: dict) -> tuple[np.ndarray, np.ndarray]:

@@ -336,6 +336,8 @@ def test_mann_whitney_greater_against_every_permutation():
     assert mw([9, 8, 7, 6], [1, 2, 3, 4, 5, 0]) == pytest.approx(1 / 210)  # every seed above
     assert mw([0, 1], [2, 3]) == 1.0
     assert mw([1.0, 1.0], [1.0, 1.0]) == 1.0
+    x, y = [3.0, 5.0, 1.0, 4.5, 7.0], [2.0, 4.0, 0.5, 6.0, 2.5]  # 252 splits
+    assert abs(mw(x, y, max_splits=200) - mw(x, y)) < 0.1  # 200 random splits: near exact
 
 
 def test_study_table_pools_base_seeds_and_pairs_each_method_with_its_mappo(tmp_path, capsys):
