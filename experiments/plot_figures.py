@@ -59,12 +59,23 @@ def run_card(run: dict, result: dict) -> str:
     return run.get("card", result.get("card", ""))
 
 
-def summarise(run: dict, figure: str, env: str, card: str) -> dict:
-    steps, vals = seed_curves(run["metrics"])
+def tail_points(n_points: int) -> int:
+    """How many of a run's last log points its final return averages: the last 10 %."""
+    return max(1, n_points // 10)
+
+
+def seed_scores(metrics: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-seed final return (mean over the last 10 % of log points) and AUC (area under the
+    curve / steps = mean return over training), (S,) each."""
+    _, vals = seed_curves(metrics)
     vals = smooth_ffill(vals)
-    tail = max(1, len(steps) // 10)  # final return: mean over the last 10% of log points
-    final = np.nanmean(vals[-tail:], axis=0)
-    auc = np.nanmean(vals, axis=0)  # area under the curve / steps = mean return over training
+    return np.nanmean(vals[-tail_points(len(vals)) :], axis=0), np.nanmean(vals, axis=0)
+
+
+def summarise(run: dict, figure: str, env: str, card: str) -> dict:
+    steps = [m["env_steps"] for m in run["metrics"]]
+    tail = tail_points(len(steps))
+    final, auc = seed_scores(run["metrics"])
     cfg = run["config"]
     abs_a = [m["mean_abs_action"] for m in run["metrics"]]
     return {

@@ -31,7 +31,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from plot_figures import BASE_SEED, run_card, seed_curves, smooth_ffill  # noqa: E402
+from plot_figures import BASE_SEED, run_card, seed_scores  # noqa: E402
 
 from mbca_jax.config import TrainConfig  # noqa: E402
 
@@ -102,14 +102,6 @@ def mann_whitney_greater(x: list[float], y: list[float], max_splits: int = 100_0
     return sum(hits) / len(hits)
 
 
-def run_scores(run: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Per-seed final return (mean of the last 10 % of log points) and AUC, (S,) each."""
-    steps, vals = seed_curves(run["metrics"])
-    vals = smooth_ffill(vals)
-    tail = max(1, len(steps) // 10)
-    return np.nanmean(vals[-tail:], axis=0), np.nanmean(vals, axis=0)
-
-
 def load_rows(paths: list[str], scale: str) -> list[dict]:
     """One row per method and settings, base seeds pooled, of the runs at `scale`."""
     batch, min_steps = SCALES[scale]
@@ -123,12 +115,12 @@ def load_rows(paths: list[str], scale: str) -> list[dict]:
         for run in result["runs"]:
             if "config" not in run or "label" not in run:
                 continue  # not a trainer run (credit_fidelity.py's records)
-            cfg = {**DEFAULTS, **run["config"]}
             if not run.get("metrics"):
                 continue
+            cfg = {**DEFAULTS, **run["config"]}
             if cfg["num_envs"] != batch["num_envs"] or run["metrics"][-1]["env_steps"] < min_steps:
                 continue
-            final, auc = run_scores(run)
+            final, auc = seed_scores(run["metrics"])
             label = BASE_SEED.sub("", run["label"])
             once = (result["env"], tuple(np.round(final, 6)), tuple(np.round(auc, 6)))
             if once in seen:
@@ -157,13 +149,16 @@ def load_rows(paths: list[str], scale: str) -> list[dict]:
             base["auc"] += auc.tolist()
     rows = list(groups.values())
     for row in rows:
-        row["final"] = [
-            v for b in sorted(row["by_base_seed"]) for v in row["by_base_seed"][b]["final"]
-        ]
-        row["auc"] = [v for b in sorted(row["by_base_seed"]) for v in row["by_base_seed"][b]["auc"]]
+        row.update(pooled(row, sorted(row["by_base_seed"])))
     for row in rows:
         row.update(against_mappo(row, rows))
     return rows
+
+
+def pooled(row: dict, bases: list[int]) -> dict[str, list[float]]:
+    """The row's per-seed final returns and AUCs over `bases`, in that order."""
+    by = row["by_base_seed"]
+    return {k: [v for b in bases for v in by[b][k]] for k in ("final", "auc")}
 
 
 def against_mappo(row: dict, rows: list[dict]) -> dict:
@@ -178,10 +173,7 @@ def against_mappo(row: dict, rows: list[dict]) -> dict:
         bases = [b for b in sorted(row["by_base_seed"]) if b in other["by_base_seed"]]
         if not bases:
             continue
-        mine = {k: [v for b in bases for v in row["by_base_seed"][b][k]] for k in ("final", "auc")}
-        theirs = {
-            k: [v for b in bases for v in other["by_base_seed"][b][k]] for k in ("final", "auc")
-        }
+        mine, theirs = pooled(row, bases), pooled(other, bases)
         return {
             "mappo": other["method"],
             "mappo_final": float(np.mean(theirs["final"])),
