@@ -282,6 +282,18 @@ def fmt(x: float | None, spec: str) -> str:
     return "" if x is None else format(x, spec)
 
 
+def merge_records(summary: list[dict], rows: list[dict]) -> list[dict]:
+    """`summary` with each record of `rows` in place of the one of its run, the others appended.
+
+    A run is (figure, env, method, card, env_steps). Replacing in place keeps the file's order, so
+    re-plotting an unchanged results file rewrites summary.json byte for byte.
+    """
+    key = lambda r: (r["figure"], r["env"], r["method"], r["card"], r["env_steps"])  # noqa: E731
+    new = {key(r): r for r in rows}
+    merged = [new.pop(key(r), r) for r in summary]
+    return merged + [r for r in rows if key(r) in new]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -308,9 +320,7 @@ def main() -> None:
                 summarise(r, result["figure"], result["env"], run_card(r, result))
                 for r in result["runs"]
             ]
-        keyf = lambda r: (r["figure"], r["env"], r["method"], r["card"], r["env_steps"])
-        new = {keyf(r) for r in rows}
-        summary = [r for r in summary if keyf(r) not in new] + rows
+        summary = merge_records(summary, rows)
         print(f"\n{png or path}\n")
         print("| method | seeds | env steps | final return | AUC (mean return) | mean abs action |")
         print("|---|---|---|---|---|---|")

@@ -105,8 +105,18 @@ def test_summary_records_and_figure(tmp_path, monkeypatch, capsys):
     with Image.open(tmp_path / "overall_ant.png") as im:
         assert im.size[0] > 5 * im.size[1]
 
-    plot_figures.main()  # the same file again replaces its records instead of adding them
-    assert len(json.loads(summary.read_text())) == 4
+    before = summary.read_text()
+    plot_figures.main()  # the same file again replaces its records in place, adding none
+    assert summary.read_text() == before
+
+    # a changed run replaces its record where it was; another run's record is appended
+    result["runs"][1]["metrics"][-1]["episode_return_per_seed"] = [8.0, 8.0]
+    result["runs"].append(_run("MB-Banzhaf", "model", [[1.0, 1.0]]))
+    path.write_text(json.dumps(result))
+    plot_figures.main()
+    after = json.loads(summary.read_text())
+    assert [r["method"] for r in after] == [r["method"] for r in rows] + ["MB-Banzhaf"]
+    assert after[[r["method"] for r in after].index("MAPPO")]["final_return_mean"] == 8.0
 
 
 _rf_spec = importlib.util.spec_from_file_location(
