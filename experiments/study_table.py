@@ -7,12 +7,12 @@
 A row is one method: the runs (of any input file) with the same label up to a " base seed K"
 suffix, robot and settings, their seeds pooled. Settings are every TrainConfig field that is
 not the credit's (`CREDIT_FIELDS`) or bookkeeping (`IGNORED_FIELDS`); the column "settings"
-lists those that differ from both the scale's batch and TrainConfig's defaults. Its MAPPO is
-the run of `credit=shared` with the same robot and settings, restricted to the base seeds the
-row has (so both sides ran on the same seeds); p is the one-sided Mann–Whitney probability that
-MAPPO's seeds rank at least as low as they do if the row's method were no better (small p: the
-row is higher), exact up to 100,000 splits of the pooled seeds, else from that many random ones.
-Final return and AUC are plot_figures.py's (mean of the last 10 % of log points; mean over all).
+lists those that differ from both the scale's batch and step count and TrainConfig's defaults.
+Its MAPPO is the run of `credit=shared` with the same robot and settings, restricted to the base
+seeds the row has (so both sides ran on the same seeds); p is the one-sided Mann–Whitney
+probability that MAPPO's seeds rank at least as low as they do if the row's method were no better
+(small p: the row is higher), exact up to 100,000 splits of the pooled seeds, else from that
+many random ones. Final return and AUC are plot_figures.py's (mean of the last 10 % of log points; mean over all).
 A run counts once it logged its scale's steps, whatever its status (one stopped after its last
 log point has all its data). A run recorded twice (the same robot and per-seed returns, in two
 files or under two labels) counts once, under the label met first.
@@ -49,11 +49,21 @@ CREDIT_FIELDS = frozenset(
 IGNORED_FIELDS = frozenset(
     {"seed", "seeds", "out", "checkpoint_every", "keep_checkpoints", "iterations_per_chunk"}
 )
-# Each scale's batch (`run_figure.py --scale`) and smallest env steps per seed of its runs.
+# Each scale's batch and step count (`run_figure.py --scale`), and the smallest env steps per
+# seed of its runs.
 SCALES = {
-    "paper": ({"num_envs": 4096, "rollout_length": 16, "num_minibatches": 32}, 10_000_000),
-    "proxy": ({"num_envs": 256, "rollout_length": 16, "num_minibatches": 32}, 500_000),
-    "cpu": ({"num_envs": 16, "rollout_length": 64, "num_minibatches": 4}, 100_000),
+    "paper": (
+        {"num_envs": 4096, "rollout_length": 16, "num_minibatches": 32, "total_steps": 10_000_000},
+        10_000_000,
+    ),
+    "proxy": (
+        {"num_envs": 256, "rollout_length": 16, "num_minibatches": 32, "total_steps": 500_000},
+        500_000,
+    ),
+    "cpu": (
+        {"num_envs": 16, "rollout_length": 64, "num_minibatches": 4, "total_steps": 200_000},
+        100_000,
+    ),
 }
 DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
 
@@ -189,7 +199,7 @@ def differs(row: dict, scale: str) -> str:
     batch = SCALES[scale][0]
     out = []
     for k, v in row["settings"]:
-        if k in ("env", "total_steps") or v == batch.get(k, _hashable(DEFAULTS[k])):
+        if k == "env" or v == batch.get(k, _hashable(DEFAULTS[k])):
             continue
         out.append(f"{k}={list(v) if isinstance(v, tuple) else v}")
     return " ".join(out)

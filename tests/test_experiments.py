@@ -353,13 +353,15 @@ def test_mann_whitney_greater_against_every_permutation():
 def test_study_table_pools_base_seeds_and_pairs_each_method_with_its_mappo(tmp_path, capsys):
     """Rows pool a method's base seeds; each MB row is tested against the MAPPO of the same
     settings on the base seeds both have; a credit field (credit_lambda) does not split
-    settings, a physics one (solver_iterations) does; runs below the scale are left out; a run
+    settings, a physics one (solver_iterations) or a longer run does; runs below the scale are
+    left out; a run
     recorded twice counts once; the CLI prints one table per robot and names a missing file."""
 
     def run(label, credit, seed, finals, **cfg):
         r = _run(label, credit, [finals] * 10)
         for i, m in enumerate(r["metrics"]):
             m["env_steps"] = 10_240 * (i + 1)  # 102,400 at the end: the cpu scale
+        cfg = {"total_steps": 200_000, **cfg}
         r["config"].update(num_envs=16, rollout_length=64, num_minibatches=4, seed=seed, **cfg)
         return r
 
@@ -375,12 +377,13 @@ def test_study_table_pools_base_seeds_and_pairs_each_method_with_its_mappo(tmp_p
     short = run("MB short", "model", 0, [5.0, 5.0])
     short["metrics"] = short["metrics"][:5]
     paths = []
-    for name, rs in [("a.json", runs), ("b.json", [runs[2], short])]:  # runs[2] twice
+    longer = run("MB long", "model", 0, [6.0, 6.0], total_steps=400_000)  # logs the same steps
+    for name, rs in [("a.json", runs), ("b.json", [runs[2], short, longer])]:  # runs[2] twice
         paths.append(str(tmp_path / name))
         with open(paths[-1], "w") as f:
             json.dump({"figure": "overall", "env": "ant", "card": "cpu", "runs": rs}, f)
     rows = {r["method"]: r for r in study_table.load_rows(paths, "cpu")}
-    assert sorted(rows) == ["MAPPO", "MAPPO s4", "MB", "MB s4"]
+    assert sorted(rows) == ["MAPPO", "MAPPO s4", "MB", "MB long", "MB s4"]
     assert rows["MAPPO"]["final"] == [10.0, 11.0, 12.0, 13.0]
     assert rows["MB"]["mappo"] == "MAPPO" and rows["MB"]["n"] == (2, 2)  # base seed 0 only
     assert rows["MB"]["p_final"] == pytest.approx(1 / 6) and rows["MB"]["mappo_final"] == 10.5
@@ -389,6 +392,8 @@ def test_study_table_pools_base_seeds_and_pairs_each_method_with_its_mappo(tmp_p
     assert rows["MAPPO"]["p_final"] is None
     assert study_table.differs(rows["MB s4"], "cpu") == "solver_iterations=4"
     assert study_table.differs(rows["MB"], "cpu") == ""
+    assert rows["MB long"]["mappo"] is None  # no MAPPO ran as long
+    assert study_table.differs(rows["MB long"], "cpu") == "total_steps=400000"
 
     argv = sys.argv
     try:
@@ -396,7 +401,7 @@ def test_study_table_pools_base_seeds_and_pairs_each_method_with_its_mappo(tmp_p
         study_table.main()
         out = capsys.readouterr().out
         assert "| ant, cpu scale |" in out and "| MB s4 | solver_iterations=4 |" in out
-        assert len(json.load(open(tmp_path / "t.json"))) == 4
+        assert len(json.load(open(tmp_path / "t.json"))) == 5
         sys.argv = ["study_table.py", str(tmp_path / "none.json")]
         with pytest.raises(SystemExit):
             study_table.main()
