@@ -12,7 +12,8 @@ Its MAPPO is the run of `credit=shared` with the same robot and settings, restri
 seeds the row has (so both sides ran on the same seeds); p is the one-sided Mann–Whitney
 probability that MAPPO's seeds rank at least as low as they do if the row's method were no better
 (small p: the row is higher), exact up to 100,000 splits of the pooled seeds, else from that
-many random ones. Final return and AUC are plot_figures.py's (mean of the last 10 % of log points; mean over all).
+many random ones. Final return and AUC are plot_figures.py's (mean of the last 10 % of log
+points; mean over all).
 A run counts once it logged its scale's steps, whatever its status (one stopped after its last
 log point has all its data). A run recorded twice (the same robot and per-seed returns, in two
 files or under two labels) counts once, under the label met first.
