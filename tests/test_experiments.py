@@ -393,6 +393,11 @@ def test_study_table_pools_base_seeds_and_pairs_each_method_with_its_mappo(tmp_p
     assert study_table.differs(rows["MB s4"], "cpu") == "solver_iterations=4"
     assert study_table.differs(rows["MB"], "cpu") == ""
     assert rows["MB long"]["mappo"] is None  # no MAPPO ran as long
+    for scale, name in [("paper", "gpu"), ("proxy", "proxy"), ("cpu", "cpu")]:  # run_figure's
+        batch, sizes = study_table.SCALES[scale][0], run_figure.SCALES[name]
+        assert {k: batch[k] for k in ("num_envs", "rollout_length", "total_steps")} == {
+            k: sizes[k] for k in ("num_envs", "rollout_length", "total_steps")
+        }
     assert study_table.differs(rows["MB long"], "cpu") == "total_steps=400000"
 
     argv = sys.argv
