@@ -27,15 +27,19 @@ import json
 import os
 import shutil
 import signal
+import sys
 import tempfile
 import threading
 import time
 
 import jax
 
-from mbca_jax.config import ConfigError, TrainConfig
-from mbca_jax.hardware import card_name
-from mbca_jax.train import run
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from scales import SCALES  # noqa: E402
+
+from mbca_jax.config import ConfigError, TrainConfig  # noqa: E402
+from mbca_jax.hardware import card_name  # noqa: E402
+from mbca_jax.train import run  # noqa: E402
 
 METHODS = {
     "MB-Shapley": {"credit": "model", "semivalue": "shapley"},
@@ -100,34 +104,6 @@ def figure_methods(figure: str, n_agents: int) -> dict[str, dict]:
             for m in (1, 3, 5, 0)
         }
     raise SystemExit(f"unknown figure {figure!r}; allowed: overall, sizes, samples")
-
-
-SCALES = {
-    "gpu": dict(
-        seeds=5,
-        total_steps=10_000_000,
-        num_envs=4096,
-        rollout_length=16,
-        iterations_per_chunk=10,
-        model_minibatch_size=2048,
-    ),
-    "proxy": dict(
-        seeds=2,
-        total_steps=500_000,
-        num_envs=256,
-        rollout_length=16,
-        iterations_per_chunk=10,
-        model_minibatch_size=512,
-    ),
-    "cpu": dict(
-        seeds=3,
-        total_steps=200_000,
-        num_envs=16,
-        rollout_length=64,
-        iterations_per_chunk=5,
-        model_minibatch_size=64,
-    ),
-}
 
 
 def load_results(path: str, figure: str, env: str) -> dict:

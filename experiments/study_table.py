@@ -33,6 +33,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from plot_figures import BASE_SEED, run_card, seed_scores  # noqa: E402
+from scales import SCALES as RUN_SCALES  # noqa: E402
 
 from mbca_jax.config import TrainConfig  # noqa: E402
 
@@ -50,21 +51,22 @@ CREDIT_FIELDS = frozenset(
 IGNORED_FIELDS = frozenset(
     {"seed", "seeds", "out", "checkpoint_every", "keep_checkpoints", "iterations_per_chunk"}
 )
-# Each scale's batch and step count (`run_figure.py --scale`), and the smallest env steps per
-# seed of its runs.
+
+
+def _batch(scale: str, num_minibatches: int) -> dict:
+    """`run_figure.py --scale`'s batch and step count, with the PPO minibatch count it makes."""
+    sizes = RUN_SCALES[scale]
+    return {
+        **{k: sizes[k] for k in ("num_envs", "rollout_length", "total_steps")},
+        "num_minibatches": num_minibatches,
+    }
+
+
+# Each scale's batch and step count, and the smallest env steps per seed of its runs.
 SCALES = {
-    "paper": (
-        {"num_envs": 4096, "rollout_length": 16, "num_minibatches": 32, "total_steps": 10_000_000},
-        10_000_000,
-    ),
-    "proxy": (
-        {"num_envs": 256, "rollout_length": 16, "num_minibatches": 32, "total_steps": 500_000},
-        500_000,
-    ),
-    "cpu": (
-        {"num_envs": 16, "rollout_length": 64, "num_minibatches": 4, "total_steps": 200_000},
-        100_000,
-    ),
+    "paper": (_batch("gpu", 32), 10_000_000),
+    "proxy": (_batch("proxy", 32), 500_000),
+    "cpu": (_batch("cpu", 4), 100_000),
 }
 DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
 

@@ -354,8 +354,8 @@ def test_study_table_pools_base_seeds_and_pairs_each_method_with_its_mappo(tmp_p
     """Rows pool a method's base seeds; each MB row is tested against the MAPPO of the same
     settings on the base seeds both have; a credit field (credit_lambda) does not split
     settings, a physics one (solver_iterations) or a longer run does; runs below the scale are
-    left out; a run
-    recorded twice counts once; the CLI prints one table per robot and names a missing file."""
+    left out; a run recorded twice counts once; the CLI prints one table per robot and names a
+    missing file."""
 
     def run(label, credit, seed, finals, **cfg):
         r = _run(label, credit, [finals] * 10)
@@ -393,11 +393,9 @@ def test_study_table_pools_base_seeds_and_pairs_each_method_with_its_mappo(tmp_p
     assert study_table.differs(rows["MB s4"], "cpu") == "solver_iterations=4"
     assert study_table.differs(rows["MB"], "cpu") == ""
     assert rows["MB long"]["mappo"] is None  # no MAPPO ran as long
-    for scale, name in [("paper", "gpu"), ("proxy", "proxy"), ("cpu", "cpu")]:  # run_figure's
-        batch, sizes = study_table.SCALES[scale][0], run_figure.SCALES[name]
-        assert {k: batch[k] for k in ("num_envs", "rollout_length", "total_steps")} == {
-            k: sizes[k] for k in ("num_envs", "rollout_length", "total_steps")
-        }
+    assert study_table.SCALES["proxy"][0] == {  # run_figure.py --scale proxy's, read from it
+        "num_envs": 256, "rollout_length": 16, "total_steps": 500_000, "num_minibatches": 32
+    }  # fmt: skip
     assert study_table.differs(rows["MB long"], "cpu") == "total_steps=400000"
 
     argv = sys.argv
