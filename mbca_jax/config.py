@@ -83,6 +83,7 @@ class TrainConfig:
     credit_trace: str = "grand"  # who gets that trace: grand (p_(n-1) of it) | shared (all)
     credit_termination: str = "observed"  # bootstrap cut in v(C): observed end | model's state
     credit_grand: str = "model"  # v(N): the model's (or Q's) value | the observed λ-return
+    credit_on_gae: float = 0.0  # β > 0: A_i = A^GAE + β (φ_i - mean_j φ_j) (0 = φ_i, the paper's)
     # Scale
     # The CPU defaults are the README's demo: 2 seeds x 64 envs x 16-step rollouts, 0.41 M steps
     # per seed, ~3 min on 2 CPU cores, in which MB-Shapley's printed HalfCheetah return rises
@@ -318,7 +319,8 @@ FIELD_GROUPS: dict[str, tuple[str, ...]] = {
     ),
     "credit": (
         "credit", "semivalue", "samples", "credit_chunk", "default_action", "credit_horizon",
-        "credit_lambda", "credit_trace", "credit_termination", "credit_grand", "model_lr",
+        "credit_lambda", "credit_trace", "credit_termination", "credit_grand", "credit_on_gae",
+        "model_lr",
         "model_epochs", "model_minibatch_size", "dynamics_hidden", "reward_hidden", "q_hidden",
     ),
     "ppo": (
@@ -463,6 +465,17 @@ def _check_credit_options(c: TrainConfig) -> None:
             "--credit-grand",
             "observed is for --credit model|q with --credit-lambda 0 (the observed λ-return "
             f"already holds the trace; got --credit {c.credit}, --credit-lambda "
+            f"{c.credit_lambda})",
+        )
+    if not (isinstance(c.credit_on_gae, int | float) and 0.0 <= c.credit_on_gae < float("inf")):
+        raise ConfigError(
+            "--credit-on-gae", f"must be a finite number >= 0, got {c.credit_on_gae!r}"
+        )
+    if c.credit_on_gae > 0 and (c.credit == "shared" or c.credit_lambda):
+        raise ConfigError(
+            "--credit-on-gae",
+            "is for --credit model|q with --credit-lambda 0 (a trace shared by every agent "
+            f"cancels in φ_i - mean_j φ_j; got --credit {c.credit}, --credit-lambda "
             f"{c.credit_lambda})",
         )
 
@@ -629,6 +642,11 @@ _HELP = {
     "observed: the λ-return the critic regresses on (--gae-lambda), while every other coalition "
     "keeps the model's (or Q's) value, so leave-one-out credit is G^λ - v(N \\ i), the shared "
     "return minus a baseline free of agent i's action",
+    "credit_on_gae": "beyond the paper: β > 0 makes each agent's advantage MAPPO's shared GAE "
+    "advantage plus β times its semivalue relative to the team's mean, A^GAE + β (φ_i - "
+    "mean_j φ_j): the team keeps MAPPO's advantage and the semivalue only shares it out "
+    "(the second term sums to 0 over the agents). 0 = the semivalue φ_i itself, the paper's "
+    "(model and q credit, --credit-lambda 0)",
     "credit_chunk": "evaluate coalition values this many states at a time (0 = all; bounds memory)",
     "seeds": "independent seeds trained together (vmapped) in one program",
     "seed": "base random seed",

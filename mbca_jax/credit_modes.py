@@ -14,6 +14,7 @@ A `CreditMode` has one interface, whatever it learns:
 
 The options beyond the paper are pieces composed onto a mode, each a small function:
 `observed_grand` (v(N) := the observed λ-return), `with_trace` (the λ-trace added to v(N)),
+`on_gae` (MAPPO's advantage plus the semivalue's deviation from the team mean),
 the model's `horizon` and `termination` rules (in `model_game`). With no option set, `make`
 composes the paper's method and nothing else.
 """
@@ -47,6 +48,7 @@ __all__ = [
     "observed_grand",
     "semivalue_advantage",
     "with_trace",
+    "on_gae",
     "shared_advantage",
     "model_stats",
 ]
@@ -197,6 +199,18 @@ def with_trace(advantage: AdvantageFn, weight: float) -> AdvantageFn:
     return traced
 
 
+def on_gae(advantage: AdvantageFn, beta: float) -> AdvantageFn:
+    """MAPPO's shared GAE advantage plus `beta` times each agent's `advantage` (B, N) relative
+    to the team's mean (beyond the paper): A_i = A^GAE + β (φ_i - (1/n) Σ_j φ_j). The team's
+    total is MAPPO's, n A^GAE; the semivalue only moves credit between agents."""
+
+    def mixed(ts: TrainState, key: Array, d: Derived, value: ValueFn) -> Array:
+        phi = advantage(ts, key, d, value)
+        return d.gae_adv[:, None] + beta * (phi - jnp.mean(phi, axis=1, keepdims=True))
+
+    return mixed
+
+
 def shared_advantage(n: int) -> AdvantageFn:
     """MAPPO: the shared GAE advantage (B,) broadcast to every agent (B, N)."""
     return lambda ts, key, d, value: jnp.broadcast_to(d.gae_adv[:, None], (d.gae_adv.shape[0], n))
@@ -219,4 +233,6 @@ def make(cfg: Any, env: Any) -> CreditMode:
     advantage = semivalue_advantage(game, p, cfg.samples, cfg.credit_chunk)
     if cfg.credit_lambda > 0:
         advantage = with_trace(advantage, p[n - 1] if cfg.credit_trace == "grand" else 1.0)
+    if cfg.credit_on_gae > 0:
+        advantage = on_gae(advantage, cfg.credit_on_gae)
     return CreditMode(init=init, fit_loss=fit_loss, advantage=advantage)

@@ -78,6 +78,19 @@ def test_with_trace_adds_its_weight_of_the_trace_to_every_agent():
     np.testing.assert_allclose(got, base(0, 0, d, 0) + 0.25 * np.asarray(d.trace)[:, None])
 
 
+def test_on_gae_adds_each_agents_semivalue_deviation_from_the_team_mean():
+    """On the additive game (φ_i = w_i a_i): A_i = A^GAE + β (w_i a_i - mean_j w_j a_j), and
+    the team's total is n A^GAE."""
+    w = np.array([1.0, -2.0, 0.5], np.float32)
+    d = _derived()
+    adv = credit_modes.semivalue_advantage(_additive_game(w), semivalues.weights("shapley", N), 0)
+    got = np.asarray(credit_modes.on_gae(adv, 0.5)(None, jax.random.PRNGKey(0), d, None))
+    phi = np.asarray(d.a_env[..., 0]) * w
+    want = np.asarray(d.gae_adv)[:, None] + 0.5 * (phi - phi.mean(1, keepdims=True))
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    np.testing.assert_allclose(got.sum(1), N * np.asarray(d.gae_adv), atol=1e-5)
+
+
 def test_shared_advantage_broadcasts_gae():
     d = _derived()
     got = credit_modes.shared_advantage(N)(None, None, d, None)

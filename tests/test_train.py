@@ -728,6 +728,36 @@ def test_credit_lambda_adds_the_observed_trace_to_the_grand_coalition():
             dataclasses.replace(cfg, **bad).validate()
 
 
+def test_credit_on_gae_adds_the_semivalues_deviation_from_the_team_mean_to_gae():
+    """--credit-on-gae β: A_i = A^GAE + β (φ_i - mean_j φ_j), φ the plain semivalue credit on
+    the same data and key and A^GAE MAPPO's shared advantage (its credit phase on that data);
+    the agents' advantages sum to n A^GAE. Bad values and combinations are refused."""
+    beta = 0.5
+    cfg = dataclasses.replace(TINY, credit="model", adv_norm=False)
+    plain = train.make_trainer(cfg)
+    ts = jax.jit(plain.init)(jax.random.PRNGKey(3))
+    ts, d = jax.jit(plain.phases["prepare"])(ts, _random_batch(plain, ts, 8))
+    key = jax.random.PRNGKey(5)
+    phi = np.asarray(jax.jit(plain.phases["credit"])(ts, key, d)[0], np.float64)
+    mixed_tr = train.make_trainer(dataclasses.replace(cfg, credit_on_gae=beta))
+    mixed = np.asarray(jax.jit(mixed_tr.phases["credit"])(ts, key, d)[0], np.float64)
+    mappo = train.make_trainer(dataclasses.replace(cfg, credit="shared"))
+    gae = np.asarray(jax.jit(mappo.phases["credit"])(ts, key, d)[0], np.float64)
+    np.testing.assert_allclose(gae, np.repeat(np.asarray(d.gae_adv)[:, None], phi.shape[1], 1))
+    want = gae + beta * (phi - phi.mean(1, keepdims=True))
+    np.testing.assert_allclose(mixed, want, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(mixed.sum(1), gae.sum(1), rtol=1e-4, atol=1e-4)
+    assert np.abs(phi - phi.mean(1, keepdims=True)).max() > 1e-3  # the semivalue moved credit
+    for bad in (
+        dict(credit_on_gae=-1.0),
+        dict(credit_on_gae=float("inf")),
+        dict(credit_on_gae=1.0, credit="shared"),
+        dict(credit_on_gae=1.0, credit_lambda=0.9),
+    ):
+        with pytest.raises(ConfigError, match="--credit-on-gae"):
+            dataclasses.replace(cfg, **bad).validate()
+
+
 def test_adv_norm_scope_team_divides_every_agents_credit_by_one_std():
     """--adv-norm-scope team: the credit phase returns the raw semivalues (those of
     --no-adv-norm on the same data and key), each agent's centred, divided by one std for
