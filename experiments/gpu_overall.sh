@@ -20,6 +20,7 @@ FIGURE=${FIGURE:-overall}  # overall | sizes | samples (paper figures 1+2, 3, 4)
 METHODS=${METHODS-MB-Shapley,MAPPO}  # '' for all of the figure's methods
 RAW=${RAW:-1}
 NUM_ENVS=${NUM_ENVS:-4096}  # envs per seed
+TOTAL_STEPS=${TOTAL_STEPS:-10000000}  # per seed, rounded up to whole chunks (4096 envs: 10,485,760)
 SET=${SET:-}  # extra TrainConfig fields, e.g. SET="num_minibatches=32 ppo_epochs=8"
 TAG=${TAG:-}  # label suffix for a SET variant, e.g. TAG=" mb32" (its runs join the same file)
 mkdir -p "$OUT"
@@ -31,7 +32,7 @@ if [ "$RAW" = 1 ]; then
 fi
 for env in $ENVS; do
     python3 experiments/run_figure.py --figure "$FIGURE" ${METHODS:+--methods "$METHODS"} --env $env \
-        --seeds 5 --num-envs "$NUM_ENVS" --model-minibatch-size 8192 --total-steps 10000000 \
+        --seeds 5 --num-envs "$NUM_ENVS" --model-minibatch-size 8192 --total-steps "$TOTAL_STEPS" \
         $(for kv in $SET; do echo --set "$kv"; done) ${TAG:+--label-suffix "$TAG"} \
         --time-budget-s "$TRAIN_S" --out "$OUT/${FIGURE}_$env.json" 2>&1 | quiet
 done
