@@ -62,11 +62,13 @@ def _batch(scale: str, num_minibatches: int) -> dict:
     }
 
 
-# Each scale's batch and step count, and the smallest env steps per seed of its runs.
+# Each scale's batch and step count, the smallest env steps per seed of its runs, and whether a
+# run of another env count belongs to it (paper: 10 M env steps per seed define it, the batch is
+# one of the settings; the smaller scales are told apart by their batch).
 SCALES = {
-    "paper": (_batch("gpu", 32), 10_000_000),
-    "proxy": (_batch("proxy", 32), 500_000),
-    "cpu": (_batch("cpu", 4), 100_000),
+    "paper": (_batch("gpu", 32), 10_000_000, True),
+    "proxy": (_batch("proxy", 32), 500_000, False),
+    "cpu": (_batch("cpu", 4), 100_000, False),
 }
 DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
 
@@ -117,7 +119,7 @@ def mann_whitney_greater(x: list[float], y: list[float], max_splits: int = 100_0
 
 def load_rows(paths: list[str], scale: str) -> list[dict]:
     """One row per method and settings, base seeds pooled, of the runs at `scale`."""
-    batch, min_steps = SCALES[scale]
+    batch, min_steps, any_batch = SCALES[scale]
     groups: dict[tuple, dict] = {}
     seen: set[tuple] = set()
     for path in paths:
@@ -131,7 +133,8 @@ def load_rows(paths: list[str], scale: str) -> list[dict]:
             if not run.get("metrics"):
                 continue
             cfg = {**DEFAULTS, **run["config"]}
-            if cfg["num_envs"] != batch["num_envs"] or run["metrics"][-1]["env_steps"] < min_steps:
+            other_batch = cfg["num_envs"] != batch["num_envs"] and not any_batch
+            if other_batch or run["metrics"][-1]["env_steps"] < min_steps:
                 continue
             final, auc = seed_scores(run["metrics"])
             label = BASE_SEED.sub("", run["label"])

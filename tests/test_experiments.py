@@ -397,6 +397,18 @@ def test_study_table_pools_base_seeds_and_pairs_each_method_with_its_mappo(tmp_p
         "num_envs": 256, "rollout_length": 16, "total_steps": 500_000, "num_minibatches": 32
     }  # fmt: skip
     assert study_table.differs(rows["MB long"], "cpu") == "total_steps=400000"
+    # The paper scale is its step count: a 10 M-step run on another env count is one of its
+    # rows, with the env count among its settings; the cpu scale leaves out other batches.
+    paper = run("MAPPO 1024 envs", "shared", 0, [40.0, 41.0])
+    paper["config"]["num_envs"] = 1024
+    for i, m in enumerate(paper["metrics"]):
+        m["env_steps"] = 1_048_576 * (i + 1)
+    with open(tmp_path / "c.json", "w") as f:
+        json.dump({"figure": "overall", "env": "ant", "card": "cpu", "runs": [paper]}, f)
+    rows_paper = study_table.load_rows([str(tmp_path / "c.json")], "paper")
+    assert [r["method"] for r in rows_paper] == ["MAPPO 1024 envs"]
+    assert "num_envs=1024" in study_table.differs(rows_paper[0], "paper").split()
+    assert study_table.load_rows([str(tmp_path / "c.json")], "cpu") == []
 
     argv = sys.argv
     try:
