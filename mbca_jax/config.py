@@ -320,8 +320,8 @@ FIELD_GROUPS: dict[str, tuple[str, ...]] = {
     "credit": (
         "credit", "semivalue", "samples", "credit_chunk", "default_action", "credit_horizon",
         "credit_lambda", "credit_trace", "credit_termination", "credit_grand", "credit_on_gae",
-        "model_lr",
-        "model_epochs", "model_minibatch_size", "dynamics_hidden", "reward_hidden", "q_hidden",
+        "model_lr", "model_epochs", "model_minibatch_size", "dynamics_hidden", "reward_hidden",
+        "q_hidden",
     ),
     "ppo": (
         "gamma", "gae_lambda", "clip_eps", "ppo_epochs", "num_minibatches", "entropy_coef",
