@@ -41,8 +41,8 @@ from mbca_jax.config import TrainConfig  # noqa: E402
 CREDIT_FIELDS = frozenset(
     {
         "credit", "semivalue", "samples", "credit_chunk", "default_action", "credit_horizon",
-        "credit_lambda", "credit_trace", "credit_termination", "credit_grand", "adv_norm_scope",
-        "model_lr", "model_epochs", "model_minibatch_size", "dynamics_hidden", "reward_hidden",
+        "credit_lambda", "credit_trace", "credit_termination", "credit_grand", "credit_on_gae",
+        "adv_norm_scope", "model_lr", "model_epochs", "model_minibatch_size", "dynamics_hidden", "reward_hidden",
         "q_hidden",
     }
 )  # fmt: skip
