@@ -42,8 +42,8 @@ CREDIT_FIELDS = frozenset(
     {
         "credit", "semivalue", "samples", "credit_chunk", "default_action", "credit_horizon",
         "credit_lambda", "credit_trace", "credit_termination", "credit_grand", "credit_on_gae",
-        "adv_norm_scope", "model_lr", "model_epochs", "model_minibatch_size", "dynamics_hidden", "reward_hidden",
-        "q_hidden",
+        "adv_norm_scope", "model_lr", "model_epochs", "model_minibatch_size", "dynamics_hidden",
+        "reward_hidden", "q_hidden",
     }
 )  # fmt: skip
 # Not settings of the learning problem: the base seed, logging, checkpoints, the step cap
