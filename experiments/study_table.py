@@ -35,17 +35,11 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from plot_figures import BASE_SEED, run_card, seed_scores  # noqa: E402
 from scales import SCALES as RUN_SCALES  # noqa: E402
 
-from mbca_jax.config import TrainConfig  # noqa: E402
+from mbca_jax.config import FIELD_GROUPS, TrainConfig  # noqa: E402
 
-# What makes a credit method; a MAPPO run differs from the row's method only in these.
-CREDIT_FIELDS = frozenset(
-    {
-        "credit", "semivalue", "samples", "credit_chunk", "default_action", "credit_horizon",
-        "credit_lambda", "credit_trace", "credit_termination", "credit_grand", "credit_on_gae",
-        "adv_norm_scope", "model_lr", "model_epochs", "model_minibatch_size", "dynamics_hidden",
-        "reward_hidden", "q_hidden",
-    }
-)  # fmt: skip
+# What makes a credit method; a MAPPO run differs from the row's method only in these: the
+# config's credit group, and the advantage normalisation's scope (which splits credit shares).
+CREDIT_FIELDS = frozenset(FIELD_GROUPS["credit"]) | {"adv_norm_scope"}
 # Not settings of the learning problem: the base seed, logging, checkpoints, the step cap
 # (runs stop at their rollout multiple), the seed count.
 IGNORED_FIELDS = frozenset(
