@@ -29,6 +29,7 @@ DEFAULT_ACTIONS = ("zeros", "mean")
 CREDIT_TRACES = ("grand", "shared")
 CREDIT_TERMINATIONS = ("observed", "model")
 CREDIT_GRANDS = ("model", "observed")
+CREDIT_BOOTSTRAPS = ("value", "none")
 ADV_NORM_SCOPES = ("agent", "team")
 _SEMIVALUE_RE = re.compile(r"^(shapley|banzhaf|loo|size-(\d+))$")
 _NUMBER = r"\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*"
@@ -83,6 +84,7 @@ class TrainConfig:
     credit_trace: str = "grand"  # who gets that trace: grand (p_(n-1) of it) | shared (all)
     credit_termination: str = "observed"  # bootstrap cut in v(C): observed end | model's state
     credit_grand: str = "model"  # v(N): the model's (or Q's) value | the observed λ-return
+    credit_bootstrap: str = "value"  # v(C) = f_r + γ V(s + f_s) | f_r alone ("none")
     credit_on_gae: float = 0.0  # β > 0: A_i = A^GAE + β (φ_i - mean_j φ_j) (0 = φ_i, the paper's)
     # Scale
     # The CPU defaults are the README's demo: 2 seeds x 64 envs x 16-step rollouts, 0.41 M steps
@@ -319,7 +321,8 @@ FIELD_GROUPS: dict[str, tuple[str, ...]] = {
     ),
     "credit": (
         "credit", "semivalue", "samples", "credit_chunk", "default_action", "credit_horizon",
-        "credit_lambda", "credit_trace", "credit_termination", "credit_grand", "credit_on_gae",
+        "credit_lambda", "credit_trace", "credit_termination", "credit_grand", "credit_bootstrap",
+        "credit_on_gae",
         "model_lr", "model_epochs", "model_minibatch_size", "dynamics_hidden", "reward_hidden",
         "q_hidden",
     ),
@@ -466,6 +469,16 @@ def _check_credit_options(c: TrainConfig) -> None:
             "observed is for --credit model|q with --credit-lambda 0 (the observed λ-return "
             f"already holds the trace; got --credit {c.credit}, --credit-lambda "
             f"{c.credit_lambda})",
+        )
+    _one_of("--credit-bootstrap", c.credit_bootstrap, CREDIT_BOOTSTRAPS)
+    if c.credit_bootstrap == "none" and (
+        c.credit != "model" or c.credit_horizon != 1 or c.credit_termination != "observed"
+    ):
+        raise ConfigError(
+            "--credit-bootstrap",
+            "none is for --credit model with --credit-horizon 1 and --credit-termination "
+            f"observed (got --credit {c.credit}, --credit-horizon {c.credit_horizon}, "
+            f"--credit-termination {c.credit_termination})",
         )
     if not (isinstance(c.credit_on_gae, int | float) and 0.0 <= c.credit_on_gae < float("inf")):
         raise ConfigError(
@@ -642,6 +655,11 @@ _HELP = {
     "observed: the λ-return the critic regresses on (--gae-lambda), while every other coalition "
     "keeps the model's (or Q's) value, so leave-one-out credit is G^λ - v(N \\ i), the shared "
     "return minus a baseline free of agent i's action",
+    "credit_bootstrap": "beyond the paper: v(C)'s bootstrap. value: f_r(s, ã) + γ V(s + "
+    "f_s(s, ã)), the paper's; none: f_r(s, ã) alone, the one-step reward part, which tracks "
+    "the simulator's credit far better than the full value does (experiments/RESULTS.md, "
+    "Credit fidelity) but sees one step only: meant for --credit-on-gae, where GAE carries the "
+    "future (model credit, horizon 1, termination observed)",
     "credit_on_gae": "beyond the paper: β > 0 makes each agent's advantage MAPPO's shared GAE "
     "advantage plus β times its semivalue relative to the team's mean, A^GAE + β (φ_i - "
     "mean_j φ_j): the team keeps MAPPO's advantage and the semivalue only shares it out "

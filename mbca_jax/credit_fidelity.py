@@ -62,9 +62,10 @@ def agreement(model: np.ndarray, truth: np.ndarray) -> dict[str, list[float]]:
 
 def _exact_config(run_dir: str, cfg, seed_index: int):
     """The run's config as fidelity measures it: exact, raw (unnormalised) one-step credit.
-    A --credit-lambda, --credit-grand observed or --credit-on-gae run is measured on its
-    one-step model semivalue: the trace, the observed v(N) and the GAE advantage are observed
-    returns, the same for the learned and the simulator's credit."""
+    A --credit-lambda, --credit-grand observed, --credit-bootstrap none or --credit-on-gae run
+    is measured on its one-step model semivalue (with the bootstrap): the trace, the observed
+    v(N) and the GAE advantage are observed returns, the same for the learned and the
+    simulator's credit; the reward part is measured on its own beside it."""
     if cfg.credit not in ("model", "q"):
         raise ViewError(
             f"{run_dir}: --credit {cfg.credit}; fidelity needs a --credit model or q run"
@@ -84,6 +85,7 @@ def _exact_config(run_dir: str, cfg, seed_index: int):
         credit_lambda=0.0,
         credit_trace="grand",
         credit_grand="model",
+        credit_bootstrap="value",
         credit_on_gae=0.0,
     )
 

@@ -225,7 +225,8 @@ def make(cfg: Any, env: Any) -> CreditMode:
     p = semivalue_p(cfg.semivalue, n)
     if cfg.credit == "model":
         init, fit_loss = _model_init(cfg, env), _model_loss
-        game = model_game(cfg.gamma, cfg.credit_horizon, cfg.credit_termination, env)
+        gamma = 0.0 if cfg.credit_bootstrap == "none" else cfg.gamma  # none: v(C) = f_r
+        game = model_game(gamma, cfg.credit_horizon, cfg.credit_termination, env)
     else:
         init, fit_loss, game = _q_init(cfg, env), _q_loss, q_game()
     if cfg.credit_grand == "observed":

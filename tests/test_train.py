@@ -26,9 +26,9 @@ import numpy as np
 import optax
 import pytest
 
+from mbca_jax import credit_modes, runner, train
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
-from mbca_jax import runner, train
 from mbca_jax.config import ConfigError, TrainConfig, semivalue_p
 
 CREDITS = ("model", "q", "shared")
@@ -755,6 +755,38 @@ def test_credit_on_gae_adds_the_semivalues_deviation_from_the_team_mean_to_gae()
         dict(credit_on_gae=1.0, credit_lambda=0.9),
     ):
         with pytest.raises(ConfigError, match="--credit-on-gae"):
+            dataclasses.replace(cfg, **bad).validate()
+
+
+def test_credit_bootstrap_none_values_each_coalition_by_the_reward_model_alone():
+    """--credit-bootstrap none: v(C) = f_r(s, ã), without γ V(s + f_s(s, ã)). Under
+    leave-one-out agent i's credit is then f_r(s, a) - f_r(s, a with a_i at the default, 0),
+    computed here from the reward model by hand; with the bootstrap it differs. Misuse is
+    refused."""
+    cfg = dataclasses.replace(
+        TINY, credit="model", semivalue="loo", adv_norm=False, credit_bootstrap="none"
+    )
+    tr = train.make_trainer(cfg)
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(3))
+    ts, d = jax.jit(tr.phases["prepare"])(ts, _random_batch(tr, ts, 8, live=True))
+    key = jax.random.PRNGKey(5)
+    phi = np.asarray(jax.jit(tr.phases["credit"])(ts, key, d)[0], np.float64)
+    stats = credit_modes.model_stats(ts, ts.reward_stats)
+    f_r = lambda a: np.asarray(nets.reward_apply(ts.model["reward"], d.s, a, stats), np.float64)
+    n = tr.env.n_agents
+    want = np.stack([f_r(d.a_env) - f_r(d.a_env.at[:, i].set(0.0)) for i in range(n)], 1)
+    np.testing.assert_allclose(phi, want, rtol=1e-4, atol=1e-5)
+    assert np.abs(want).max() > 1e-3
+    boot = train.make_trainer(dataclasses.replace(cfg, credit_bootstrap="value"))
+    with_boot = np.asarray(jax.jit(boot.phases["credit"])(ts, key, d)[0], np.float64)
+    assert np.abs(with_boot - phi).max() > 1e-3  # the bootstrap term is not zero here
+    for bad in (
+        dict(credit_bootstrap="zero"),
+        dict(credit="q"),
+        dict(credit_termination="model"),
+        dict(credit_horizon=2),
+    ):
+        with pytest.raises(ConfigError, match="--credit-bootstrap"):
             dataclasses.replace(cfg, **bad).validate()
 
 
