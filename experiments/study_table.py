@@ -172,10 +172,12 @@ def pooled(row: dict, bases: list[int]) -> dict[str, list[float]]:
 
 
 def against_mappo(row: dict, rows: list[dict]) -> dict:
-    """MAPPO's seeds on the row's robot, settings and base seeds, and the two p values."""
+    """MAPPO's seeds on the row's robot, settings and base seeds, and the two p values; of
+    several such MAPPO rows, one that ran on a card of the row's comes first."""
     if row["credit"] == "shared":
         return {"mappo": None, "p_final": None, "p_auc": None}
-    for other in rows:
+    same_card_first = sorted(rows, key=lambda other: not set(other["cards"]) & set(row["cards"]))
+    for other in same_card_first:
         if other["credit"] != "shared" or other["env"] != row["env"]:
             continue
         if other["settings"] != row["settings"]:

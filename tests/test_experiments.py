@@ -393,6 +393,17 @@ def test_study_table_pools_base_seeds_and_pairs_each_method_with_its_mappo(tmp_p
     assert study_table.differs(rows["MB s4"], "cpu") == "solver_iterations=4"
     assert study_table.differs(rows["MB"], "cpu") == ""
     assert rows["MB long"]["mappo"] is None  # no MAPPO ran as long
+    # Of two MAPPO rows of the same settings, the one on the MB row's own card is its pair,
+    # whichever file comes first.
+    elsewhere = run("MAPPO s4 on a GPU", "shared", 0, [50.0, 51.0], **s4)
+    with open(tmp_path / "gpu.json", "w") as f:
+        json.dump(
+            {"figure": "overall", "env": "ant", "card": "NVIDIA H100", "runs": [elsewhere]}, f
+        )
+    both = {
+        r["method"]: r for r in study_table.load_rows([str(tmp_path / "gpu.json"), *paths], "cpu")
+    }
+    assert both["MB s4"]["mappo"] == "MAPPO s4" and both["MB s4"]["mappo_final"] == 30.5
     assert study_table.SCALES["proxy"][0] == {  # run_figure.py --scale proxy's, read from it
         "num_envs": 256, "rollout_length": 16, "total_steps": 500_000, "num_minibatches": 32
     }  # fmt: skip
