@@ -5,7 +5,9 @@
         --out experiments/results/study_proxy.json
 
 A row is one method: the runs (of any input file) with the same label up to a " base seed K"
-suffix, robot and settings, their seeds pooled. Settings are every TrainConfig field that is
+suffix, robot and settings, their seeds pooled; a base seed run again on another card is a
+replicate of the same seeds (other float rounding), not new seeds, so it starts a second row
+of that method. Settings are every TrainConfig field that is
 not the credit's (`CREDIT_FIELDS`) or bookkeeping (`IGNORED_FIELDS`); the column "settings"
 lists those that differ from both the scale's batch and step count and TrainConfig's defaults.
 Its MAPPO is the run of `credit=shared` with the same robot and settings, restricted to the base
@@ -111,6 +113,18 @@ def mann_whitney_greater(x: list[float], y: list[float], max_splits: int = 100_0
     return sum(hits) / len(hits)
 
 
+def _row_key(groups: dict, key: tuple, seed: int, card: str) -> tuple:
+    """The key of the row a run of `key` joins: the first whose base `seed` is unrun or ran on
+    the same `card` (a seed rerun on another card starts a replicate row)."""
+    replica = 0
+    while (row := groups.get((*key, replica))) is not None:
+        ran = row["by_base_seed"].get(seed)
+        if ran is None or ran["card"] == card:
+            break
+        replica += 1
+    return (*key, replica)
+
+
 def load_rows(paths: list[str], scale: str) -> list[dict]:
     """One row per method and settings, base seeds pooled, of the runs at `scale`."""
     batch, min_steps, any_batch = SCALES[scale]
@@ -136,9 +150,10 @@ def load_rows(paths: list[str], scale: str) -> list[dict]:
             if once in seen:
                 continue
             seen.add(once)
+            card = run_card(run, result)
             key = (result["env"], label, settings(cfg))
             row = groups.setdefault(
-                key,
+                _row_key(groups, key, cfg["seed"], card),
                 {
                     "env": result["env"],
                     "method": label,
@@ -149,12 +164,13 @@ def load_rows(paths: list[str], scale: str) -> list[dict]:
                     "by_base_seed": {},
                 },
             )
-            card = run_card(run, result)
             if card not in row["cards"]:
                 row["cards"].append(card)
             if os.path.basename(path) not in row["files"]:
                 row["files"].append(os.path.basename(path))
-            base = row["by_base_seed"].setdefault(cfg["seed"], {"final": [], "auc": []})
+            base = row["by_base_seed"].setdefault(
+                cfg["seed"], {"card": card, "final": [], "auc": []}
+            )
             base["final"] += final.tolist()
             base["auc"] += auc.tolist()
     rows = list(groups.values())

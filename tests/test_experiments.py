@@ -404,6 +404,22 @@ def test_study_table_pools_base_seeds_and_pairs_each_method_with_its_mappo(tmp_p
         r["method"]: r for r in study_table.load_rows([str(tmp_path / "gpu.json"), *paths], "cpu")
     }
     assert both["MB s4"]["mappo"] == "MAPPO s4" and both["MB s4"]["mappo_final"] == 30.5
+    # The same label and base seed rerun on another card is a replicate, not new seeds: a row
+    # of its own, paired with the MAPPO of its card.
+    again = [
+        run("MAPPO s4", "shared", 0, [35.0, 36.0], **s4),
+        run("MB s4", "model", 0, [7.0, 8.0], **s4),
+    ]
+    with open(tmp_path / "h200.json", "w") as f:
+        json.dump({"figure": "overall", "env": "ant", "card": "NVIDIA H200", "runs": again}, f)
+    replicas = [
+        r for r in study_table.load_rows([*paths, str(tmp_path / "h200.json")], "cpu")
+        if r["method"] == "MB s4"
+    ]  # fmt: skip
+    assert [(r["cards"], r["final"], r["mappo_final"]) for r in replicas] == [
+        (["cpu"], [1.0, 2.0, 3.0, 4.0], 30.5),
+        (["NVIDIA H200"], [7.0, 8.0], 35.5),
+    ]
     assert study_table.SCALES["proxy"][0] == {  # run_figure.py --scale proxy's, read from it
         "num_envs": 256, "rollout_length": 16, "total_steps": 500_000, "num_minibatches": 32
     }  # fmt: skip
