@@ -16,8 +16,8 @@ Physics (`--physics`):
         line-search steps); Ant sets Newton, 1 iteration, 4 line-search steps, Euler damping
         off. Env count: the published one unless --num-envs.
   mbca  the same Brax env with exactly mbca_jax's MuJoCo options (the whole `opt` of
-        `mbca_jax.envs.make(name).mjx_model`: 2 iterations, 4 line-search steps, Euler damping
-        on) and, in compare.py, mbca_jax's env count.
+        `mbca_jax.envs.make(name).mjx_model`: the robot's default solver, HalfCheetah 2 / Ant
+        4 iterations, 4 line-search steps, Euler damping on) and, in compare.py, mbca_jax's env count.
 
 Timing comes from Brax itself: `progress_fn` is called after the initial eval and after every
 training epoch + eval; each call's metrics carry `training/sps` (the epoch's env steps over its

@@ -1,7 +1,7 @@
 """The throughput comparison, one device, one run, back to back: for each env and env count,
 
   (1) raw MJX stepping of mbca_jax's envs (`env_throughput.measure`: jit(vmap(step)) in
-      lax.scan, random actions; solver 2 iterations / 4 line-search steps): the ceiling;
+      lax.scan, random actions; the robot's default solver, `envs.SOLVER_DEFAULTS`): the ceiling;
   (2) Brax's own single-agent PPO on Brax's MJX env (`brax_ppo.py`, in a child process so its
       jax shim and peak memory stay its own), once per env on exactly mbca_jax's physics and
       env count (`brax-ppo`, at --brax-n-envs: 4096, the README's GPU command) and once on
@@ -60,7 +60,7 @@ import trainer_throughput as tt  # noqa: E402
 from records import load, save  # noqa: E402
 
 from mbca_jax.config import TrainConfig  # noqa: E402
-from mbca_jax.envs import DEFAULT_PARTITION, SOLVER_DEFAULTS  # noqa: E402
+from mbca_jax.envs import DEFAULT_PARTITION, solver_defaults  # noqa: E402
 from mbca_jax.hardware import card_name  # noqa: E402
 
 SETTINGS = ("seeds", "model_minibatch_size", "ppo_minibatches")  # a trainer record's (raw: None)
@@ -125,7 +125,8 @@ common = tt.key_fields  # the key fields and versions of a record made here
 
 def raw_record(env: str, n_envs: int, steps: int) -> dict[str, Any]:
     """(1): raw stepping of mbca_jax's env with its default solver settings."""
-    it, ls = SOLVER_DEFAULTS["solver_iterations"], SOLVER_DEFAULTS["ls_iterations"]
+    solver = solver_defaults(env)
+    it, ls = solver["solver_iterations"], solver["ls_iterations"]
     r = env_throughput.measure(env, n_envs, steps, it, ls)
     return {
         **common(env, DEFAULT_PARTITION[env], n_envs, "raw"),

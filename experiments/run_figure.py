@@ -10,7 +10,8 @@ MB-Banzhaf with M = 1, 3, 5 and exact). Plot with experiments/plot_figures.py.
 
 Sizes come from --scale (default: gpu when JAX runs on a GPU, else cpu); any size flag given
 overrides its preset:
-    gpu    4096 envs x 16 steps, 10 M steps per seed, 5 seeds (the paper's figure 1)
+    gpu    4096 envs x 16 steps, 10 M steps per seed, 5 seeds (the paper's figure 1); Ant
+           1024 envs x 16 steps, 10,485,760 steps (4 x the policy iterations: it walks)
     proxy  256 envs x 16 steps, 0.5 M steps, 2 seeds: the GPU batch's shape on a CPU (~3-10 min
            per method on 2 cores)
     cpu    16 envs x 64 steps, 0.2 M steps, 3 seeds (~2-6 min per method on 2 cores)
@@ -35,7 +36,7 @@ import time
 import jax
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from scales import SCALES  # noqa: E402
+from scales import SCALES, scale_sizes  # noqa: E402
 
 from mbca_jax.config import ConfigError, TrainConfig  # noqa: E402
 from mbca_jax.hardware import card_name  # noqa: E402
@@ -174,7 +175,8 @@ def main() -> None:
     record_as = args.record_as or args.figure
     scale = args.scale or ("gpu" if jax.default_backend() == "gpu" else "cpu")
     sizes = {
-        k: v if getattr(args, k) is None else getattr(args, k) for k, v in SCALES[scale].items()
+        k: v if getattr(args, k) is None else getattr(args, k)
+        for k, v in scale_sizes(scale, args.env).items()
     }
     print(f"scale {scale}: " + ", ".join(f"{k}={v}" for k, v in sizes.items()), flush=True)
     base = TrainConfig(env=args.env, **sizes)
@@ -219,7 +221,7 @@ def main() -> None:
             {
                 "label": label,
                 "card": card,
-                "config": cfg.to_json(),
+                "config": cfg.resolved().to_json(),
                 "status": res["status"],
                 "compile_s": res["compile_s"],
                 "wall_s": time.time() - t,

@@ -36,8 +36,10 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from plot_figures import BASE_SEED, run_card, seed_scores  # noqa: E402
 from scales import SCALES as RUN_SCALES  # noqa: E402
+from scales import scale_sizes  # noqa: E402
 
 from mbca_jax.config import FIELD_GROUPS, TrainConfig  # noqa: E402
+from mbca_jax.envs import solver_defaults  # noqa: E402
 
 # What makes a credit method; a MAPPO run differs from the row's method only in these: the
 # config's credit group, and the advantage normalisation's scope (which splits credit shares).
@@ -49,9 +51,10 @@ IGNORED_FIELDS = frozenset(
 )
 
 
-def _batch(scale: str, num_minibatches: int) -> dict:
-    """`run_figure.py --scale`'s batch and step count, with the PPO minibatch count it makes."""
-    sizes = RUN_SCALES[scale]
+def _batch(scale: str, num_minibatches: int, env: str | None = None) -> dict:
+    """`run_figure.py --scale`'s batch and step count (robot `env`'s own where it has one),
+    with the PPO minibatch count it makes."""
+    sizes = RUN_SCALES[scale] if env is None else scale_sizes(scale, env)
     return {
         **{k: sizes[k] for k in ("num_envs", "rollout_length", "total_steps")},
         "num_minibatches": num_minibatches,
@@ -66,6 +69,7 @@ SCALES = {
     "proxy": (_batch("proxy", 32), 500_000, False),
     "cpu": (_batch("cpu", 4), 100_000, False),
 }
+_RUN_SCALE = {"paper": ("gpu", 32), "proxy": ("proxy", 32), "cpu": ("cpu", 4)}  # of SCALES
 DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
 
 
@@ -77,6 +81,8 @@ def settings(config: dict) -> tuple[tuple[str, object], ...]:
     """The run's learning settings (defaults filled in for fields newer than the run; an
     automatic PPO minibatch count, 0, as the count it makes at the run's batch)."""
     full = {**DEFAULTS, **config}
+    if not full["solver_iterations"]:  # the robot's own, as the run ran it
+        full["solver_iterations"] = solver_defaults(full["env"])["solver_iterations"]
     if not full["num_minibatches"]:
         batch = dataclasses.replace(
             TrainConfig(), num_envs=full["num_envs"], rollout_length=full["rollout_length"]
@@ -140,7 +146,7 @@ def load_rows(paths: list[str], scale: str) -> list[dict]:
                 continue  # not a trainer run (credit_fidelity.py's records)
             if not run.get("metrics"):
                 continue
-            cfg = {**DEFAULTS, **run["config"]}
+            cfg = {**DEFAULTS, "env": result["env"], **run["config"]}
             other_batch = cfg["num_envs"] != batch["num_envs"] and not any_batch
             if other_batch or run["metrics"][-1]["env_steps"] < min_steps:
                 continue
@@ -213,11 +219,13 @@ def against_mappo(row: dict, rows: list[dict]) -> dict:
 
 
 def differs(row: dict, scale: str) -> str:
-    """The row's settings that are neither the scale's batch nor TrainConfig's defaults."""
-    batch = SCALES[scale][0]
+    """The row's settings that are neither the scale's batch nor TrainConfig's defaults (for
+    the row's robot: its own solver iterations)."""
+    batch = _batch(*_RUN_SCALE[scale], env=row["env"])
+    defaults = {**DEFAULTS, **solver_defaults(row["env"])}
     out = []
     for k, v in row["settings"]:
-        if k == "env" or v == batch.get(k, _hashable(DEFAULTS[k])):
+        if k == "env" or v == batch.get(k, _hashable(defaults[k])):
             continue
         out.append(f"{k}={list(v) if isinstance(v, tuple) else v}")
     return " ".join(out)

@@ -70,7 +70,7 @@ class TrainConfig:
     root_obs: bool = True
     contact_forces: bool = False
     episode_length: int = 1000
-    solver_iterations: int = 2
+    solver_iterations: int = 0  # MJX Newton iterations; 0: the robot's (Ant 4, HalfCheetah 2)
     ls_iterations: int = 4
     ctrl_cost_scale: float = 1.0  # times the task's control-cost weight (1 = the task's)
     # Credit assignment
@@ -238,6 +238,17 @@ class TrainConfig:
             )
         return notes
 
+    def resolved(self) -> TrainConfig:
+        """The config as it runs: `solver_iterations` 0 replaced by the robot's own
+        (`envs.SOLVER_DEFAULTS`), so a saved config names its physics whatever the defaults
+        become (the runner's config.json, run_figure.py's records)."""
+        from mbca_jax.envs import canonical_name, solver_defaults
+
+        if self.solver_iterations:
+            return self
+        its = solver_defaults(canonical_name(self.env))["solver_iterations"]
+        return dataclasses.replace(self, solver_iterations=its)
+
     def env_options(self) -> dict[str, Any]:
         from mbca_jax.envs import task_spec
 
@@ -246,7 +257,7 @@ class TrainConfig:
             "root_obs": self.root_obs,
             "contact_forces": self.contact_forces,
             "episode_length": self.episode_length,
-            "solver_iterations": self.solver_iterations,
+            "solver_iterations": self.resolved().solver_iterations,
             "ls_iterations": self.ls_iterations,
             "ctrl_cost_weight": task_spec(self.env).ctrl_cost_weight * self.ctrl_cost_scale,
         }
@@ -363,13 +374,12 @@ def _check_environment(c: TrainConfig) -> None:
         canonical_name(c.env)
     except ValueError:
         raise ConfigError("--env", f"unknown env {c.env!r}; allowed: {', '.join(ENVS)}") from None
-    _positive_ints(
-        {
-            "--episode-length": c.episode_length,
-            "--solver-iterations": c.solver_iterations,
-            "--ls-iterations": c.ls_iterations,
-        }
-    )
+    _positive_ints({"--episode-length": c.episode_length, "--ls-iterations": c.ls_iterations})
+    its = c.solver_iterations
+    if not isinstance(its, int) or isinstance(its, bool) or its < 0:
+        raise ConfigError(
+            "--solver-iterations", f"must be 0 (the robot's) or a positive integer, got {its!r}"
+        )
     x = c.ctrl_cost_scale
     if isinstance(x, bool) or not isinstance(x, (int, float)) or not 0 <= x < float("inf"):
         raise ConfigError("--ctrl-cost-scale", f"must be a finite number >= 0, got {x!r}")
@@ -620,7 +630,8 @@ _HELP = {
     "root_obs": "give every agent the root's state (height, orientation, velocities)",
     "contact_forces": "add each agent's bodies' external contact forces to its observation",
     "episode_length": "steps before an episode is truncated",
-    "solver_iterations": "MJX Newton solver iterations (see README, Physics settings)",
+    "solver_iterations": "MJX Newton solver iterations; 0 = the robot's own: HalfCheetah 2, "
+    "Ant 4 (docs/GUIDE.md, Physics settings)",
     "ls_iterations": "MJX line-search iterations",
     "ctrl_cost_scale": "multiply the task's control-cost weight (HalfCheetah 0.1, Ant 0.5) by "
     "this; 1 = the task as published, 0 = no control cost (a diagnostic: it changes the reward, "

@@ -125,7 +125,7 @@ def _prepare_out(cfg: TrainConfig, out: str, resume: bool) -> None:
     except OSError as e:
         raise RunError(f"--out {out} is not writable ({e.strerror})") from None
     with open(cfg_path, "w") as f:
-        json.dump(cfg.to_json(), f, indent=1)
+        json.dump(cfg.resolved().to_json(), f, indent=1)
 
 
 def load_run_config(out: str) -> TrainConfig:

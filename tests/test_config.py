@@ -2,6 +2,7 @@
 the robot built once per run."""
 
 import dataclasses
+import json
 
 import pytest
 
@@ -10,7 +11,13 @@ from mbca_jax.config import FIELD_GROUPS, ConfigError, TrainConfig
 
 # One bad value per group, each caught by its own group's check alone.
 BAD = {
-    "environment": {"env": "hopper", "episode_length": 0, "ctrl_cost_scale": -1.0, "obs_depth": -1},
+    "environment": {
+        "env": "hopper",
+        "episode_length": 0,
+        "ctrl_cost_scale": -1.0,
+        "obs_depth": -1,
+        "solver_iterations": -1,
+    },
     "credit": {
         "credit": "oracle",
         "semivalue": "owen",
@@ -48,6 +55,22 @@ def test_each_group_checks_its_own_fields(group):
         if group != "run":  # the others read the run's batch size, so only run's break them
             for g in others:
                 config._FIELD_CHECKS[g](cfg)
+
+
+def test_solver_iterations_zero_is_the_robots_own_and_saved_configs_name_it(tmp_path):
+    """solver_iterations 0 (the default) runs each robot's solver (Ant 4, HalfCheetah 2);
+    `resolved()` writes that number, which is what a run's config.json holds; a given count
+    is kept."""
+    for env, its in (("ant", 4), ("halfcheetah", 2)):
+        cfg = TrainConfig(env=env)
+        assert cfg.solver_iterations == 0 and cfg.resolved().solver_iterations == its
+        assert cfg.env_options()["solver_iterations"] == its
+        assert envs.solver_defaults(env)["solver_iterations"] == its
+        runner._prepare_out(cfg, str(tmp_path / env), resume=False)
+        saved = TrainConfig.from_json(json.loads((tmp_path / env / "config.json").read_text()))
+        assert saved == dataclasses.replace(cfg, solver_iterations=its)
+    three = TrainConfig(env="ant", solver_iterations=3)
+    assert three.resolved() is three and three.env_options()["solver_iterations"] == 3
 
 
 def test_robot_checks_need_the_robot_and_fields_do_not():

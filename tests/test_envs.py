@@ -222,12 +222,16 @@ def test_loading_a_robot_prints_no_known_mujoco_warning(capfd, tmp_path, monkeyp
 
 
 def test_solver_defaults():
-    # The env runs Newton with 2 iterations and 4 line-search steps; MuJoCo C's reference
-    # (load_model) keeps the XML's 4 iterations / 50 line-search steps.
-    assert SOLVER_DEFAULTS == {"solver_iterations": 2, "ls_iterations": 4}
+    # The env runs Newton with 4 line-search steps and 2 iterations (HalfCheetah) or 4 (Ant);
+    # MuJoCo C's reference (load_model) keeps the XML's 4 iterations / 50 line-search steps.
+    assert SOLVER_DEFAULTS == {
+        "halfcheetah": {"solver_iterations": 2, "ls_iterations": 4},
+        "ant": {"solver_iterations": 4, "ls_iterations": 4},
+    }
     for name in ROBOTS:
         env = make(name)
-        assert (env.mj_model.opt.iterations, env.mj_model.opt.ls_iterations) == (2, 4)
+        its = {"halfcheetah": 2, "ant": 4}[name]
+        assert (env.mj_model.opt.iterations, env.mj_model.opt.ls_iterations) == (its, 4)
         ref = load_model(name)
         assert (ref.opt.iterations, ref.opt.ls_iterations) == (4, 50)
     assert make("ant", solver_iterations=3, ls_iterations=7).mj_model.opt.iterations == 3

@@ -365,14 +365,14 @@ def test_study_table_pools_base_seeds_and_pairs_each_method_with_its_mappo(tmp_p
         r["config"].update(num_envs=16, rollout_length=64, num_minibatches=4, seed=seed, **cfg)
         return r
 
-    s4 = {"solver_iterations": 4}
+    s3 = {"solver_iterations": 3}
     runs = [
         run("MAPPO", "shared", 0, [10.0, 11.0]),
         run("MAPPO base seed 2", "shared", 2, [12.0, 13.0]),
         run("MB", "model", 0, [20.0, 21.0], credit_lambda=0.95),
-        run("MAPPO s4", "shared", 0, [30.0, 31.0], **s4),
-        run("MB s4", "model", 0, [1.0, 2.0], **s4),
-        run("MB s4 base seed 4", "model", 4, [3.0, 4.0], **s4),  # no MAPPO on base seed 4
+        run("MAPPO s3", "shared", 0, [30.0, 31.0], **s3),
+        run("MB s3", "model", 0, [1.0, 2.0], **s3),
+        run("MB s3 base seed 4", "model", 4, [3.0, 4.0], **s3),  # no MAPPO on base seed 4
     ]
     short = run("MB short", "model", 0, [5.0, 5.0])
     short["metrics"] = short["metrics"][:5]
@@ -383,19 +383,19 @@ def test_study_table_pools_base_seeds_and_pairs_each_method_with_its_mappo(tmp_p
         with open(paths[-1], "w") as f:
             json.dump({"figure": "overall", "env": "ant", "card": "cpu", "runs": rs}, f)
     rows = {r["method"]: r for r in study_table.load_rows(paths, "cpu")}
-    assert sorted(rows) == ["MAPPO", "MAPPO s4", "MB", "MB long", "MB s4"]
+    assert sorted(rows) == ["MAPPO", "MAPPO s3", "MB", "MB long", "MB s3"]
     assert rows["MAPPO"]["final"] == [10.0, 11.0, 12.0, 13.0]
     assert rows["MB"]["mappo"] == "MAPPO" and rows["MB"]["n"] == (2, 2)  # base seed 0 only
     assert rows["MB"]["p_final"] == pytest.approx(1 / 6) and rows["MB"]["mappo_final"] == 10.5
-    assert rows["MB s4"]["final"] == [1.0, 2.0, 3.0, 4.0]
-    assert rows["MB s4"]["mappo"] == "MAPPO s4" and rows["MB s4"]["p_final"] == 1.0
+    assert rows["MB s3"]["final"] == [1.0, 2.0, 3.0, 4.0]
+    assert rows["MB s3"]["mappo"] == "MAPPO s3" and rows["MB s3"]["p_final"] == 1.0
     assert rows["MAPPO"]["p_final"] is None
-    assert study_table.differs(rows["MB s4"], "cpu") == "solver_iterations=4"
+    assert study_table.differs(rows["MB s3"], "cpu") == "solver_iterations=3"
     assert study_table.differs(rows["MB"], "cpu") == ""
     assert rows["MB long"]["mappo"] is None  # no MAPPO ran as long
     # Of two MAPPO rows of the same settings, the one on the MB row's own card is its pair,
     # whichever file comes first.
-    elsewhere = run("MAPPO s4 on a GPU", "shared", 0, [50.0, 51.0], **s4)
+    elsewhere = run("MAPPO s3 on a GPU", "shared", 0, [50.0, 51.0], **s3)
     with open(tmp_path / "gpu.json", "w") as f:
         json.dump(
             {"figure": "overall", "env": "ant", "card": "NVIDIA H100", "runs": [elsewhere]}, f
@@ -403,18 +403,18 @@ def test_study_table_pools_base_seeds_and_pairs_each_method_with_its_mappo(tmp_p
     both = {
         r["method"]: r for r in study_table.load_rows([str(tmp_path / "gpu.json"), *paths], "cpu")
     }
-    assert both["MB s4"]["mappo"] == "MAPPO s4" and both["MB s4"]["mappo_final"] == 30.5
+    assert both["MB s3"]["mappo"] == "MAPPO s3" and both["MB s3"]["mappo_final"] == 30.5
     # The same label and base seed rerun on another card is a replicate, not new seeds: a row
     # of its own, paired with the MAPPO of its card.
     again = [
-        run("MAPPO s4", "shared", 0, [35.0, 36.0], **s4),
-        run("MB s4", "model", 0, [7.0, 8.0], **s4),
+        run("MAPPO s3", "shared", 0, [35.0, 36.0], **s3),
+        run("MB s3", "model", 0, [7.0, 8.0], **s3),
     ]
     with open(tmp_path / "h200.json", "w") as f:
         json.dump({"figure": "overall", "env": "ant", "card": "NVIDIA H200", "runs": again}, f)
     replicas = [
         r for r in study_table.load_rows([*paths, str(tmp_path / "h200.json")], "cpu")
-        if r["method"] == "MB s4"
+        if r["method"] == "MB s3"
     ]  # fmt: skip
     assert [(r["cards"], r["final"], r["mappo_final"]) for r in replicas] == [
         (["cpu"], [1.0, 2.0, 3.0, 4.0], 30.5),
@@ -426,23 +426,41 @@ def test_study_table_pools_base_seeds_and_pairs_each_method_with_its_mappo(tmp_p
     assert study_table.differs(rows["MB long"], "cpu") == "total_steps=400000"
     # The paper scale is its step count: a 10 M-step run on another env count is one of its
     # rows, with the env count among its settings; the cpu scale leaves out other batches.
-    paper = run("MAPPO 1024 envs", "shared", 0, [40.0, 41.0])
-    paper["config"]["num_envs"] = 1024
-    for i, m in enumerate(paper["metrics"]):
-        m["env_steps"] = 1_048_576 * (i + 1)
+    # Ant's paper scale is 1024 envs x 10,485,760 steps on its own 4 solver iterations, so such
+    # a run differs in nothing and one of HalfCheetah's batch (4096 envs, 10 M steps, 2
+    # iterations) names all three.
+    paper = run("MAPPO 2048 envs", "shared", 0, [40.0, 41.0], solver_iterations=0)
+    paper["config"]["num_envs"] = 2048
+    ant_paper = run("MAPPO ant", "shared", 0, [42.0, 43.0], solver_iterations=4)
+    old_batch = run("MAPPO 4096", "shared", 0, [44.0, 45.0], solver_iterations=2)
+    gpu = {"rollout_length": 16, "num_minibatches": 32}
+    ant_paper["config"].update(num_envs=1024, total_steps=10_485_760, **gpu)
+    old_batch["config"].update(num_envs=4096, total_steps=10_000_000, **gpu)
+    for r in (paper, ant_paper, old_batch):
+        for i, m in enumerate(r["metrics"]):
+            m["env_steps"] = 1_048_576 * (i + 1)
     with open(tmp_path / "c.json", "w") as f:
-        json.dump({"figure": "overall", "env": "ant", "card": "cpu", "runs": [paper]}, f)
-    rows_paper = study_table.load_rows([str(tmp_path / "c.json")], "paper")
-    assert [r["method"] for r in rows_paper] == ["MAPPO 1024 envs"]
-    assert "num_envs=1024" in study_table.differs(rows_paper[0], "paper").split()
+        runs_c = [paper, ant_paper, old_batch]
+        json.dump({"figure": "overall", "env": "ant", "card": "cpu", "runs": runs_c}, f)
+    rows_paper = {
+        r["method"]: r for r in study_table.load_rows([str(tmp_path / "c.json")], "paper")
+    }
+    assert sorted(rows_paper) == ["MAPPO 2048 envs", "MAPPO 4096", "MAPPO ant"]
+    assert "num_envs=2048" in study_table.differs(rows_paper["MAPPO 2048 envs"], "paper").split()
+    assert study_table.differs(rows_paper["MAPPO ant"], "paper") == ""
+    assert study_table.differs(rows_paper["MAPPO 4096"], "paper") == (
+        "num_envs=4096 solver_iterations=2 total_steps=10000000"
+    )
     assert study_table.load_rows([str(tmp_path / "c.json")], "cpu") == []
+    assert run_figure.scale_sizes("gpu", "ant")["num_envs"] == 1024
+    assert run_figure.scale_sizes("gpu", "halfcheetah") == run_figure.SCALES["gpu"]
 
     argv = sys.argv
     try:
         sys.argv = ["study_table.py", *paths, "--scale", "cpu", "--out", str(tmp_path / "t.json")]
         study_table.main()
         out = capsys.readouterr().out
-        assert "| ant, cpu scale |" in out and "| MB s4 | solver_iterations=4 |" in out
+        assert "| ant, cpu scale |" in out and "| MB s3 | solver_iterations=3 |" in out
         assert len(json.load(open(tmp_path / "t.json"))) == 5
         sys.argv = ["study_table.py", str(tmp_path / "none.json")]
         with pytest.raises(SystemExit):

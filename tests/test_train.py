@@ -38,9 +38,12 @@ VARIANTS = {
     "model-team-adv-norm": dict(credit="model", adv_norm_scope="team"),
 }
 
-# Plumbing: the smallest networks and batches the checks need; episodes of 10 steps finish.
+# Plumbing: the smallest networks and batches the checks need; episodes of 10 steps finish;
+# the cheaper 2-iteration solver (Ant's default is 4: the trainer's checks need no walking
+# gait, and tests/golden recorded these shapes on it).
 TINY = TrainConfig(
     env="ant",
+    solver_iterations=2,
     seeds=2,
     num_envs=4,
     rollout_length=8,

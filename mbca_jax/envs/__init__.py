@@ -28,6 +28,7 @@ __all__ = [
     "MultiAgentEnv",
     "Layout",
     "SOLVER_DEFAULTS",
+    "solver_defaults",
 ]
 
 # Brax's MuJoCo models and rewards (brax/envs/half_cheetah.py, ant.py).
@@ -48,10 +49,16 @@ _ALIASES = {"half_cheetah": "halfcheetah", "cheetah": "halfcheetah"}
 PARTITIONS = {"halfcheetah": ("6x1", "2x3"), "ant": ("8x1", "4x2", "2x4")}
 DEFAULT_PARTITION = {"halfcheetah": "6x1", "ant": "8x1"}
 
-# Solver settings used unless overridden: Newton with 2 iterations and 4 line-search steps.
-# Measured against MuJoCo C with the models' own settings (4 iterations, 50 line-search
-# steps): see README "Physics settings" and tests/test_envs.py::test_matches_mujoco_c.
-SOLVER_DEFAULTS = {"solver_iterations": 2, "ls_iterations": 4}
+# Each robot's solver settings unless overridden: Newton with 4 line-search steps and 2
+# iterations (HalfCheetah) or 4 (Ant). Both match MuJoCo C with the models' own settings (4
+# iterations, 50 line-search steps) to float32 in one step (docs/GUIDE.md "Physics settings",
+# tests/test_envs.py::test_matches_mujoco_c); on Ant at 2 iterations no method walks in the
+# paper's 10 M steps, at 4 MAPPO does (experiments/RESULTS.md, "Paper scale on 4 solver
+# iterations").
+SOLVER_DEFAULTS = {
+    "halfcheetah": {"solver_iterations": 2, "ls_iterations": 4},
+    "ant": {"solver_iterations": 4, "ls_iterations": 4},
+}
 
 _OPTIONS = (
     "obs_depth",
@@ -106,6 +113,11 @@ def task_spec(name: str) -> TaskSpec:
     return _SPECS[canonical_name(name)][1]
 
 
+def solver_defaults(name: str) -> dict[str, int]:
+    """Robot `name`'s solver settings unless overridden (`SOLVER_DEFAULTS`)."""
+    return dict(SOLVER_DEFAULTS[canonical_name(name)])
+
+
 def make(
     name: str, partition: str | Sequence[Sequence[str]] | None = None, **options: Any
 ) -> MultiAgentEnv:
@@ -116,15 +128,16 @@ def make(
       partition: a preset ("6x1", "2x3" for halfcheetah; "8x1", "4x2", "2x4" for ant), or a
         list of lists of joint names (one list per agent). Default: one agent per joint.
       **options: obs_depth (1), root_obs (True), contact_forces (False), episode_length
-        (1000), n_frames (5), solver_iterations (2), ls_iterations (4), reset_noise_scale
-        (0.1), ctrl_cost_weight, healthy_reward, terminate_when_unhealthy, healthy_z_range,
-        forward_reward_weight (the task's defaults).
+        (1000), n_frames (5), solver_iterations and ls_iterations (`SOLVER_DEFAULTS`:
+        HalfCheetah 2 / 4, Ant 4 / 4), reset_noise_scale (0.1), ctrl_cost_weight,
+        healthy_reward, terminate_when_unhealthy, healthy_z_range, forward_reward_weight (the
+        task's defaults).
     """
     name = canonical_name(name)
     unknown = sorted(set(options) - set(_OPTIONS))
     if unknown:
         raise ValueError(f"unknown env option(s) {unknown}; allowed: {', '.join(_OPTIONS)}")
-    opts = {**SOLVER_DEFAULTS, **options}
+    opts = {**solver_defaults(name), **options}
     for k in ("episode_length", "n_frames", "solver_iterations", "ls_iterations"):
         if k in opts and int(opts[k]) < 1:
             raise ValueError(f"{k} must be a positive integer, got {opts[k]!r}")
