@@ -17,7 +17,8 @@ Physics (`--physics`):
         off. Env count: the published one unless --num-envs.
   mbca  the same Brax env with exactly mbca_jax's MuJoCo options (the whole `opt` of
         `mbca_jax.envs.make(name).mjx_model`: the robot's default solver, HalfCheetah 2 / Ant
-        4 iterations, 4 line-search steps, Euler damping on) and, in compare.py, mbca_jax's env count.
+        4 iterations, 4 line-search steps, Euler damping on) and, in compare.py, mbca_jax's
+        env count.
 
 Timing comes from Brax itself: `progress_fn` is called after the initial eval and after every
 training epoch + eval; each call's metrics carry `training/sps` (the epoch's env steps over its

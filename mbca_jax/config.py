@@ -242,11 +242,11 @@ class TrainConfig:
         """The config as it runs: `solver_iterations` 0 replaced by the robot's own
         (`envs.SOLVER_DEFAULTS`), so a saved config names its physics whatever the defaults
         become (the runner's config.json, run_figure.py's records)."""
-        from mbca_jax.envs import canonical_name, solver_defaults
+        from mbca_jax.envs import solver_defaults
 
         if self.solver_iterations:
             return self
-        its = solver_defaults(canonical_name(self.env))["solver_iterations"]
+        its = solver_defaults(self.env)["solver_iterations"]
         return dataclasses.replace(self, solver_iterations=its)
 
     def env_options(self) -> dict[str, Any]:

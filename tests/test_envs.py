@@ -238,8 +238,8 @@ def test_solver_defaults():
 
 
 def test_one_step_matches_mujoco_c(robot):
-    # Measured (seeds above): median qpos / qvel error 1.4e-7 / 5.5e-6 (halfcheetah), 4.1e-7 /
-    # 1.2e-5 (ant). The tail is heavy: 12% (halfcheetah) / 19% (ant) of steps are off by more
+    # Measured at 2 iterations (seeds above; Ant's default is 4, closer still): median qpos /
+    # qvel error 1.4e-7 / 5.5e-6 (halfcheetah), 4.1e-7 / 1.2e-5 (ant). The tail is heavy: 12% (halfcheetah) / 19% (ant) of steps are off by more
     # than 1e-3 in qpos (worst 0.2 / 0.05): contact onsets, where 2 Newton iterations do not
     # converge. MuJoCo C itself with 2 iterations leaves C with 4 at exactly these steps, so
     # this is the solver setting, not MJX. Hence the median.
@@ -250,9 +250,9 @@ def test_one_step_matches_mujoco_c(robot):
 
 
 def test_one_solver_iteration_is_not_enough():
-    # Why the default is 2 iterations: with 1, Ant's one-step qvel error has median 0.42 (qpos
-    # 8e-3; the test above would fail); with 2 it is 1.2e-5. (physics_fidelity.py, from zero
-    # warm starts, measured a median of 1.16.)
+    # Why no robot's default is 1 iteration: with 1, Ant's one-step qvel error has median 0.42
+    # (qpos 8e-3; the test above would fail); with 2 it is 1.2e-5, with its default 4 smaller.
+    # (physics_fidelity.py, from zero warm starts, measured a median of 1.16.)
     robot = _robot("ant")
     env1, step1 = _stepper("ant", solver_iterations=1)
     assert env1.mj_model.opt.iterations == 1
