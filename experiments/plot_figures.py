@@ -212,6 +212,15 @@ def pool_base_seeds(runs: list[dict]) -> list[dict]:
     return out
 
 
+def nan_mean_std(vals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std over seeds of (P, S) values, NaN ignored; NaN, without numpy's warning,
+    at the log points where no seed has a value (before the first whole episode ends)."""
+    mu, sd = np.full(len(vals), np.nan), np.full(len(vals), np.nan)
+    seen = ~np.isnan(vals).all(axis=1)
+    mu[seen], sd[seen] = np.nanmean(vals[seen], axis=1), np.nanstd(vals[seen], axis=1)
+    return mu, sd
+
+
 def plot(result: dict, path: str, reference: list[dict] | None = None) -> None:
     figure = result["figure"]
     runs = pool_base_seeds(result["runs"])
@@ -227,7 +236,7 @@ def plot(result: dict, path: str, reference: list[dict] | None = None) -> None:
     for run in runs:
         steps, vals = seed_curves(run["metrics"])
         vals = smooth_ffill(vals)
-        mu, sd = np.nanmean(vals, axis=1), np.nanstd(vals, axis=1)
+        mu, sd = nan_mean_std(vals)
         (line,) = axes[0, 0].plot(steps, mu, label=run["label"])
         axes[0, 0].fill_between(steps, mu - sd, mu + sd, color=line.get_color(), alpha=0.2)
         if ncols >= 3:

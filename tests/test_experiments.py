@@ -5,6 +5,7 @@ import importlib.util
 import json
 import os
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -124,6 +125,17 @@ _rf_spec = importlib.util.spec_from_file_location(
 )
 run_figure = importlib.util.module_from_spec(_rf_spec)
 _rf_spec.loader.exec_module(run_figure)
+
+
+def test_seed_band_is_nan_without_a_warning_before_the_first_episode():
+    """The return band's mean and std over seeds: NaN where no seed finished an episode (no
+    numpy warning), the finished seeds' where some did."""
+    vals = np.array([[np.nan, np.nan], [1.0, np.nan], [1.0, 3.0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        mu, sd = plot_figures.nan_mean_std(vals)
+    np.testing.assert_array_equal(mu, [np.nan, 1.0, 2.0])
+    np.testing.assert_array_equal(sd, [np.nan, 0.0, 1.0])
 
 
 def test_plot_pools_the_base_seeds_of_one_method(tmp_path):
