@@ -64,12 +64,12 @@ def _batch(scale: str, num_minibatches: int, env: str | None = None) -> dict:
 # Each scale's batch and step count, the smallest env steps per seed of its runs, and whether a
 # run of another env count belongs to it (paper: 10 M env steps per seed define it, the batch is
 # one of the settings; the smaller scales are told apart by their batch).
+_RUN_SCALE = {"paper": ("gpu", 32), "proxy": ("proxy", 32), "cpu": ("cpu", 4)}  # run_figure's
 SCALES = {
-    "paper": (_batch("gpu", 32), 10_000_000, True),
-    "proxy": (_batch("proxy", 32), 500_000, False),
-    "cpu": (_batch("cpu", 4), 100_000, False),
+    "paper": (_batch(*_RUN_SCALE["paper"]), 10_000_000, True),
+    "proxy": (_batch(*_RUN_SCALE["proxy"]), 500_000, False),
+    "cpu": (_batch(*_RUN_SCALE["cpu"]), 100_000, False),
 }
-_RUN_SCALE = {"paper": ("gpu", 32), "proxy": ("proxy", 32), "cpu": ("cpu", 4)}  # of SCALES
 DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
 
 
