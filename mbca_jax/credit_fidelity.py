@@ -18,7 +18,10 @@ and for a model run the same again with γ = 0 (the reward model f_r alone). Rep
 agent: the correlation of the learned credit with the simulator's over all states,
 R² = 1 - Σ(φ̂ - φ*)² / Σ(φ* - mean φ*)², the fraction of states where the signs agree, and
 the two credits' standard deviations.
-The simulator's value of the full coalition reproduces the recorded rewards (checked).
+A state counts only where the simulator reproduces the recorded reward, both in the replay
+that recovers its physics state and in its full coalition's step (a GPU's rounding, grown by
+contacts, can move a replay off the recording); the share kept is reported, and the
+measurement fails below half.
 A `--credit-lambda` run is compared on its one-step semivalue (its trace is observed returns,
 not modelled). Also reported: the share of states whose step ended the episode and the share
 where the simulator's coalitions disagree on whether it ends.
@@ -38,7 +41,17 @@ import numpy as np
 from mbca_jax.cache import enable_compile_cache
 from mbca_jax.runs import OneLineParser, ViewError, check_out
 
-__all__ = ["agreement", "credit_fidelity", "main"]
+__all__ = ["agreement", "credit_fidelity", "main", "on_recording"]
+
+# The replay runs the collection's batched step again, inside another program: on a CPU it
+# matches to ~1e-6, but a GPU's fused collection rounds differently and contacts grow that
+# step by step (an H200's HalfCheetah replay left the recording in 23 % of its 65,536
+# states, Ant's in 6 % of 16,384). The full coalition steps each state inside yet another
+# batch shape (lax.map over states, vmap over coalitions); Ant's contacts can grow its
+# rounding to ~3e-3 in a step's reward on a CPU, ~2e-2 in HalfCheetah's on a GPU.
+REPLAY_TOL = 1e-3  # absolute, in reward units
+FULL_RTOL = 1e-2  # relative to max(1, |recorded reward|)
+MIN_KEPT = 0.5  # below this share of states kept, the measurement fails
 
 
 def agreement(model: np.ndarray, truth: np.ndarray) -> dict[str, list[float]]:
@@ -58,6 +71,16 @@ def agreement(model: np.ndarray, truth: np.ndarray) -> dict[str, list[float]]:
         "std_model": model.std(0).tolist(),
         "std_simulator": truth.std(0).tolist(),
     }
+
+
+def on_recording(replayed: Any, recorded: Any, tol: float = REPLAY_TOL) -> Any:
+    """(T, E) bool: True where env e's replay has reproduced the recorded reward within `tol`
+    at step t and at every step before it (rewards (T, E)); once off, an env stays off, since
+    its later states are no longer the recorded ones."""
+    import jax.numpy as jnp
+
+    off = jnp.abs(jnp.asarray(replayed) - jnp.asarray(recorded)) > tol
+    return jnp.cumsum(off, axis=0) == 0
 
 
 def _exact_config(run_dir: str, cfg, seed_index: int):
@@ -103,6 +126,7 @@ def _summary(cfg, env, res: dict) -> dict[str, Any]:
         "gamma": cfg.gamma,
         "credit_lambda": cfg.credit_lambda,  # > 0: the numbers are of the one-step part
         "recorded_reward_max_error": float(res["recorded_reward_error"]),
+        "kept_fraction": res["kept_fraction"],  # of the collected states, those `states` counts
         # Share of states whose recorded step ended the episode, and share where the
         # simulator's coalitions disagree on whether it ends (what a per-coalition
         # termination, --credit-termination model, can credit at all).
@@ -149,7 +173,7 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
         _, (states, rewards) = jax.lax.scan(replay, ts.env, batch.action)
         flat = lambda x: x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])  # some leaves are empty
         states = jax.tree.map(flat, states)
-        out = {"replay_error": jnp.max(jnp.abs(rewards - batch.reward))}
+        on_track = on_recording(rewards, batch.reward).reshape(-1)  # (B,)
         ts_p, d = trainer.phases["prepare"](ts, batch)
 
         def coalitions(state_a):  # every coalition's one step in the simulator, from one state
@@ -163,9 +187,13 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
 
         # lax.map over the states, vmap over the coalitions: the doubly vmapped env.step
         # (32 states x 256 Ant coalitions) ran for over 8 minutes on XLA:CPU, this takes 1 s.
-        r, s2, term = jax.lax.map(coalitions, (states, d.a_env))  # (B, K), (B, K, S), (B, K)
-        v2 = trainer.value(ts_p, s2)
-        out["recorded_reward_error"] = jnp.max(jnp.abs(r[:, -1] - d.r))  # mask 2^n-1 = all
+        # On a GPU one state at a time leaves it idle: 256 states a step there.
+        per_step = None if jax.default_backend() == "cpu" else 256
+        r, s2, term = jax.lax.map(coalitions, (states, d.a_env), batch_size=per_step)
+        v2 = trainer.value(ts_p, s2)  # r, term (B, K); s2 (B, K, S)
+        full_error = jnp.abs(r[:, -1] - d.r)  # mask 2^n-1 = all
+        kept = on_track & (full_error <= FULL_RTOL * jnp.maximum(1.0, jnp.abs(d.r)))
+        out = {"kept": kept, "recorded_reward_error": jnp.max(jnp.where(kept, full_error, 0.0))}
         out["ended"] = jnp.mean(term[:, -1])
         out["split"] = jnp.mean(jnp.any(term, axis=1) & ~jnp.all(term, axis=1))
         for name, g in parts.items():
@@ -175,15 +203,15 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
         return out
 
     res = jax.device_get(measure(ts, jax.random.PRNGKey(seed)))
-    # The replay runs the collection's own batched step again: it must match to rounding.
-    # The full coalition steps each state inside another batch shape (lax.map over states,
-    # vmap over coalitions), whose float rounding differs; Ant's contacts can grow that to
-    # ~3e-3 in a step's reward (seen once in 4,096 states), so it gets 1 % of a unit reward.
-    if res["replay_error"] > 1e-4 or res["recorded_reward_error"] > 1e-2:
+    kept = np.asarray(res.pop("kept"))
+    res["kept_fraction"] = float(kept.mean())
+    if res["kept_fraction"] < MIN_KEPT:
         raise RuntimeError(
-            "the simulator did not reproduce the collected rewards "
-            f"(replay {res['replay_error']:.3g}, full coalition {res['recorded_reward_error']:.3g})"
+            "the simulator did not reproduce the collected rewards: only "
+            f"{res['kept_fraction']:.1%} of the states did (needs {MIN_KEPT:.0%})"
         )
+    for name in parts:
+        res[name] = tuple(np.asarray(x)[kept] for x in res[name])
     return _summary(cfg, env, res)
 
 
@@ -205,7 +233,8 @@ def table(res: dict[str, Any]) -> str:
         )
     rows.append(
         f"\nepisode ended at {res['ended_fraction']:.4f} of the states; the simulator's "
-        f"coalitions disagree on the end at {res['coalition_split_end_fraction']:.4f}"
+        f"coalitions disagree on the end at {res['coalition_split_end_fraction']:.4f}; "
+        f"{res['kept_fraction']:.1%} of the collected states reproduced by the simulator"
     )
     return "\n".join(rows)
 

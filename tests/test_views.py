@@ -345,12 +345,26 @@ def test_agreement_of_credits():
         credit_fidelity.agreement(truth, truth[:, :2])
 
 
+def test_on_recording_drops_an_env_from_its_first_step_off_the_recording():
+    recorded = np.zeros((4, 3), np.float32)  # (T, E)
+    replayed = recorded.copy()
+    replayed[1, 0] = 5e-3  # env 0 leaves the recording at t = 1 ...
+    replayed[2, 0] = 0.0  # ... and stays dropped though its reward matches again
+    replayed[3, 2] = -2e-3  # env 2 at the last step only
+    replayed[:, 1] = 9e-4  # env 1 within the tolerance throughout
+    kept = np.asarray(credit_fidelity.on_recording(replayed, recorded))
+    expected = np.array([[1, 1, 1], [0, 1, 1], [0, 1, 1], [0, 1, 0]], bool)
+    np.testing.assert_array_equal(kept, expected)
+    assert np.asarray(credit_fidelity.on_recording(replayed, recorded, tol=1e-2)).all()
+
+
 def test_credit_fidelity_steps_the_simulator_for_every_coalition(run_dir):
     """The simulator's full coalition reproduces the collected rewards; every agent gets
     finite agreement numbers for the full value and the reward part."""
     res = credit_fidelity.credit_fidelity(run_dir)
     assert res["env"] == "ant" and len(res["agents"]) == 8
-    assert res["states"] == CFG.num_envs * CFG.rollout_length
+    assert res["states"] == CFG.num_envs * CFG.rollout_length  # on a CPU every state is kept
+    assert res["kept_fraction"] == 1.0
     assert res["recorded_reward_max_error"] < 1e-4
     for part in ("full", "reward_only"):
         for k, v in res[part].items():
