@@ -128,6 +128,8 @@ def reference_curves(records: list[dict], env: str, physics: str = "mbca"):
     recs = [r for r in records if r["env"] == env and r["physics"] == physics]
     if not recs:
         return None
+    if len({solver(r) for r in recs}) > 1:
+        raise ValueError(f"{env}: records of several solvers {sorted({solver(r) for r in recs})}")
     curves = [np.asarray(r["eval_curve"], dtype=float) for r in recs]
     steps = curves[0][:, 0]
     for c in curves[1:]:
@@ -136,14 +138,24 @@ def reference_curves(records: list[dict], env: str, physics: str = "mbca"):
     return steps, np.stack([c[:, 1] for c in curves], axis=1)
 
 
+def solver(record: dict) -> tuple[int, int] | None:
+    """(solver iterations, line-search iterations) of a brax_ppo.py record, if it names them."""
+    if "solver_iterations" not in record:
+        return None
+    return int(record["solver_iterations"]), int(record["ls_iterations"])
+
+
 def reference_rows(records: list[dict]) -> list[dict]:
-    """Summary rows of brax_ppo.py records: one per robot, physics and card over its seeds.
+    """Summary rows of brax_ppo.py records: one per robot, physics, solver and card over its
+    seeds; the method names the solver (so a robot's references on two solvers are two rows).
 
     Final return: each seed's last evaluation return, mean ± std over seeds."""
     rows = []
-    groups = sorted({(r["env"], r["physics"], r["card"]) for r in records})
-    for env, physics, card in groups:
-        recs = [r for r in records if (r["env"], r["physics"], r["card"]) == (env, physics, card)]
+    group = lambda r: (r["env"], r["physics"], r["card"], solver(r))  # noqa: E731
+    for env, physics, card, iters in sorted(
+        {group(r) for r in records}, key=lambda g: (*g[:3], g[3] or ())
+    ):
+        recs = [r for r in records if group(r) == (env, physics, card, iters)]
         steps, vals = reference_curves(recs, env, physics)
         seeds = [r["seed"] for r in recs]
         if len(set(seeds)) != len(seeds):
@@ -154,7 +166,9 @@ def reference_rows(records: list[dict]) -> list[dict]:
                 "figure": "overall" if physics == "mbca" else "overall-brax-physics",
                 "env": env,
                 "partition": "single agent",
-                "method": REFERENCE,
+                "method": REFERENCE + (f", solver {iters[0]} / {iters[1]}" if iters else ""),
+                "solver_iterations": iters and iters[0],
+                "ls_iterations": iters and iters[1],
                 "credit": "brax-ppo",
                 "semivalue": None,
                 "samples": None,

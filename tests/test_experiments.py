@@ -310,6 +310,15 @@ def test_brax_reference_rows_and_panel(tmp_path, monkeypatch, capsys):
 
     with pytest.raises(ValueError, match="seed repeated"):
         plot_figures.reference_rows(records[:1] * 2)
+    # Records that name their solver: one row per solver, the method names it.
+    two = [
+        {**records[0], "solver_iterations": 2, "ls_iterations": 4},
+        {**records[1], "solver_iterations": 4, "ls_iterations": 4},
+    ]
+    methods = [r["method"] for r in plot_figures.reference_rows(two)]
+    assert methods == [f"{plot_figures.REFERENCE}, solver {i} / 4" for i in (2, 4)]
+    with pytest.raises(ValueError, match="several solvers"):
+        plot_figures.reference_curves(two, "ant")
     shifted = _brax_record("ant", "mbca", 3, [0, 1, 2, 3])
     with pytest.raises(ValueError, match="different env steps"):
         plot_figures.reference_rows([records[0], shifted])
