@@ -239,15 +239,18 @@ class TrainConfig:
         return notes
 
     def resolved(self) -> TrainConfig:
-        """The config as it runs: `solver_iterations` 0 replaced by the robot's own
-        (`envs.SOLVER_DEFAULTS`), so a saved config names its physics whatever the defaults
-        become (the runner's config.json, run_figure.py's records)."""
+        """The config as it runs, its automatic fields (0) replaced by what they stand for:
+        `solver_iterations` by the robot's own (`envs.SOLVER_DEFAULTS`), `num_minibatches` by
+        `ppo_minibatches`; so a saved config (the runner's config.json, run_figure.py's records)
+        names its physics and PPO batch whatever the defaults become."""
         from mbca_jax.envs import solver_defaults
 
-        if self.solver_iterations:
+        if self.solver_iterations and self.num_minibatches:
             return self
-        its = solver_defaults(self.env)["solver_iterations"]
-        return dataclasses.replace(self, solver_iterations=its)
+        its = self.solver_iterations or solver_defaults(self.env)["solver_iterations"]
+        return dataclasses.replace(
+            self, solver_iterations=its, num_minibatches=self.ppo_minibatches
+        )
 
     def env_options(self) -> dict[str, Any]:
         from mbca_jax.envs import task_spec

@@ -57,20 +57,23 @@ def test_each_group_checks_its_own_fields(group):
                 config._FIELD_CHECKS[g](cfg)
 
 
-def test_solver_iterations_zero_is_the_robots_own_and_saved_configs_name_it(tmp_path):
-    """solver_iterations 0 (the default) runs each robot's solver (Ant 4, HalfCheetah 2);
-    `resolved()` writes that number, which is what a run's config.json holds; a given count
-    is kept."""
+def test_automatic_fields_are_resolved_in_saved_configs(tmp_path):
+    """solver_iterations 0 (the default) runs each robot's solver (Ant 4, HalfCheetah 2) and
+    num_minibatches 0 the automatic PPO minibatch count; `resolved()` writes those numbers,
+    which is what a run's config.json holds; given counts are kept."""
     for env, its in (("ant", 4), ("halfcheetah", 2)):
-        cfg = TrainConfig(env=env)
+        cfg = TrainConfig(env=env)  # 1,024 transitions an iteration: 16 minibatches
         assert cfg.solver_iterations == 0 and cfg.resolved().solver_iterations == its
+        assert cfg.num_minibatches == 0 and cfg.resolved().num_minibatches == 16
         assert cfg.env_options()["solver_iterations"] == its
         assert envs.solver_defaults(env)["solver_iterations"] == its
         runner._prepare_out(cfg, str(tmp_path / env), resume=False)
         saved = TrainConfig.from_json(json.loads((tmp_path / env / "config.json").read_text()))
-        assert saved == dataclasses.replace(cfg, solver_iterations=its)
-    three = TrainConfig(env="ant", solver_iterations=3)
+        assert saved == dataclasses.replace(cfg, solver_iterations=its, num_minibatches=16)
+        assert saved.resolved() is saved
+    three = TrainConfig(env="ant", solver_iterations=3, num_minibatches=8)
     assert three.resolved() is three and three.env_options()["solver_iterations"] == 3
+    assert TrainConfig(env="ant", solver_iterations=3).resolved().solver_iterations == 3
 
 
 def test_robot_checks_need_the_robot_and_fields_do_not():
