@@ -144,7 +144,11 @@ class MultiAgentEnv:
         if not self.contact_forces:
             return jnp.zeros((self.mj_model.nbody, 6), jnp.float32)
         data = mjx.rne_postconstraint(self.mjx_model, data)
-        return jnp.clip(data.cfrc_ext, -1.0, 1.0)
+        # MJX 3.17 keeps cfrc_ext in the backend's part of Data (reading `data.cfrc_ext` is
+        # deprecated there); older MJX has it on Data itself.
+        impl = getattr(data, "_impl", None)
+        cfrc = impl.cfrc_ext if hasattr(impl, "cfrc_ext") else data.cfrc_ext
+        return jnp.clip(cfrc, -1.0, 1.0)
 
     def _initial_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         k1, k2 = jax.random.split(key)
