@@ -11,11 +11,18 @@ _CACHE = os.environ.get(
 enable_compile_cache(_CACHE, min_compile_time_s=0.0, min_entry_size_bytes=-1, override=True)
 
 # `python -m pytest` runs the files on 2 workers (pytest-xdist, `--dist loadfile`: each file's
-# module-level trainers stay in one process) in this order, so the longest files start first
-# and the two workers finish close together: test_train.py (most compiles; the others reuse
-# its TINY programs through the compilation cache) on one, test_parallel.py (a 4-device
-# subprocess, ~3 min alone) then test_views.py and test_robust.py on the other.
-_FIRST = ("test_train.py", "test_parallel.py", "test_views.py", "test_robust.py")
+# module-level trainers stay in one process; a worker takes the next file when it is down to
+# two pending tests) in this order, so the longest files start first and the two workers
+# finish close together: test_train.py (most compiles; the others reuse its TINY programs
+# through the compilation cache) on one, test_learning.py (HalfCheetah's learning runs) on the
+# other, then test_parallel.py (a 4-device subprocess), test_views.py and test_robust.py.
+_FIRST = (
+    "test_train.py",
+    "test_learning.py",
+    "test_parallel.py",
+    "test_views.py",
+    "test_robust.py",
+)
 
 
 def pytest_collection_modifyitems(items):

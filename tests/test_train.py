@@ -4,7 +4,8 @@ Compiling one trainer chunk costs ~40-60 s on a 2-core CPU, so every compiled co
 built once per module (`_trained`) and shared by the tests that need it:
 
 * LEARN (halfcheetah, one per credit mode, 2 seeds, 8 chunks of 5 iterations): the learning
-  tests, the finite-metrics tests on halfcheetah and the distinct-seeds test;
+  tests of test_learning.py (a file of its own, so pytest-xdist trains them on one worker while
+  the other runs the rest of this file);
 * TINY (ant, one per credit mode): the finite-metrics tests on ant; the shared-credit one is
   also what `run()` trains in the files/resume tests (same program -> JAX's persistent
   compilation cache, see conftest.py, serves it without a second compile). Resuming does
@@ -110,11 +111,18 @@ def _trained(env: str, credit: str):
 
 
 # ant first: its TINY programs are the ones test_views.py and test_robust.py train again,
-# which, run on the other xdist worker, then find them in the compilation cache
+# which, run on the other xdist worker, then find them in the compilation cache.
+# (HalfCheetah's LEARN runs are checked the same way in test_learning.py, which pytest-xdist
+# runs beside this file.)
 @pytest.mark.parametrize("credit", CREDITS)
-@pytest.mark.parametrize("env", ["ant", "halfcheetah"])
-def test_every_credit_mode_runs_with_finite_metrics(env, credit):
-    trainer, ts, m = _trained(env, credit)
+def test_every_credit_mode_runs_with_finite_metrics(credit):
+    check_finite_metrics(*_trained("ant", credit), credit)
+
+
+def check_finite_metrics(trainer, ts, m, credit: str) -> None:
+    """Every phase finite, every loss of the mode's learned functions finite and >= 0 (NaN for
+    the ones it does not fit), |a| in (0, 1], the forward reward consistent with the control
+    cost, episodes finished, the final parameters finite."""
     cfg = trainer.config
     k = cfg.iterations_per_chunk
     assert m["critic_loss"].shape == (cfg.num_chunks, cfg.seeds, k)
@@ -149,51 +157,12 @@ def test_every_credit_mode_runs_with_finite_metrics(env, credit):
 
 
 def test_seeds_give_distinct_results():
-    _, ts, m = _trained("halfcheetah", "model")
-    for leaf in jax.tree.leaves(ts.actor):
-        assert leaf.shape[0] == 2
-        if leaf.size > 2 * 8:  # weight matrices (a constant log-std init may coincide)
-            assert not np.allclose(leaf[0], leaf[1])
-    assert not np.allclose(m["mean_reward"][:, 0], m["mean_reward"][:, 1])
-    returns = m["episode_return_sum"].sum(axis=(0, 2)) / m["episodes"].sum(axis=(0, 2))
-    assert returns[0] != returns[1]
-    # Same for the smaller ant programs (every mode).
+    """The two seeds of every ant program differ (HalfCheetah's: test_learning.py)."""
     for credit in CREDITS:
         _, ts, m = _trained("ant", credit)
         w = jax.tree.leaves(ts.critic)
         assert any(not np.allclose(x[0], x[1]) for x in w)
         assert not np.allclose(m["mean_reward"][:, 0], m["mean_reward"][:, 1])
-
-
-# ------------------------------------------------------------------ learning
-
-
-# Mean reward per step (all envs and steps of a chunk) of the first chunk (iterations 1-5) vs
-# the last two chunks (iterations 31-40), per seed. Measured on a 2-core Intel Xeon, 3 base
-# keys x 2 seeds each (rise of the last two chunks over the first; initial policies ~ -0.3 per
-# step):
-#   model  0.24 .. 0.40 (seed-pair means 0.28-0.35)
-#   shared 0.32 .. 0.49 (0.41-0.45)
-#   no learning (actor_lr=1e-9, shared): -0.03 .. 0.05 (pair means 0.01-0.05); a fixed
-#   policy's chunk means scatter by ~0.03.
-# With model_epochs=1 model rose 0.14-0.27; with actor_lr=1e-3 it became erratic (-0.09 .. 0.6).
-# On a 2-core AMD EPYC (same packages, other float rounding), the default key only:
-#   q 0.903 and 0.439 with Q fitted like the other learned functions (normalised input and
-#   target, the critic's step count; the raw-target Q with f_s/f_r's steps rose 0.16 .. 0.29 on
-#   the Xeon, 0.272 and 0.003 here); loo-observed-grand 0.689 and 0.563; model-team-adv-norm
-#   0.496 and 0.515; model and shared kept every seed above 0.05.
-MIN_RISE_MEAN = 0.12  # mean over the 2 seeds: ~4 sd of the no-learning pair mean above it
-MIN_RISE_EACH = 0.05  # and every seed improves by more than a fixed policy's scatter
-
-
-@pytest.mark.parametrize("credit", [*CREDITS, *VARIANTS])
-def test_every_credit_mode_raises_the_return(credit):
-    _, _, m = _trained("halfcheetah", credit)
-    per_chunk = m["mean_reward"].mean(axis=2)  # (chunks, seeds)
-    rise = per_chunk[-2:].mean(axis=0) - per_chunk[0]
-    msg = f"{credit}: mean reward per step by chunk (rows) and seed:\n{np.round(per_chunk, 3)}"
-    assert rise.mean() > MIN_RISE_MEAN, msg
-    assert np.all(rise > MIN_RISE_EACH), msg
 
 
 # ------------------------------------------------------------------ run(): files and resume

@@ -1,0 +1,52 @@
+"""Learning tests of the trainer on HalfCheetah (test_train.py's LEARN runs: one per credit mode
+and variant, 2 seeds, 8 chunks of 5 iterations; ~2-4 min each on a 2-core CPU). A file of their
+own, so pytest-xdist (one file per worker) trains them beside the rest of test_train.py."""
+
+import jax
+import numpy as np
+import pytest
+from test_train import CREDITS, VARIANTS, _trained, check_finite_metrics
+
+
+@pytest.mark.parametrize("credit", CREDITS)
+def test_every_credit_mode_runs_with_finite_metrics_on_halfcheetah(credit):
+    check_finite_metrics(*_trained("halfcheetah", credit), credit)
+
+
+def test_seeds_give_distinct_results():
+    _, ts, m = _trained("halfcheetah", "model")
+    for leaf in jax.tree.leaves(ts.actor):
+        assert leaf.shape[0] == 2
+        if leaf.size > 2 * 8:  # weight matrices (a constant log-std init may coincide)
+            assert not np.allclose(leaf[0], leaf[1])
+    assert not np.allclose(m["mean_reward"][:, 0], m["mean_reward"][:, 1])
+    returns = m["episode_return_sum"].sum(axis=(0, 2)) / m["episodes"].sum(axis=(0, 2))
+    assert returns[0] != returns[1]
+
+
+# Mean reward per step (all envs and steps of a chunk) of the first chunk (iterations 1-5) vs
+# the last two chunks (iterations 31-40), per seed. Measured on a 2-core Intel Xeon, 3 base
+# keys x 2 seeds each (rise of the last two chunks over the first; initial policies ~ -0.3 per
+# step):
+#   model  0.24 .. 0.40 (seed-pair means 0.28-0.35)
+#   shared 0.32 .. 0.49 (0.41-0.45)
+#   no learning (actor_lr=1e-9, shared): -0.03 .. 0.05 (pair means 0.01-0.05); a fixed
+#   policy's chunk means scatter by ~0.03.
+# With model_epochs=1 model rose 0.14-0.27; with actor_lr=1e-3 it became erratic (-0.09 .. 0.6).
+# On a 2-core AMD EPYC (same packages, other float rounding), the default key only:
+#   q 0.903 and 0.439 with Q fitted like the other learned functions (normalised input and
+#   target, the critic's step count; the raw-target Q with f_s/f_r's steps rose 0.16 .. 0.29 on
+#   the Xeon, 0.272 and 0.003 here); loo-observed-grand 0.689 and 0.563; model-team-adv-norm
+#   0.496 and 0.515; model and shared kept every seed above 0.05.
+MIN_RISE_MEAN = 0.12  # mean over the 2 seeds: ~4 sd of the no-learning pair mean above it
+MIN_RISE_EACH = 0.05  # and every seed improves by more than a fixed policy's scatter
+
+
+@pytest.mark.parametrize("credit", [*CREDITS, *VARIANTS])
+def test_every_credit_mode_raises_the_return(credit):
+    _, _, m = _trained("halfcheetah", credit)
+    per_chunk = m["mean_reward"].mean(axis=2)  # (chunks, seeds)
+    rise = per_chunk[-2:].mean(axis=0) - per_chunk[0]
+    msg = f"{credit}: mean reward per step by chunk (rows) and seed:\n{np.round(per_chunk, 3)}"
+    assert rise.mean() > MIN_RISE_MEAN, msg
+    assert np.all(rise > MIN_RISE_EACH), msg
