@@ -139,17 +139,21 @@ def solver_of(sys: Any) -> dict[str, Any]:
     }
 
 
-def make_env(name: str, physics: str) -> Any:
-    """Brax's MJX env `name` with Brax's own physics or exactly mbca_jax's MuJoCo options."""
+def make_env(name: str, physics: str, solver_iterations: int = 0) -> Any:
+    """Brax's MJX env `name` with Brax's own physics or exactly mbca_jax's MuJoCo options
+    (`solver_iterations` > 0 in place of the robot's default; mbca physics only)."""
     from brax import envs
 
+    if physics not in PHYSICS:
+        raise ValueError(f"physics must be one of {PHYSICS}, got {physics!r}")
+    if solver_iterations and physics != "mbca":
+        raise ValueError("solver_iterations applies to --physics mbca only")
     env = envs.get_environment(name, backend="mjx")
     if physics == "mbca":
         from mbca_jax.envs import make
 
-        env.sys = env.sys.replace(opt=make(name).mjx_model.opt)
-    elif physics != "brax":
-        raise ValueError(f"physics must be one of {PHYSICS}, got {physics!r}")
+        its = {"solver_iterations": solver_iterations} if solver_iterations else {}
+        env.sys = env.sys.replace(opt=make(name, **its).mjx_model.opt)
     return env
 
 
@@ -261,6 +265,7 @@ def run(
     run_evals: bool = True,
     raw_steps: int = 0,
     seed: int | None = None,
+    solver_iterations: int = 0,
 ) -> dict[str, Any]:
     """Train Brax PPO on `name` with `physics` and return its timing record (see module doc).
 
@@ -280,7 +285,7 @@ def run(
         num_minibatches=num_minibatches,
         seed=seed,
     )
-    env = make_env(name, physics)
+    env = make_env(name, physics, solver_iterations)
     calls: list[tuple[float, int, dict]] = []
     t0 = time.perf_counter()
     ppo.train(
@@ -342,6 +347,12 @@ def main() -> None:
         help="comma list of seeds, one run each (default: the published seed); with "
         "--num-timesteps 10485760 this is figure 1's reference row",
     )
+    ap.add_argument(
+        "--solver-iterations",
+        type=int,
+        default=0,
+        help="with --physics mbca: MJX Newton iterations (default 0: the robot's own)",
+    )
     ap.add_argument("--out", default=None, help="JSON list of records (appended to)")
     args = ap.parse_args()
     info = meta()
@@ -363,6 +374,7 @@ def main() -> None:
             run_evals=not args.no_evals,
             raw_steps=args.raw_steps,
             seed=seed,
+            solver_iterations=args.solver_iterations,
         )
         records.append({**info, **r})
         raw = f"  raw {r['raw_steps_per_sec']:,.0f}/s" if "raw_steps_per_sec" in r else ""

@@ -92,3 +92,18 @@ def test_a_bad_method_name_is_refused_before_anything_runs(capsys):
         compare.parse_args(["--methods", "shared,model-one"])
     assert "--methods: method 'model-one'" in capsys.readouterr().err
     assert compare.parse_args(["--methods", ""]).methods == ""  # none: raw and Brax only
+
+
+def test_brax_env_takes_mbca_jax_physics_and_a_given_solver():
+    """brax_ppo.py's env: `--physics mbca` copies the robot's MuJoCo options (Ant's 4 / 4), a
+    given solver iteration count replaces the default; Brax's own physics takes none."""
+    brax_ppo = importlib.import_module("brax_ppo")
+    from mbca_jax.envs import solver_defaults
+
+    default = brax_ppo.make_env("ant", "mbca")
+    assert int(default.sys.opt.iterations) == solver_defaults("ant")["solver_iterations"] == 4
+    assert int(brax_ppo.make_env("ant", "mbca", solver_iterations=2).sys.opt.iterations) == 2
+    with pytest.raises(ValueError, match="mbca only"):
+        brax_ppo.make_env("ant", "brax", solver_iterations=2)
+    with pytest.raises(ValueError, match="physics must be one of"):
+        brax_ppo.make_env("ant", "mujoco")
