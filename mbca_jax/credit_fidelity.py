@@ -44,8 +44,8 @@ from mbca_jax.runs import OneLineParser, ViewError, check_out
 __all__ = ["agreement", "credit_fidelity", "main", "on_recording"]
 
 # The replay runs the collection's batched step again, inside another program: on a CPU it
-# matches to ~1e-6, but a GPU's fused collection rounds differently and contacts grow that
-# step by step (an H200's HalfCheetah replay left the recording in 23 % of its 65,536
+# matches (the tests keep every state), but a GPU's fused collection rounds differently and
+# contacts grow that step by step (an H200's HalfCheetah replay left the recording in 23 % of its 65,536
 # states, Ant's in 6 % of 16,384). The full coalition steps each state inside yet another
 # batch shape (lax.map over states, vmap over coalitions); Ant's contacts can grow its
 # rounding to ~3e-3 in a step's reward on a CPU, ~2e-2 in HalfCheetah's on a GPU.
