@@ -94,6 +94,7 @@ def test_a_bad_method_name_is_refused_before_anything_runs(capsys):
     assert compare.parse_args(["--methods", ""]).methods == ""  # none: raw and Brax only
 
 
+@pytest.mark.filterwarnings("ignore:JAXopt is no longer maintained", "ignore:Brax System")
 def test_brax_env_takes_mbca_jax_physics_and_a_given_solver():
     """brax_ppo.py's env: `--physics mbca` copies the robot's MuJoCo options (Ant's 4 / 4), a
     given solver iteration count replaces the default; Brax's own physics takes none."""
