@@ -1,10 +1,12 @@
 """Time one training iteration by phase (collect / prepare / model fit / credit / actor /
-critic), each phase jitted alone on the same inputs, against the whole fused iteration.
+critic), each phase jitted alone on the same inputs, against the whole fused iteration; also
+the actors' and critic's fits in the one minibatch loop the iteration runs them in, and raw
+stepping of the same E envs x T steps (collect's floor).
 
     python benchmarks/phase_profile.py --env halfcheetah --n-envs 4096 --credit model --samples 1
 
 Each phase is warmed up twice before timing (median of --repeats calls, block_until_ready).
-Prints a table and appends JSON records to --out.
+Prints a table and appends JSON records to --out (with --label, e.g. the code's version).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import argparse
 import time
 
+import env_throughput
 import jax
 import records
 
@@ -46,6 +49,10 @@ def profile(cfg: TrainConfig, repeats: int) -> dict:
     t_credit, (adv, _) = timed(jax.jit(ph["credit"]), ts, key, d, repeats=repeats)
     t_actor, _ = timed(jax.jit(ph["actor"]), ts, key, batch, adv, repeats=repeats)
     t_critic, _ = timed(jax.jit(ph["critic"]), ts, key, d, repeats=repeats)
+    together = {}
+    if "actor and critic" in ph:  # the iteration's own way to run the two fits
+        t, _ = timed(jax.jit(ph["actor and critic"]), ts, key, key, batch, adv, d, repeats=repeats)
+        together = {"actor and critic": t}
     t_iter, _ = timed(jax.jit(tr.iteration), ts, repeats=repeats)
     phases = {
         "collect": t_collect,
@@ -55,7 +62,21 @@ def profile(cfg: TrainConfig, repeats: int) -> dict:
         "actor": t_actor,
         "critic": t_critic,
     }
-    return {"phases_s": phases, "sum_s": sum(phases.values()), "iteration_s": t_iter}
+    return {
+        "phases_s": phases,
+        "sum_s": sum(phases.values()),
+        "together_s": together,
+        "iteration_s": t_iter,
+    }
+
+
+def raw_stepping_s(cfg: TrainConfig) -> float:
+    """Seconds of raw stepping (random actions, `env_throughput`) of cfg's E envs x T steps."""
+    c = cfg.resolved()
+    r = env_throughput.measure(
+        c.env, c.num_envs, c.rollout_length, c.solver_iterations, c.ls_iterations
+    )
+    return r["seconds_per_call"]
 
 
 def main() -> None:
@@ -71,6 +92,8 @@ def main() -> None:
     ap.add_argument("--model-minibatch-size", type=int, default=8192, help="figure 1's")
     ap.add_argument("--num-minibatches", type=int, default=0, help="PPO's; 0: automatic")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--no-raw", action="store_true", help="skip raw stepping")
+    ap.add_argument("--label", default="", help="stored in the record (e.g. the code's version)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     cfg = TrainConfig(
@@ -86,6 +109,8 @@ def main() -> None:
         total_steps=1,
     )
     r = profile(cfg, args.repeats)
+    if not args.no_raw:
+        r["raw_stepping_s"] = raw_stepping_s(cfg)
     card = jax.devices()[0].device_kind
     print(
         f"{args.env} {args.n_envs} envs x {args.rollout_length} steps, credit={args.credit} "
@@ -93,13 +118,23 @@ def main() -> None:
     )
     for k, v in r["phases_s"].items():
         print(f"  {k:10s} {v * 1e3:9.2f} ms  {100 * v / r['sum_s']:5.1f} %")
+    for k, v in r["together_s"].items():
+        print(f"  {k} in one loop {v * 1e3:.2f} ms")
     print(
         f"  {'sum':10s} {r['sum_s'] * 1e3:9.2f} ms;  fused iteration {r['iteration_s'] * 1e3:.2f} ms"
     )
+    if "raw_stepping_s" in r:
+        raw = r["raw_stepping_s"]
+        print(
+            f"  raw stepping of the same {args.n_envs} x {args.rollout_length} steps "
+            f"{raw * 1e3:.2f} ms: collect {r['phases_s']['collect'] / raw:.2f} x, "
+            f"iteration {r['iteration_s'] / raw:.2f} x"
+        )
     rec = {
         "card": card,
         "jax": jax.__version__,
         "date": time.strftime("%Y-%m-%d"),
+        "label": args.label,
         "env": args.env,
         "n_envs": args.n_envs,
         "rollout_length": args.rollout_length,
