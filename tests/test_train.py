@@ -640,8 +640,9 @@ def _random_batch(tr, ts, seed: int, live: bool = False):
 
 def test_actors_and_critic_in_one_loop_end_where_they_end_one_after_the_other():
     """Algorithm 1 lines 14-18 as the iteration runs them (both fits in one minibatch loop)
-    give the actors and critic of `update_actors` then `update_critic`; with a warm-up the
-    actors stay, the critic moves; with other epoch counts the two run one after the other."""
+    give the actors and critic of `update_actors` then `update_critic`; with other epoch
+    counts the two run one after the other. (The warm-up that holds the actors is pinned
+    through the iteration by tests/test_golden.py's warmup case.)"""
     cfg = dataclasses.replace(TINY, credit="shared", actor_warmup_iterations=0)
     tr = train.make_trainer(cfg)
     ts = jax.jit(tr.init)(jax.random.PRNGKey(3))
@@ -662,11 +663,6 @@ def test_actors_and_critic_in_one_loop_end_where_they_end_one_after_the_other():
         chex.assert_trees_all_close(got, want, rtol=1e-5, atol=1e-6)
         assert not np.allclose(got[0].critic["params"]["out"]["kernel"],
                                ts.critic["params"]["out"]["kernel"])  # fmt: skip
-    held = train.make_trainer(dataclasses.replace(cfg, actor_warmup_iterations=1))
-    new, _, _ = jax.jit(held.phases["actor and critic"])(ts, ka, kc, batch, adv, d)
-    chex.assert_trees_all_equal(new.actor, ts.actor)
-    assert not np.allclose(new.critic["params"]["out"]["kernel"],
-                           ts.critic["params"]["out"]["kernel"])  # fmt: skip
 
 
 def test_credit_lambda_adds_the_observed_trace_to_the_grand_coalition():
