@@ -24,7 +24,7 @@ being "raw", "brax-ppo", "brax-ppo-default" or a credit method) replace older on
 same key in --out. Each record names its `run` (start time and host of one compare.py
 process), and its derived fields (the ratios) are computed from that run's raw and Brax rows
 alone, so every ratio compares measurements of one machine, back to back. `--skip-existing`
-measures only what --out lacks (in any run) and `--deadline-s` skips what would not finish in
+measures only what --out lacks (in any run, on the same physics solver) and `--deadline-s` skips what would not finish in
 time (estimated from the longest measurement of the same kind so far), so a part cut short can
 be run again to finish; a row whose reference was measured in another run gets no ratio.
 
@@ -213,6 +213,15 @@ def settings_of(kind: str, env: str, n_envs: int, method: str, args) -> dict[str
     return {k: rec[k] for k in SETTINGS}
 
 
+def solver_of(kind: str, env: str, method: str) -> dict[str, Any]:
+    """The physics solver's iteration count a record of this item has: the robot's default
+    (`envs.SOLVER_DEFAULTS`) for raw stepping, the trainer and Brax PPO on mbca_jax's physics;
+    nothing to match for Brax's own physics (`brax-ppo-default`)."""
+    if method == "brax-ppo-default":
+        return {}
+    return {"solver_iterations": solver_defaults(env)["solver_iterations"]}
+
+
 class Deadline:
     """Skips work that would not finish by `seconds` after start (0: never skips), judging
     each kind of work by the longest one of that kind so far."""
@@ -382,7 +391,7 @@ def main() -> None:
         label = f"{env:11s} {n:6d} {method:16s}"
         if args.skip_existing and find(
             records, card=card, env=env, partition=part, n_envs=n, method=method,
-            **settings_of(kind, env, n, method, args),
+            **settings_of(kind, env, n, method, args), **solver_of(kind, env, method),
         ):  # fmt: skip
             print(f"{label} (already in {os.path.basename(out)})", flush=True)
             continue

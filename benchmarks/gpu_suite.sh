@@ -51,7 +51,8 @@
 #   figure1 (7, ~9 min): at figure 1's learning settings (model minibatches 8192, automatic
 #           PPO minibatches: 32 at 4096 envs x 16), both robots at 4096 envs back to back in
 #           one compare.py run: raw, Brax PPO on mbca_jax's physics, MAPPO, MB-Shapley M=1
-#           (every ratio from this run); then one phase profile per robot at those settings.
+#           (every ratio from this run); then one phase profile per robot at those settings
+#           (LABEL=... names the code's version in its records).
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 USAGE="usage: bash benchmarks/gpu_suite.sh quick4096|all4096|envcounts|kernels-fidelity|ant-raw-fidelity|ant-vs-brax|brax-envcounts|figure1 (or 0-7)"
@@ -189,11 +190,13 @@ CMP="benchmarks/compare.py $PIN --skip-existing --out $TT"
             --deadline-s "$(left 15)"
         ;;
     figure1)  # ~9 min: the same-call ratios at the settings the 10 M-step runs learn with
-        step 130 python3 benchmarks/compare.py --skip-existing --n-envs 4096 \
+        # (no --skip-existing: every ratio of this part comes from its own run)
+        step 130 python3 benchmarks/compare.py --n-envs 4096 \
             --methods shared,model-1 --no-brax-default --out "$TT" --deadline-s "$(left 140)"
         for env in halfcheetah ant; do
             step 5 python3 benchmarks/phase_profile.py --env $env --n-envs 4096 --rollout-length 16 \
-                --credit model --samples 1 --repeats 3 --out "$OUT/phase_profile_gpu.json"
+                --credit model --samples 1 --repeats 3 --label "${LABEL:-}" \
+                --out "$OUT/phase_profile_gpu.json"
         done
         ;;
     *) echo "$USAGE" >&2; exit 2 ;;

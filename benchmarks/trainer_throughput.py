@@ -195,6 +195,8 @@ def record(cfg: TrainConfig, method: str, r: dict[str, Any]) -> dict[str, Any]:
         "model_minibatch_size": cfg.model_minibatch_size,
         "ppo_minibatches": cfg.ppo_minibatches,
         "credit_chunk": cfg.credit_chunk,  # states per credit pass (0: all at once)
+        "solver_iterations": cfg.resolved().solver_iterations,
+        "ls_iterations": cfg.ls_iterations,
         **r,
     }
 
