@@ -41,7 +41,7 @@ import numpy as np
 from mbca_jax.cache import enable_compile_cache
 from mbca_jax.runs import OneLineParser, ViewError, check_out
 
-__all__ = ["agreement", "credit_fidelity", "main", "on_recording"]
+__all__ = ["agreement", "credit_fidelity", "kept_mean", "main", "on_recording"]
 
 # The replay runs the collection's batched step again, inside another program: on a CPU it
 # matches (the tests keep every state), but a GPU's fused collection rounds differently and
@@ -71,6 +71,14 @@ def agreement(model: np.ndarray, truth: np.ndarray) -> dict[str, list[float]]:
         "std_model": model.std(0).tolist(),
         "std_simulator": truth.std(0).tolist(),
     }
+
+
+def kept_mean(x: Any, kept: Any) -> Any:
+    """Mean of x (B,) over the kept states (kept (B,) bool); 0 where none is kept."""
+    import jax.numpy as jnp
+
+    k = kept.astype(jnp.float32)
+    return jnp.sum(x.astype(jnp.float32) * k) / jnp.maximum(jnp.sum(k), 1.0)
 
 
 def on_recording(replayed: Any, recorded: Any, tol: float = REPLAY_TOL) -> Any:
@@ -130,7 +138,7 @@ def _summary(cfg, env, res: dict) -> dict[str, Any]:
         # Share of states whose recorded step ended the episode, and share where the
         # simulator's coalitions disagree on whether it ends (what a per-coalition
         # termination, --credit-termination model, can credit at all).
-        "ended_fraction": float(res["ended"]),
+        "ended_fraction": float(res["ended"]),  # of the kept states, like the split
         "coalition_split_end_fraction": float(res["split"]),
         "full": agreement(*res["full"]),
         "reward_only": agreement(*res["reward_only"]) if "reward_only" in res else None,
@@ -194,8 +202,8 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
         full_error = jnp.abs(r[:, -1] - d.r)  # mask 2^n-1 = all
         kept = on_track & (full_error <= FULL_RTOL * jnp.maximum(1.0, jnp.abs(d.r)))
         out = {"kept": kept, "recorded_reward_error": jnp.max(jnp.where(kept, full_error, 0.0))}
-        out["ended"] = jnp.mean(term[:, -1])
-        out["split"] = jnp.mean(jnp.any(term, axis=1) & ~jnp.all(term, axis=1))
+        out["ended"] = kept_mean(term[:, -1], kept)
+        out["split"] = kept_mean(jnp.any(term, axis=1) & ~jnp.all(term, axis=1), kept)
         for name, g in parts.items():
             truth = semivalues.exact(r + g * (1.0 - term.astype(r.dtype)) * v2, p)
             model, _ = trainers[g].phases["credit"](ts_p, k_credit, d)

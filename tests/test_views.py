@@ -358,6 +358,13 @@ def test_on_recording_drops_an_env_from_its_first_step_off_the_recording():
     assert np.asarray(credit_fidelity.on_recording(replayed, recorded, tol=1e-2)).all()
 
 
+def test_end_fractions_count_the_kept_states_only():
+    ended = np.array([1, 1, 0, 0, 0], bool)
+    kept = np.array([1, 0, 1, 1, 0], bool)  # one of the three kept states ended
+    assert float(credit_fidelity.kept_mean(ended, kept)) == pytest.approx(1 / 3)
+    assert float(credit_fidelity.kept_mean(ended, np.zeros(5, bool))) == 0.0
+
+
 def test_credit_fidelity_steps_the_simulator_for_every_coalition(run_dir):
     """The simulator's full coalition reproduces the collected rewards; every agent gets
     finite agreement numbers for the full value and the reward part."""
