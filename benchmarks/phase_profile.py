@@ -19,6 +19,7 @@ import jax
 import records
 
 from mbca_jax.config import TrainConfig
+from mbca_jax.hardware import card_name
 from mbca_jax.train import make_trainer
 
 
@@ -111,7 +112,7 @@ def main() -> None:
     r = profile(cfg, args.repeats)
     if not args.no_raw:
         r["raw_stepping_s"] = raw_stepping_s(cfg)
-    card = jax.devices()[0].device_kind
+    card = card_name()
     print(
         f"{args.env} {args.n_envs} envs x {args.rollout_length} steps, credit={args.credit} "
         f"M={args.samples} on {card}"
