@@ -24,9 +24,10 @@ being "raw", "brax-ppo", "brax-ppo-default" or a credit method) replace older on
 same key in --out. Each record names its `run` (start time and host of one compare.py
 process), and its derived fields (the ratios) are computed from that run's raw and Brax rows
 alone, so every ratio compares measurements of one machine, back to back. `--skip-existing`
-measures only what --out lacks (in any run, on the same physics solver) and `--deadline-s` skips what would not finish in
-time (estimated from the longest measurement of the same kind so far), so a part cut short can
-be run again to finish; a row whose reference was measured in another run gets no ratio.
+measures only what --out lacks (in any run, on the same physics solver) and `--deadline-s`
+skips what would not finish in time (estimated from the longest measurement of the same kind
+so far), so a part cut short can be run again to finish; a row whose reference was measured in
+another run gets no ratio.
 
 Brax is timed without its evaluator by default (`--brax-evals` to keep it): the trainer's
 numbers have no evaluation in them either. On a GPU, JAX's preallocation is turned off here
