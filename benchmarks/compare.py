@@ -214,7 +214,7 @@ def settings_of(kind: str, env: str, n_envs: int, method: str, args) -> dict[str
     return {k: rec[k] for k in SETTINGS}
 
 
-def solver_of(kind: str, env: str, method: str) -> dict[str, Any]:
+def solver_match(kind: str, env: str, method: str) -> dict[str, Any]:
     """The physics solver's iteration count a record of this item has: the robot's default
     (`envs.SOLVER_DEFAULTS`) for raw stepping, the trainer and Brax PPO on mbca_jax's physics;
     nothing to match for Brax's own physics (`brax-ppo-default`)."""
@@ -392,7 +392,7 @@ def main() -> None:
         label = f"{env:11s} {n:6d} {method:16s}"
         if args.skip_existing and find(
             records, card=card, env=env, partition=part, n_envs=n, method=method,
-            **settings_of(kind, env, n, method, args), **solver_of(kind, env, method),
+            **settings_of(kind, env, n, method, args), **solver_match(kind, env, method),
         ):  # fmt: skip
             print(f"{label} (already in {os.path.basename(out)})", flush=True)
             continue

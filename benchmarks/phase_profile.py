@@ -51,7 +51,7 @@ def profile(cfg: TrainConfig, repeats: int) -> dict:
     t_actor, _ = timed(jax.jit(ph["actor"]), ts, key, batch, adv, repeats=repeats)
     t_critic, _ = timed(jax.jit(ph["critic"]), ts, key, d, repeats=repeats)
     together = {}
-    if "actor and critic" in ph:  # the iteration's own way to run the two fits
+    if "actor and critic" in ph:  # the iteration's one loop (absent from a package before it)
         t, _ = timed(jax.jit(ph["actor and critic"]), ts, key, key, batch, adv, d, repeats=repeats)
         together = {"actor and critic": t}
     t_iter, _ = timed(jax.jit(tr.iteration), ts, repeats=repeats)

@@ -64,13 +64,13 @@ def test_records_of_other_settings_are_kept_and_not_skipped():
 def test_skip_existing_matches_the_physics_solver():
     """A record made on another solver (Ant's 2 / 4 against its 4 / 4 default) is not taken
     for the item; Brax's own physics has nothing to match."""
-    assert compare.solver_of("raw", "ant", "raw") == {"solver_iterations": 4}
-    assert compare.solver_of("trainer", "halfcheetah", "model-1") == {"solver_iterations": 2}
-    assert compare.solver_of("brax", "ant", "brax-ppo-default") == {}
+    assert compare.solver_match("raw", "ant", "raw") == {"solver_iterations": 4}
+    assert compare.solver_match("trainer", "halfcheetah", "model-1") == {"solver_iterations": 2}
+    assert compare.solver_match("brax", "ant", "brax-ppo-default") == {}
     old = _rec("a", "raw", 1.0, solver_iterations=2)
     want = dict(card="cpu: X", env="ant", n_envs=16, method="raw")
     assert compare.find([old], **want) is old
-    assert compare.find([old], **want, **compare.solver_of("raw", "ant", "raw")) is None
+    assert compare.find([old], **want, **compare.solver_match("raw", "ant", "raw")) is None
     cfg = compare.trainer_config("ant", 16, "model-1", compare.parse_args(["--n-envs", "16"]))
     assert tt.record(cfg, "model-1", {})["solver_iterations"] == 4  # trainer records say it
 

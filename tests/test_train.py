@@ -646,8 +646,8 @@ def test_actors_and_critic_in_one_loop_end_where_they_end_one_after_the_other():
     cfg = dataclasses.replace(TINY, credit="shared", actor_warmup_iterations=0)
     tr = train.make_trainer(cfg)
     ts = jax.jit(tr.init)(jax.random.PRNGKey(3))
-    ts, d = jax.jit(tr.phases["prepare"])(ts, _random_batch(tr, ts, 4))
     batch = _random_batch(tr, ts, 4)
+    ts, d = jax.jit(tr.phases["prepare"])(ts, batch)
     adv = jax.random.normal(jax.random.PRNGKey(6), (cfg.steps_per_iteration, tr.env.n_agents))
     ka, kc = jax.random.PRNGKey(7), jax.random.PRNGKey(8)
 
