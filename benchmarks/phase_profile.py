@@ -1,7 +1,7 @@
 """Time one training iteration by phase (collect / prepare / model fit / credit / actor /
-critic), each phase jitted alone on the same inputs, against the whole fused iteration; also
-the actors' and critic's fits in the one minibatch loop the iteration runs them in, and raw
-stepping of the same E envs x T steps (collect's floor).
+critic), each phase jitted alone on the same inputs, against the whole fused iteration and raw
+stepping of the same E envs x T steps (collect's floor; benchmarks/collect_profile.py splits
+collect's share beyond it).
 
     python benchmarks/phase_profile.py --env halfcheetah --n-envs 4096 --credit model --samples 1
 
@@ -50,10 +50,6 @@ def profile(cfg: TrainConfig, repeats: int) -> dict:
     t_credit, (adv, _) = timed(jax.jit(ph["credit"]), ts, key, d, repeats=repeats)
     t_actor, _ = timed(jax.jit(ph["actor"]), ts, key, batch, adv, repeats=repeats)
     t_critic, _ = timed(jax.jit(ph["critic"]), ts, key, d, repeats=repeats)
-    together = {}
-    if "actor and critic" in ph:  # the iteration's one loop (absent from a package before it)
-        t, _ = timed(jax.jit(ph["actor and critic"]), ts, key, key, batch, adv, d, repeats=repeats)
-        together = {"actor and critic": t}
     t_iter, _ = timed(jax.jit(tr.iteration), ts, repeats=repeats)
     phases = {
         "collect": t_collect,
@@ -63,12 +59,7 @@ def profile(cfg: TrainConfig, repeats: int) -> dict:
         "actor": t_actor,
         "critic": t_critic,
     }
-    return {
-        "phases_s": phases,
-        "sum_s": sum(phases.values()),
-        "together_s": together,
-        "iteration_s": t_iter,
-    }
+    return {"phases_s": phases, "sum_s": sum(phases.values()), "iteration_s": t_iter}
 
 
 def raw_stepping_s(cfg: TrainConfig) -> float:
@@ -119,8 +110,6 @@ def main() -> None:
     )
     for k, v in r["phases_s"].items():
         print(f"  {k:10s} {v * 1e3:9.2f} ms  {100 * v / r['sum_s']:5.1f} %")
-    for k, v in r["together_s"].items():
-        print(f"  {k} in one loop {v * 1e3:.2f} ms")
     print(
         f"  {'sum':10s} {r['sum_s'] * 1e3:9.2f} ms;  fused iteration {r['iteration_s'] * 1e3:.2f} ms"
     )

@@ -7,7 +7,6 @@
       adv     = credit(setup, ts, key, d)     (B, N) per-agent advantages           8-13
       ts      = update_actors(setup, ts, ...) PPO-clip, all N actors vmapped       14-16
       ts      = update_critic(setup, ts, ...) V regression on λ-returns            17-18
-                (the two in one minibatch loop: update_actors_and_critic)
     chunk(setup, ts) = lax.scan(iteration, ts, length=iterations_per_chunk)
     make_trainer(cfg) = these bound to one setup, seeds vmapped, chunk jitted
 
@@ -49,7 +48,6 @@ __all__ = [
     "credit",
     "update_actors",
     "update_critic",
-    "update_actors_and_critic",
     "iteration",
     "chunk",
     "PHASES",
@@ -271,8 +269,12 @@ def _actor_loss(setup: Setup, params: nets.ActorParams, mb: dict) -> tuple[Array
     }
 
 
-def _actor_fit(setup: Setup, ts: TrainState, batch: Batch, adv: Array) -> tuple:
-    """PPO-clip's (data, update, carry) for `ppo.minibatch_epochs`."""
+def update_actors(
+    setup: Setup, ts: TrainState, key: Array, batch: Batch, adv: Array
+) -> tuple[TrainState, dict]:
+    """PPO-clip update of every actor with its own credit (Alg. 1 lines 14-16). With
+    `actor_warmup_iterations`, the actors are kept as they were for the first iterations."""
+    cfg = setup.cfg
     data = {
         "obs": _flat(batch.obs),
         "action": _flat(batch.action),
@@ -280,29 +282,14 @@ def _actor_fit(setup: Setup, ts: TrainState, batch: Batch, adv: Array) -> tuple:
         "adv": adv,
     }
     update = functools.partial(_fit, setup.actor_tx, functools.partial(_actor_loss, setup))
-    return data, update, (ts.actor, ts.actor_opt)
-
-
-def _held_actors(setup: Setup, ts: TrainState, actor: Any, actor_opt: Any) -> TrainState:
-    """ts with the updated actors, or with the old ones during `actor_warmup_iterations`."""
-    if setup.cfg.actor_warmup_iterations > 0:
-        hold = ts.iteration < setup.cfg.actor_warmup_iterations
+    (actor, actor_opt), info = ppo.minibatch_epochs(
+        key, data, cfg.ppo_epochs, cfg.ppo_minibatches, update, (ts.actor, ts.actor_opt)
+    )
+    if cfg.actor_warmup_iterations > 0:
+        hold = ts.iteration < cfg.actor_warmup_iterations
         keep = lambda old, new: jax.tree.map(lambda a, b: jnp.where(hold, a, b), old, new)
         actor, actor_opt = keep(ts.actor, actor), keep(ts.actor_opt, actor_opt)
-    return ts.replace(actor=actor, actor_opt=actor_opt)
-
-
-def update_actors(
-    setup: Setup, ts: TrainState, key: Array, batch: Batch, adv: Array
-) -> tuple[TrainState, dict]:
-    """PPO-clip update of every actor with its own credit (Alg. 1 lines 14-16). With
-    `actor_warmup_iterations`, the actors are kept as they were for the first iterations."""
-    cfg = setup.cfg
-    data, update, carry = _actor_fit(setup, ts, batch, adv)
-    (actor, actor_opt), info = ppo.minibatch_epochs(
-        key, data, cfg.ppo_epochs, cfg.ppo_minibatches, update, carry
-    )
-    return _held_actors(setup, ts, actor, actor_opt), info
+    return ts.replace(actor=actor, actor_opt=actor_opt), info
 
 
 def _critic_loss(setup: Setup, ts: TrainState, critic: Any, mb: dict) -> tuple[Array, dict]:
@@ -313,50 +300,19 @@ def _critic_loss(setup: Setup, ts: TrainState, critic: Any, mb: dict) -> tuple[A
     return loss, {"critic_loss": loss}
 
 
-def _critic_fit(setup: Setup, ts: TrainState, d: Derived) -> tuple:
-    """The critic regression's (data, update, carry) for `ppo.minibatch_epochs`."""
-    update = functools.partial(_fit, setup.critic_tx, functools.partial(_critic_loss, setup, ts))
-    return {"s": d.s, "ret": d.ret}, update, (ts.critic, ts.critic_opt)
-
-
 def update_critic(setup: Setup, ts: TrainState, key: Array, d: Derived) -> tuple[TrainState, dict]:
     """Critic regression on λ-returns (Alg. 1 lines 17-18)."""
     cfg = setup.cfg
-    data, update, carry = _critic_fit(setup, ts, d)
+    update = functools.partial(_fit, setup.critic_tx, functools.partial(_critic_loss, setup, ts))
     (critic, critic_opt), info = ppo.minibatch_epochs(
-        key, data, cfg.critic_epochs, cfg.ppo_minibatches, update, carry
+        key,
+        {"s": d.s, "ret": d.ret},
+        cfg.critic_epochs,
+        cfg.ppo_minibatches,
+        update,
+        (ts.critic, ts.critic_opt),
     )
     return ts.replace(critic=critic, critic_opt=critic_opt), info
-
-
-def update_actors_and_critic(
-    setup: Setup,
-    ts: TrainState,
-    k_actor: Array,
-    k_critic: Array,
-    batch: Batch,
-    adv: Array,
-    d: Derived,
-) -> tuple[TrainState, dict, dict]:
-    """`update_actors` then `update_critic` (Alg. 1 lines 14-18), the same result: with
-    `ppo_epochs == critic_epochs` both fits step in one loop (`ppo.minibatch_epochs_together`;
-    they are independent: the actors' advantages are computed, the critic reads no actor), so
-    an iteration takes half the sequential optimizer steps. Returns (ts, actor info, critic
-    info)."""
-    cfg = setup.cfg
-    if cfg.ppo_epochs != cfg.critic_epochs:
-        ts, actor_info = update_actors(setup, ts, k_actor, batch, adv)
-        ts, critic_info = update_critic(setup, ts, k_critic, d)
-        return ts, actor_info, critic_info
-    fits = (_actor_fit(setup, ts, batch, adv), _critic_fit(setup, ts, d))
-    datas, updates, carries = zip(*fits, strict=True)
-    ((actor, actor_opt), (critic, critic_opt)), (actor_info, critic_info) = (
-        ppo.minibatch_epochs_together(
-            (k_actor, k_critic), datas, cfg.ppo_epochs, cfg.ppo_minibatches, updates, carries
-        )
-    )
-    ts = _held_actors(setup, ts, actor, actor_opt)
-    return ts.replace(critic=critic, critic_opt=critic_opt), actor_info, critic_info
 
 
 # -- one iteration -----------------------------------------------------------------------------
@@ -400,9 +356,8 @@ def iteration(setup: Setup, ts: TrainState) -> tuple[TrainState, dict]:
     ts, d = prepare(setup, ts, batch)
     ts, model_info = fit_model(setup, ts, k_model, d)
     adv, credit_abs = credit(setup, ts, k_credit, d)
-    ts, actor_info, critic_info = update_actors_and_critic(
-        setup, ts, k_ppo, k_critic, batch, adv, d
-    )
+    ts, actor_info = update_actors(setup, ts, k_ppo, batch, adv)
+    ts, critic_info = update_critic(setup, ts, k_critic, d)
     ts = ts.replace(
         obs_stats=norm.update_stats(ts.obs_stats, _flat(batch.raw_obs), axes=(0,)),
         iteration=ts.iteration + 1,
@@ -462,6 +417,5 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
             "credit": bind(credit),
             "actor": bind(update_actors),
             "critic": bind(update_critic),
-            "actor and critic": bind(update_actors_and_critic),
         },
     )

@@ -192,73 +192,6 @@ def value_loss(pred: Array, target: Array) -> Array:
     return 0.5 * jnp.mean(jnp.square(pred - jax.lax.stop_gradient(target)))
 
 
-def _batch_size(data: PyTree, num_minibatches: int) -> int:
-    """The leading batch axis B shared by `data`'s leaves (checked: one B, divisible)."""
-    leaves = jax.tree.leaves(data)
-    if not leaves:
-        raise ValueError("data has no leaves")
-    sizes = {int(x.shape[0]) for x in leaves}
-    if len(sizes) != 1:
-        raise ValueError(f"data leaves disagree on the batch axis: sizes {sorted(sizes)}")
-    (batch,) = sizes
-    if num_minibatches <= 0 or batch % num_minibatches != 0:
-        raise ValueError(
-            f"batch size {batch} is not divisible by num_minibatches={num_minibatches}"
-        )
-    return batch
-
-
-def minibatch_epochs_together(
-    keys: Sequence[Array],
-    datas: Sequence[PyTree],
-    num_epochs: int,
-    num_minibatches: int,
-    update_fns: Sequence[Callable[[Any, PyTree], tuple[Any, PyTree]]],
-    carries: Sequence[Any],
-) -> tuple[tuple[Any, ...], tuple[PyTree, ...]]:
-    """K independent `minibatch_epochs` fits on one schedule, stepped in the same loop.
-
-    Fit k is `minibatch_epochs(keys[k], datas[k], num_epochs, num_minibatches,
-    update_fns[k], carries[k])`, with the same permutations and minibatches; minibatch step j
-    of every fit runs in loop iteration j. One loop of num_epochs x num_minibatches steps
-    instead of K: on an accelerator the optimizer steps of small networks are bound by
-    latency (kernel launches, the loop's own step), so K fits cost about one.
-
-    Returns:
-      (final carries, metrics), each a K-tuple in the order of the fits.
-
-    Raises:
-      ValueError: if the arguments disagree on K, a fit's leaves disagree on its batch size
-        B_k, or B_k % num_minibatches != 0.
-    """
-    if not len(keys) == len(datas) == len(update_fns) == len(carries):
-        raise ValueError(
-            f"one key, data, update_fn and carry per fit: got {len(keys)}, {len(datas)}, "
-            f"{len(update_fns)}, {len(carries)}"
-        )
-    batches = [_batch_size(data, num_minibatches) for data in datas]
-
-    def shuffle(data: PyTree, batch: int, epoch_key: Array) -> PyTree:
-        perm = jax.random.permutation(epoch_key, batch)
-        mb_size = batch // num_minibatches
-        return jax.tree.map(
-            lambda x: jnp.take(x, perm, axis=0).reshape(num_minibatches, mb_size, *x.shape[1:]),
-            data,
-        )
-
-    def step(carry: tuple, mbs: tuple) -> tuple[tuple, tuple]:
-        out = [f(c, mb) for f, c, mb in zip(update_fns, carry, mbs, strict=True)]
-        return tuple(c for c, _ in out), tuple(m for _, m in out)
-
-    def epoch(carry: tuple, epoch_keys: tuple) -> tuple[tuple, tuple]:
-        mbs = tuple(map(shuffle, datas, batches, epoch_keys))
-        return jax.lax.scan(step, carry, mbs)
-
-    epoch_keys = tuple(jax.random.split(k, num_epochs) for k in keys)
-    carries, metrics = jax.lax.scan(epoch, tuple(carries), epoch_keys)
-    return carries, jax.tree.map(lambda m: jnp.mean(m, axis=(0, 1)), metrics)
-
-
 def minibatch_epochs(
     key: Array,
     data: PyTree,
@@ -283,7 +216,27 @@ def minibatch_epochs(
     Raises:
       ValueError: if the leaves disagree on B or B % num_minibatches != 0.
     """
-    (carry,), (metrics,) = minibatch_epochs_together(
-        [key], [data], num_epochs, num_minibatches, [update_fn], [carry]
-    )
+    leaves = jax.tree.leaves(data)
+    if not leaves:
+        raise ValueError("data has no leaves")
+    sizes = {int(x.shape[0]) for x in leaves}
+    if len(sizes) != 1:
+        raise ValueError(f"data leaves disagree on the batch axis: sizes {sorted(sizes)}")
+    (batch,) = sizes
+    if num_minibatches <= 0 or batch % num_minibatches != 0:
+        raise ValueError(
+            f"batch size {batch} is not divisible by num_minibatches={num_minibatches}"
+        )
+    mb_size = batch // num_minibatches
+
+    def epoch(carry: Any, epoch_key: Array) -> tuple[Any, PyTree]:
+        perm = jax.random.permutation(epoch_key, batch)
+        shuffled = jax.tree.map(
+            lambda x: jnp.take(x, perm, axis=0).reshape(num_minibatches, mb_size, *x.shape[1:]),
+            data,
+        )
+        return jax.lax.scan(update_fn, carry, shuffled)
+
+    carry, metrics = jax.lax.scan(epoch, carry, jax.random.split(key, num_epochs))
+    metrics = jax.tree.map(lambda m: jnp.mean(m, axis=(0, 1)), metrics)
     return carry, metrics

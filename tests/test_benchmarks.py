@@ -122,3 +122,40 @@ def test_brax_env_takes_mbca_jax_physics_and_a_given_solver():
         brax_ppo.make_env("ant", "brax", solver_iterations=2)
     with pytest.raises(ValueError, match="physics must be one of"):
         brax_ppo.make_env("ant", "mujoco")
+
+
+def test_collect_profile_samples_what_collect_samples_on_cpu(tmp_path, monkeypatch):
+    """collect_profile.py, CI-sized: its log-prob stage samples the actions `rollout.collect`
+    samples (same keys, same log-probs: the stages time collect's own work); `main` writes
+    one record with each stage's ratio to raw (timings given, the four stages compile ~2 min
+    on a slow 2-core CPU)."""
+    import jax
+    import numpy as np
+
+    cp = importlib.import_module("collect_profile")
+    from mbca_jax.config import TrainConfig
+    from mbca_jax.train import make_trainer
+
+    cfg = TrainConfig(env="halfcheetah", num_envs=2, rollout_length=3, seeds=1, total_steps=1,
+                      model_minibatch_size=6)  # fmt: skip
+    tr = make_trainer(cfg)
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
+    fns = cp.stage_fns(tr, ts)
+    assert tuple(fns) == cp.STAGES
+    key = jax.random.PRNGKey(1)
+    ((end, _), batch), (state, logp) = (
+        jax.jit(fns[k])(ts.env, key) for k in ("collect", "log-prob")
+    )
+    assert logp.shape == (3, 2, tr.env.n_agents)
+    np.testing.assert_allclose(logp, batch.log_prob, rtol=1e-6)
+    np.testing.assert_allclose(state.global_obs, end.global_obs, rtol=1e-6)
+
+    times = dict(zip(cp.STAGES, (0.5, 0.6, 0.7, 0.8), strict=True))
+    monkeypatch.setattr(cp, "profile", lambda cfg, repeats, rounds: times)
+    out = tmp_path / "cp.json"
+    rec = cp.main(["--env", "ant", "--n-envs", "8", "--label", "x", "--out", str(out)])
+    assert rec["stages_s"] == times and rec["env"] == "ant" and rec["label"] == "x"
+    assert rec["ratio_to_raw"] == pytest.approx(
+        {"raw": 1.0, "policy": 0.5 / 0.6, "log-prob": 0.5 / 0.7, "collect": 0.5 / 0.8}
+    )
+    assert json.loads(out.read_text()) == [rec]

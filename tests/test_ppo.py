@@ -2,7 +2,6 @@
 
 import math
 
-import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -245,46 +244,6 @@ def test_minibatch_epochs_rejects_bad_sizes():
         ppo.minibatch_epochs(
             jax.random.key(0), (jnp.zeros(8), jnp.zeros(6)), 1, 2, lambda c, m: (c, {}), 0
         )
-
-
-def test_minibatch_epochs_together_equals_each_fit_alone():
-    """Fits stepped in one loop end where each ends alone (same keys, minibatches, order)."""
-    n_epochs, n_mb = 3, 4
-
-    def fit_of(b, d, seed):
-        x = jax.random.normal(jax.random.key(seed), (b, d))
-        data = {"x": x, "y": jnp.sin(x).sum(-1)}
-        opt = optax.adam(1e-2)
-
-        def update(carry, mb):
-            p, s = carry
-            loss, g = jax.value_and_grad(
-                lambda p: ppo.value_loss(mb["x"] @ p["w"] + p["b"], mb["y"])
-            )(p)
-            u, s = opt.update(g, s, p)
-            return (optax.apply_updates(p, u), s), {"loss": loss, "first": mb["x"][0, 0]}
-
-        params = {"w": jnp.zeros(d), "b": jnp.zeros(())}
-        return data, update, (params, opt.init(params))
-
-    fits = [fit_of(16, 3, 0), fit_of(24, 2, 1)]  # different batch sizes and shapes
-    keys = [jax.random.key(5), jax.random.key(6)]
-    datas, updates, carries = zip(*fits, strict=True)
-    together = jax.jit(
-        lambda ks, cs: ppo.minibatch_epochs_together(ks, datas, n_epochs, n_mb, updates, cs)
-    )
-    (c_together, m_together) = together(keys, carries)
-    for k, (data, update, carry), c, m in zip(keys, fits, c_together, m_together, strict=True):
-        alone, m_alone = jax.jit(
-            lambda k, c, data=data, update=update: ppo.minibatch_epochs(
-                k, data, n_epochs, n_mb, update, c
-            )
-        )(k, carry)
-        chex.assert_trees_all_close(c, alone, rtol=1e-6, atol=1e-7)
-        chex.assert_trees_all_close(m, m_alone, rtol=1e-6, atol=1e-7)
-        assert float(jnp.abs(alone[0]["w"]).sum()) > 0  # it did fit
-    with pytest.raises(ValueError, match="one key, data, update_fn and carry per fit"):
-        ppo.minibatch_epochs_together(keys[:1], datas, n_epochs, n_mb, updates, carries)
 
 
 def test_minibatch_epochs_fits_linear_regression():

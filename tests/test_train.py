@@ -22,7 +22,6 @@ import shutil
 import subprocess
 import sys
 
-import chex
 import jax
 import numpy as np
 import optax
@@ -636,33 +635,6 @@ def _random_batch(tr, ts, seed: int, live: bool = False):
         none = np.zeros(batch.reward.shape, bool)
         batch = batch._replace(terminated=none, truncated=none)
     return batch
-
-
-def test_actors_and_critic_in_one_loop_end_where_they_end_one_after_the_other():
-    """Algorithm 1 lines 14-18 as the iteration runs them (both fits in one minibatch loop)
-    give the actors and critic of `update_actors` then `update_critic`; with other epoch
-    counts the two run one after the other. (The warm-up that holds the actors is pinned
-    through the iteration by tests/test_golden.py's warmup case.)"""
-    cfg = dataclasses.replace(TINY, credit="shared", actor_warmup_iterations=0)
-    tr = train.make_trainer(cfg)
-    ts = jax.jit(tr.init)(jax.random.PRNGKey(3))
-    batch = _random_batch(tr, ts, 4)
-    ts, d = jax.jit(tr.phases["prepare"])(ts, batch)
-    adv = jax.random.normal(jax.random.PRNGKey(6), (cfg.steps_per_iteration, tr.env.n_agents))
-    ka, kc = jax.random.PRNGKey(7), jax.random.PRNGKey(8)
-
-    def apart(tr, ts):
-        ts, a_info = tr.phases["actor"](ts, ka, batch, adv)
-        ts, c_info = tr.phases["critic"](ts, kc, d)
-        return ts, a_info, c_info
-
-    for c in (cfg, dataclasses.replace(cfg, critic_epochs=2)):
-        t = train.make_trainer(c)
-        want = jax.jit(functools.partial(apart, t))(ts)
-        got = jax.jit(t.phases["actor and critic"])(ts, ka, kc, batch, adv, d)
-        chex.assert_trees_all_close(got, want, rtol=1e-5, atol=1e-6)
-        assert not np.allclose(got[0].critic["params"]["out"]["kernel"],
-                               ts.critic["params"]["out"]["kernel"])  # fmt: skip
 
 
 def test_credit_lambda_adds_the_observed_trace_to_the_grand_coalition():
