@@ -3,6 +3,7 @@ while writing leaves the previous checkpoint loadable."""
 
 from __future__ import annotations
 
+import logging
 import os
 from typing import Any
 
@@ -13,11 +14,29 @@ import orbax.checkpoint as ocp
 
 __all__ = ["Checkpointer"]
 
+# `save` waits for each checkpoint to be written (so a finished chunk is on disk); orbax adds
+# that wait to the next save's "waiting for the previous save" and logs a warning advising to
+# checkpoint less often once it passes 1 s (a slow disk or CPU). That wait is ours, not a
+# backlog: the warning is dropped, orbax's other messages pass.
+_OWN_WAIT = "Waiting for previous save to complete"
+
+
+class _DropOwnWait(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith(_OWN_WAIT)
+
+
+def _drop_own_wait_warning() -> None:
+    log = logging.getLogger("absl")
+    if not any(isinstance(f, _DropOwnWait) for f in log.filters):
+        log.addFilter(_DropOwnWait())
+
 
 class Checkpointer:
     """Checkpoints under `directory`, indexed by chunk number (the newest `keep` are kept)."""
 
     def __init__(self, directory: str, keep: int = 2):
+        _drop_own_wait_warning()
         self.directory = os.path.abspath(directory)
         self._mngr = ocp.CheckpointManager(
             self.directory,

@@ -53,3 +53,22 @@ def test_restored_state_lowers_like_a_fresh_one(tmp_path):
     committed = jax.device_put(back, jax.devices()[0])  # what orbax hands back by itself
     assert fn.lower(committed).as_text() != fn.lower(fresh).as_text()
     ck.close()
+
+
+def test_the_wait_for_each_save_logs_no_warning(tmp_path, monkeypatch, caplog):
+    """`save` waits for its checkpoint; orbax counts that wait against the next save and warns
+    past a threshold (1 s; 0 here, so it would warn on every save). That warning does not
+    reach the user; orbax's other warnings do."""
+    import orbax.checkpoint.checkpoint_manager as ocm
+    from absl import logging as absl_logging
+
+    monkeypatch.setattr(ocm, "_WAIT_FOR_PREV_SAVE_WARNING_THRESHOLD_SECS", -1.0)
+    ck = Checkpointer(str(tmp_path / "ckpt"), keep=2)
+    with caplog.at_level("WARNING", logger="absl"):
+        for step in range(3):
+            ck.save(step, _state(step))
+        absl_logging.warning("another orbax warning")
+    ck.close()
+    messages = [r.getMessage() for r in caplog.records]
+    assert "another orbax warning" in messages
+    assert not any("previous save" in m for m in messages), messages
