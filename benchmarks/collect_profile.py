@@ -120,9 +120,7 @@ def main(argv: list[str] | None = None) -> dict:
     for name, s in stages.items():
         print(f"  {name:9s} {s * 1e3:9.2f} {steps / s:12,.0f} {stages['raw'] / s:6.2f}")
     rec = {
-        "card": card,
-        "jax": jax.__version__,
-        "date": time.strftime("%Y-%m-%d"),
+        **records.stamp(card),
         "label": args.label,
         "env": args.env,
         "n_envs": args.n_envs,

@@ -121,9 +121,7 @@ def main() -> None:
             f"iteration {r['iteration_s'] / raw:.2f} x"
         )
     rec = {
-        "card": card,
-        "jax": jax.__version__,
-        "date": time.strftime("%Y-%m-%d"),
+        **records.stamp(card),
         "label": args.label,
         "env": args.env,
         "n_envs": args.n_envs,
