@@ -22,29 +22,31 @@ import time
 from collections.abc import Callable
 
 import jax
+import jax.numpy as jnp
 import records
 
 from mbca_jax import networks as nets
 from mbca_jax import ppo, rollout
 from mbca_jax.config import TrainConfig
 from mbca_jax.hardware import card_name
-from mbca_jax.train import make_trainer
+from mbca_jax.train import Trainer, make_trainer
+from mbca_jax.train_state import TrainState
 
 STAGES = ("raw", "policy", "log-prob", "collect")
 
 
-def stage_fns(tr, ts) -> dict[str, Callable]:
+def stage_fns(tr: Trainer, ts: TrainState) -> dict[str, Callable]:
     """The STAGES as functions (env_state, key) -> outputs, for one seed's TrainState `ts`."""
     cfg, env = tr.config, tr.env
     v_step = jax.vmap(env.step)
     log_std = nets.actor_log_std(ts.actor, cfg.fixed_std)
-    mask = jax.numpy.asarray(env.action_mask, jax.numpy.float32)
+    mask = jnp.asarray(env.action_mask, jnp.float32)
     length = cfg.rollout_length
 
     def policy_action(state, k):
         obs = rollout.observe(ts.obs_stats, state.obs, cfg.obs_norm)
         mean = nets.actor_apply(ts.actor, obs)
-        return mean, mean + jax.numpy.exp(log_std) * jax.random.normal(k, mean.shape)
+        return mean, mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape)
 
     def raw_body(state, k):
         shape = (state.reward.shape[0], env.n_agents, env.act_dim)
