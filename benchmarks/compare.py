@@ -387,6 +387,11 @@ def main() -> None:
     print(f"{card}, jax {jax.__version__}, run {run}; writing {out}", flush=True)
     records = load(out)
     deadline = Deadline(args.deadline_s)
+    if not args.no_brax:
+        skipped = set(args.n_envs.split(",")) - set(args.brax_n_envs.split(","))
+        if skipped:
+            print(f"brax-ppo not run at {','.join(sorted(skipped, key=int))} envs "
+                  "(not in --brax-n-envs)", flush=True)  # fmt: skip
     for kind, env, n, method in plan(args):
         part = SINGLE if kind == "brax" else DEFAULT_PARTITION[env]
         label = f"{env:11s} {n:6d} {method:16s}"
