@@ -387,12 +387,14 @@ def main() -> None:
     print(f"{card}, jax {jax.__version__}, run {run}; writing {out}", flush=True)
     records = load(out)
     deadline = Deadline(args.deadline_s)
+    items = plan(args)
     if not args.no_brax:
-        skipped = set(args.n_envs.split(",")) - set(args.brax_n_envs.split(","))
+        brax_at = {n for _, _, n, method in items if method == "brax-ppo"}
+        skipped = {int(x) for x in args.n_envs.split(",")} - brax_at
         if skipped:
-            print(f"brax-ppo not run at {','.join(sorted(skipped, key=int))} envs "
+            print(f"brax-ppo not run at {','.join(map(str, sorted(skipped)))} envs "
                   "(not in --brax-n-envs)", flush=True)  # fmt: skip
-    for kind, env, n, method in plan(args):
+    for kind, env, n, method in items:
         part = SINGLE if kind == "brax" else DEFAULT_PARTITION[env]
         label = f"{env:11s} {n:6d} {method:16s}"
         if args.skip_existing and find(
