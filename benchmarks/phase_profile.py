@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 
 import env_throughput
 import jax
@@ -38,28 +39,37 @@ def timed(fn, *args, repeats: int = 5) -> tuple[float, object]:
     return ts[len(ts) // 2], out
 
 
-def profile(cfg: TrainConfig, repeats: int) -> dict:
+def phase_calls(cfg: TrainConfig) -> dict[str, tuple[Callable, tuple]]:
+    """Each phase of one iteration jitted alone, with the inputs it gets in the iteration (the
+    phases run once here, in order, each on its predecessors' outputs), and the fused
+    iteration on the state before the actor and critic updates: name -> (jitted fn, args)."""
     tr = make_trainer(cfg)
     ph = tr.phases
+    calls: dict[str, tuple[Callable, tuple]] = {}
+
+    def add(name: str, fn: Callable, *args):
+        calls[name] = (jax.jit(fn), args)
+        return calls[name][0](*args)
+
     ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
     key = jax.random.PRNGKey(1)
-    t_collect, ((env_state, full), batch) = timed(jax.jit(ph["collect"]), ts, key, repeats=repeats)
+    (env_state, full), batch = add("collect", ph["collect"], ts, key)
     ts = ts.replace(env=env_state, full_episode=full)
-    t_prep, (ts, d) = timed(jax.jit(ph["prepare"]), ts, batch, repeats=repeats)
-    t_fit, (ts, _) = timed(jax.jit(ph["model fit"]), ts, key, d, repeats=repeats)
-    t_credit, (adv, _) = timed(jax.jit(ph["credit"]), ts, key, d, repeats=repeats)
-    t_actor, _ = timed(jax.jit(ph["actor"]), ts, key, batch, adv, repeats=repeats)
-    t_critic, _ = timed(jax.jit(ph["critic"]), ts, key, d, repeats=repeats)
-    t_iter, _ = timed(jax.jit(tr.iteration), ts, repeats=repeats)
-    phases = {
-        "collect": t_collect,
-        "prepare": t_prep,
-        "model fit": t_fit,
-        "credit": t_credit,
-        "actor": t_actor,
-        "critic": t_critic,
+    ts, d = add("prepare", ph["prepare"], ts, batch)
+    ts, _ = add("model fit", ph["model fit"], ts, key, d)
+    adv, _ = add("credit", ph["credit"], ts, key, d)
+    add("actor", ph["actor"], ts, key, batch, adv)
+    add("critic", ph["critic"], ts, key, d)
+    add("iteration", tr.iteration, ts)
+    return calls
+
+
+def profile(cfg: TrainConfig, repeats: int) -> dict:
+    times = {
+        name: timed(fn, *args, repeats=repeats)[0] for name, (fn, args) in phase_calls(cfg).items()
     }
-    return {"phases_s": phases, "sum_s": sum(phases.values()), "iteration_s": t_iter}
+    t_iter = times.pop("iteration")
+    return {"phases_s": times, "sum_s": sum(times.values()), "iteration_s": t_iter}
 
 
 def raw_stepping_s(cfg: TrainConfig) -> float:
@@ -71,10 +81,8 @@ def raw_stepping_s(cfg: TrainConfig) -> float:
     return r["seconds_per_call"]
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+def add_config_args(ap: argparse.ArgumentParser) -> None:
+    """The flags that set the profiled configuration (shared with kernel_profile.py)."""
     ap.add_argument("--env", default="halfcheetah")
     ap.add_argument("--n-envs", type=int, default=16)
     ap.add_argument("--rollout-length", type=int, default=16)
@@ -83,12 +91,11 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=1)
     ap.add_argument("--model-minibatch-size", type=int, default=8192, help="figure 1's")
     ap.add_argument("--num-minibatches", type=int, default=0, help="PPO's; 0: automatic")
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--no-raw", action="store_true", help="skip raw stepping")
-    ap.add_argument("--label", default="", help="stored in the record (e.g. the code's version)")
-    ap.add_argument("--out", default=None)
-    args = ap.parse_args()
-    cfg = TrainConfig(
+
+
+def config(args: argparse.Namespace) -> TrainConfig:
+    """One seed of the configuration the flags of `add_config_args` give."""
+    return TrainConfig(
         env=args.env,
         num_envs=args.n_envs,
         rollout_length=args.rollout_length,
@@ -100,6 +107,19 @@ def main() -> None:
         seeds=1,
         total_steps=1,
     )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    add_config_args(ap)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--no-raw", action="store_true", help="skip raw stepping")
+    ap.add_argument("--label", default="", help="stored in the record (e.g. the code's version)")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    cfg = config(args)
     r = profile(cfg, args.repeats)
     if not args.no_raw:
         r["raw_stepping_s"] = raw_stepping_s(cfg)

@@ -1,5 +1,6 @@
-"""The throughput comparison (benchmarks/compare.py): ratios only within one run, records
-keyed by the trainer settings they were measured at, and the CPU path end to end."""
+"""The benchmark scripts: the throughput comparison (compare.py: ratios only within one run,
+records keyed by the trainer settings they were measured at), the collection and kernel
+profiles, and the CPU path of each end to end."""
 
 import importlib
 import json
@@ -158,4 +159,47 @@ def test_collect_profile_samples_what_collect_samples_on_cpu(tmp_path, monkeypat
     assert rec["ratio_to_raw"] == pytest.approx(
         {"raw": 1.0, "policy": 0.5 / 0.6, "log-prob": 0.5 / 0.7, "collect": 0.5 / 0.8}
     )
+    assert json.loads(out.read_text()) == [rec]
+
+
+def test_kernel_profile_reads_a_gpu_trace_streams_only():
+    """kernel_profile: a GPU trace's kernels are the complete events on the device's stream
+    threads (not its derived 'XLA Ops' rows, not the host); busy time counts overlaps once."""
+    kp = importlib.import_module("kernel_profile")
+    meta = lambda pid, tid, kind, name: {"ph": "M", "pid": pid, "tid": tid, "name": kind,
+                                         "args": {"name": name}}  # fmt: skip
+    ev = lambda pid, tid, name, ts, dur: {"ph": "X", "pid": pid, "tid": tid, "name": name,
+                                          "ts": ts, "dur": dur}  # fmt: skip
+    trace = {"traceEvents": [
+        meta(1, 0, "process_name", "/device:GPU:0"), meta(2, 0, "process_name", "/host:CPU"),
+        meta(1, 7, "thread_name", "Stream #7(Compute)"), meta(1, 9, "thread_name", "XLA Ops"),
+        ev(1, 7, "loop_add_fusion.3", 0.0, 2.0), ev(1, 7, "gemm", 1.0, 2.0),
+        ev(1, 7, "loop_add_fusion.4", 10.0, 1.0), ev(1, 9, "add", 0.0, 11.0),
+        ev(2, 0, "loop_add_fusion.3", 0.0, 50.0),
+    ]}  # fmt: skip
+    kernels = kp.kernel_events(trace)
+    assert [k["name"] for k in kernels] == ["loop_add_fusion.3", "gemm", "loop_add_fusion.4"]
+    s = kp.summarize(kernels, steps=3)
+    assert (s["kernels"], s["kernels_per_step"]) == (3, 1.0)
+    assert s["busy_ms"] == pytest.approx(4e-3) and s["span_ms"] == pytest.approx(11e-3)
+    assert s["top"][0] == {"name": "loop_add_fusion", "count": 2, "total_ms": pytest.approx(3e-3)}
+    assert kp.union_length([(0, 2), (1, 3), (5, 6), (5.5, 5.7)]) == pytest.approx(4.0)
+
+
+def test_kernel_profile_counts_each_phases_thunks_on_cpu(tmp_path):
+    """kernel_profile.py, CI-sized, on the CPU: every phase and the fused iteration run
+    kernels, each optimizer step of the actors' and critic's fits at least one, and the fused
+    iteration no fewer than its collect; one record is written."""
+    kp = importlib.import_module("kernel_profile")
+    out = tmp_path / "kp.json"
+    argv = ["--env", "halfcheetah", "--n-envs", "2", "--rollout-length", "3",
+            "--model-minibatch-size", "6", "--repeats", "1", "--out", str(out)]  # fmt: skip
+    rec = kp.main(argv)
+    ph = rec["phases"]
+    assert set(ph) == {"collect", "prepare", "model fit", "credit", "actor", "critic", "iteration"}
+    assert all(p["kernels"] > 0 and 0 < p["busy_share"] <= 1 + 1e-9 for p in ph.values())
+    assert ph["actor"]["steps"] == rec["ppo_minibatches"] * 4 and ph["collect"]["steps"] == 3
+    assert ph["actor"]["kernels"] >= ph["actor"]["steps"]
+    assert ph["critic"]["kernels"] >= ph["critic"]["steps"]
+    assert ph["iteration"]["kernels"] >= ph["collect"]["kernels"]
     assert json.loads(out.read_text()) == [rec]
