@@ -13,7 +13,9 @@ step (its optimizer steps, or the rollout's env steps), the busy time (union of 
 intervals) against the span from the first kernel's start to the last one's end, and the
 costliest kernels by name. A busy share well below 1 with many short kernels means the phase
 waits on launches, not on arithmetic. Prints a table and appends one JSON record to --out;
---trace-dir keeps the raw traces (`*.trace.json.gz`, for ui.perfetto.dev).
+--trace-dir keeps the raw traces (<phase>.trace.json.gz, for ui.perfetto.dev). Raw stepping of
+the same envs from the same state (collect_profile.py's first stage) is profiled first: what
+collect runs beyond it is the policy's and the stored batch's.
 """
 
 from __future__ import annotations
@@ -25,18 +27,19 @@ import gzip
 import json
 import os
 import re
+import shutil
 import tempfile
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any
 
+import collect_profile
 import jax
 import phase_profile
 import records
 
 from mbca_jax.config import TrainConfig
 from mbca_jax.hardware import card_name
-
-TOP = 8  # costliest kernels kept per phase
+from mbca_jax.train import make_trainer
 
 
 def sequential_steps(cfg: TrainConfig) -> dict[str, int]:
@@ -45,6 +48,7 @@ def sequential_steps(cfg: TrainConfig) -> dict[str, int]:
     c = cfg.resolved()
     epochs, minibatches = c.model_fit_schedule
     return {
+        "raw stepping": c.rollout_length,
         "collect": c.rollout_length,
         "prepare": 1,
         "model fit": epochs * minibatches,
@@ -95,7 +99,8 @@ def kernel_events(trace: dict[str, Any], hlo_names: set[str] | None = None) -> l
 
 def summarize(kernels: list[dict], steps: int) -> dict[str, Any]:
     """Count, busy time and span (ms), busy share, kernels per step, mean kernel time (µs)
-    and the TOP costliest kernel names of one traced call."""
+    and every kernel name (trailing `.N` dropped) with its count and time, costliest first,
+    of one traced call."""
     if not kernels:
         return {"kernels": 0, "busy_ms": 0.0, "span_ms": 0.0, "busy_share": None, "top": []}
     busy = union_length((k["ts"], k["ts"] + k["dur"]) for k in kernels) / 1e3
@@ -103,7 +108,7 @@ def summarize(kernels: list[dict], steps: int) -> dict[str, Any]:
     by_name: dict[str, list[float]] = collections.defaultdict(list)
     for k in kernels:
         by_name[re.sub(r"\.\d+$", "", k["name"])].append(k["dur"])
-    top = sorted(by_name.items(), key=lambda kv: -sum(kv[1]))[:TOP]
+    ranked = sorted(by_name.items(), key=lambda kv: -sum(kv[1]))
     return {
         "kernels": len(kernels),
         "kernels_per_step": len(kernels) / steps,
@@ -111,7 +116,7 @@ def summarize(kernels: list[dict], steps: int) -> dict[str, Any]:
         "span_ms": span,
         "busy_share": busy / span if span > 0 else None,
         "mean_kernel_us": 1e3 * busy / len(kernels),
-        "top": [{"name": n, "count": len(d), "total_ms": sum(d) / 1e3} for n, d in top],
+        "top": [{"name": n, "count": len(d), "total_ms": sum(d) / 1e3} for n, d in ranked],
     }
 
 
@@ -129,26 +134,39 @@ def hlo_instruction_names(fn, args) -> set[str]:
     return names
 
 
-def trace_one(fn, args, trace_dir: str) -> dict[str, Any]:
-    """One call of `fn(*args)` under the profiler; the trace as loaded JSON."""
-    before = set(glob.glob(os.path.join(trace_dir, "plugins/profile/*/*.trace.json.gz")))
-    with jax.profiler.trace(trace_dir):
-        jax.block_until_ready(fn(*args))
-    (path,) = set(glob.glob(os.path.join(trace_dir, "plugins/profile/*/*.trace.json.gz"))) - before
-    with gzip.open(path) as f:
-        return json.load(f)
+def trace_one(fn, args, keep_as: str | None = None) -> dict[str, Any]:
+    """One call of `fn(*args)` under the profiler: the trace as loaded JSON (its file copied
+    to `keep_as` where given)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        with jax.profiler.trace(tmp):
+            jax.block_until_ready(fn(*args))
+        (path,) = glob.glob(os.path.join(tmp, "plugins/profile/*/*.trace.json.gz"))
+        if keep_as:
+            os.makedirs(os.path.dirname(os.path.abspath(keep_as)), exist_ok=True)
+            shutil.copyfile(path, keep_as)
+        with gzip.open(path) as f:
+            return json.load(f)
 
 
-def profile(cfg: TrainConfig, repeats: int, trace_dir: str) -> dict[str, dict]:
-    """Per phase: its median wall time (ms) and the summary of one traced call."""
+def calls_to_profile(cfg: TrainConfig) -> dict[str, tuple[Callable, tuple]]:
+    """Raw stepping of the same envs from the same state (collect's floor, collect_profile's
+    first stage), the phases and the fused iteration: name -> (jitted fn, args)."""
+    calls = phase_profile.phase_calls(cfg)
+    ts, key = calls["collect"][1]
+    raw = collect_profile.stage_fns(make_trainer(cfg), ts)["raw"]
+    return {"raw stepping": (jax.jit(raw), (ts.env, key)), **calls}
+
+
+def profile(cfg: TrainConfig, repeats: int, trace_dir: str | None = None) -> dict[str, dict]:
+    """Per call of `calls_to_profile`: its median wall time (ms) and the summary of one
+    traced call (the traces kept in `trace_dir` as <name>.trace.json.gz where given)."""
     steps = sequential_steps(cfg)
     out = {}
-    for name, (fn, args) in phase_profile.phase_calls(cfg).items():
+    for name, (fn, args) in calls_to_profile(cfg).items():
         wall, _ = phase_profile.timed(fn, *args, repeats=repeats)
         names = hlo_instruction_names(fn, args) if jax.default_backend() == "cpu" else None
-        kernels = kernel_events(
-            trace_one(fn, args, os.path.join(trace_dir, name.replace(" ", "_"))), names
-        )
+        keep = trace_dir and os.path.join(trace_dir, name.replace(" ", "_") + ".trace.json.gz")
+        kernels = kernel_events(trace_one(fn, args, keep), names)
         out[name] = {"wall_ms": 1e3 * wall, "steps": steps[name], **summarize(kernels, steps[name])}
     return out
 
@@ -190,8 +208,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = ap.parse_args(argv)
     cfg = phase_profile.config(args)
     card = card_name()
-    with tempfile.TemporaryDirectory() as tmp:
-        phases = profile(cfg, args.repeats, args.trace_dir or tmp)
+    phases = profile(cfg, args.repeats, args.trace_dir)
     if not any(p["kernels"] for p in phases.values()):
         raise SystemExit(
             "the traces hold no kernels (on a GPU the profiler needs CUPTI: pip's nvidia-cuda-cupti)"

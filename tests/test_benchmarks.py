@@ -187,18 +187,26 @@ def test_kernel_profile_reads_a_gpu_trace_streams_only():
 
 
 def test_kernel_profile_counts_each_phases_thunks_on_cpu(tmp_path):
-    """kernel_profile.py, CI-sized, on the CPU: every phase and the fused iteration run
-    kernels, each optimizer step of the actors' and critic's fits at least one, and the fused
-    iteration no fewer than its collect; one record is written."""
+    """kernel_profile.py, CI-sized, on the CPU: raw stepping, every phase and the fused
+    iteration run kernels, each optimizer step of the actors' and critic's fits at least one,
+    and the fused iteration no fewer than its collect; one record is written and each traced
+    call's trace kept."""
     kp = importlib.import_module("kernel_profile")
-    out = tmp_path / "kp.json"
+    out, traces = tmp_path / "kp.json", tmp_path / "traces"
     argv = ["--env", "halfcheetah", "--n-envs", "2", "--rollout-length", "3",
-            "--model-minibatch-size", "6", "--repeats", "1", "--out", str(out)]  # fmt: skip
+            "--model-minibatch-size", "6", "--repeats", "1", "--trace-dir", str(traces),
+            "--out", str(out)]  # fmt: skip
     rec = kp.main(argv)
     ph = rec["phases"]
-    assert set(ph) == {"collect", "prepare", "model fit", "credit", "actor", "critic", "iteration"}
+    names = ["raw stepping", "collect", "prepare", "model fit", "credit", "actor", "critic",
+             "iteration"]  # fmt: skip
+    assert list(ph) == names
+    assert sorted(os.listdir(traces)) == sorted(
+        n.replace(" ", "_") + ".trace.json.gz" for n in names
+    )
     assert all(p["kernels"] > 0 and 0 < p["busy_share"] <= 1 + 1e-9 for p in ph.values())
-    assert ph["actor"]["steps"] == rec["ppo_minibatches"] * 4 and ph["collect"]["steps"] == 3
+    assert ph["actor"]["steps"] == rec["ppo_minibatches"] * 4
+    assert ph["collect"]["steps"] == ph["raw stepping"]["steps"] == 3
     assert ph["actor"]["kernels"] >= ph["actor"]["steps"]
     assert ph["critic"]["kernels"] >= ph["critic"]["steps"]
     assert ph["iteration"]["kernels"] >= ph["collect"]["kernels"]
