@@ -39,8 +39,6 @@ Array = jax.Array
 __all__ = [
     "Setup",
     "Trainer",
-    "flattened",
-    "optimizers",
     "make_setup",
     "make_trainer",
     "init",
@@ -70,47 +68,19 @@ class Setup(NamedTuple):
     model_tx: optax.GradientTransformation
 
 
-def flattened(tx: optax.GradientTransformation) -> optax.GradientTransformation:
-    """`optax.flatten(tx)`: `tx` on one vector of all the parameters. An empty parameter tree
-    (MAPPO's model), which `optax.flatten` cannot concatenate, keeps `tx`'s own state."""
-    flat = optax.flatten(tx)
-
-    def init(params):
-        return (flat if jax.tree.leaves(params) else tx).init(params)
-
-    def update(updates, state, params=None):
-        return (flat if jax.tree.leaves(updates) else tx).update(updates, state, params)
-
-    return optax.GradientTransformation(init, update)
-
-
-def optimizers(cfg: TrainConfig) -> tuple[optax.GradientTransformation, ...]:
-    """(actor, critic, model) optimizers: Adam, the actors' and critic's after clipping the
-    gradient's global norm to `max_grad_norm`. Each is `flattened`: it updates one vector of
-    all its parameters, one fused update per minibatch step instead of one per parameter array
-    (fewer kernels in the sequential minibatch loops on a GPU), the same arithmetic but for
-    the global norm's order of summation."""
+def make_setup(cfg: TrainConfig, env: MultiAgentEnv) -> Setup:
+    """The setup of a validated `cfg` on its robot `env`."""
     clipped_adam = lambda lr: optax.chain(
         optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr)
     )
-    return (
-        flattened(clipped_adam(cfg.actor_lr)),
-        flattened(clipped_adam(cfg.critic_lr)),
-        flattened(optax.adam(cfg.model_lr)),
-    )
-
-
-def make_setup(cfg: TrainConfig, env: MultiAgentEnv) -> Setup:
-    """The setup of a validated `cfg` on its robot `env`."""
-    actor_tx, critic_tx, model_tx = optimizers(cfg)
     return Setup(
         cfg=cfg,
         env=env,
         act_mask=jnp.asarray(env.action_mask, jnp.float32),
         mode=credit_modes.make(cfg, env),
-        actor_tx=actor_tx,
-        critic_tx=critic_tx,
-        model_tx=model_tx,
+        actor_tx=clipped_adam(cfg.actor_lr),
+        critic_tx=clipped_adam(cfg.critic_lr),
+        model_tx=optax.adam(cfg.model_lr),
     )
 
 

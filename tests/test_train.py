@@ -27,7 +27,6 @@ import numpy as np
 import optax
 import pytest
 
-from mbca_jax import algorithm as alg
 from mbca_jax import credit_modes, runner, train
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
@@ -459,39 +458,6 @@ def test_q_critic_takes_the_critics_optimizer_steps():
     m_trainer, m_ts, _ = _trained("ant", "model")
     assert m_trainer.config.model_fit_schedule == (4, 2)
     np.testing.assert_array_equal(count(m_ts.model_opt), cfg.num_iterations * 4 * 2)
-
-
-def test_flattened_optimizers_take_the_per_leaf_adam_steps():
-    """`algorithm.optimizers` (one flat vector each) step as clip + Adam per parameter array
-    would: 5 steps on the actors' and critic's own parameter trees with gradients large enough
-    to be clipped, and their state holds one vector per Adam moment."""
-    cfg = TrainConfig(env="ant", max_grad_norm=0.5)
-    actor_tx, critic_tx, _ = alg.optimizers(cfg)
-    k = jax.random.split(jax.random.PRNGKey(0), 3)
-    cases = [
-        (actor_tx, cfg.actor_lr, nets.actor_init(k[0], 8, 11, 1, (16, 16))),
-        (critic_tx, cfg.critic_lr, nets.critic_init(k[1], 27, (16, 16))),
-    ]
-    for tx, lr, params in cases:
-        ref_tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
-        p, q, opt, ref_opt = params, params, tx.init(params), ref_tx.init(params)
-        step, ref_step = jax.jit(tx.update), jax.jit(ref_tx.update)
-        for i in range(5):
-            g = jax.tree.map(
-                lambda x, j=i: 3.0 * jax.random.normal(jax.random.fold_in(k[2], j), x.shape), p
-            )
-            u, opt = step(g, opt, p)
-            v, ref_opt = ref_step(g, ref_opt, q)
-            p, q = optax.apply_updates(p, u), optax.apply_updates(q, v)
-        assert float(optax.tree.norm(jax.tree.map(lambda a, b: a - b, p, params))) > 1e-3
-        for a, b in zip(jax.tree.leaves(p), jax.tree.leaves(q), strict=True):
-            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
-        moments = [x for x in jax.tree.leaves(opt) if x.ndim > 0]
-        n = sum(x.size for x in jax.tree.leaves(params))
-        assert [x.shape for x in moments] == [(n,), (n,)]
-    # MAPPO's model has no parameters: its optimizer still initialises and steps
-    empty = alg.flattened(optax.adam(1e-3))
-    assert empty.update({}, empty.init({}), {})[0] == {}
 
 
 def _fit_returns_far_from_zero(trainer, ts, phase: str, steps: int = 150):
