@@ -51,7 +51,8 @@
 #   figure1 (7, ~9 min): at figure 1's learning settings (model minibatches 8192, automatic
 #           PPO minibatches: 32 at 4096 envs x 16), both robots at 4096 envs back to back in
 #           one compare.py run: raw, Brax PPO on mbca_jax's physics, MAPPO, MB-Shapley M=1
-#           (every ratio from this run); then one phase profile per robot at those settings
+#           (every ratio from this run); then one kernel profile per robot at those settings
+#           (kernel_profile.py: each phase's time and kernels, raw stepping of the same call)
 #           (LABEL=... names the code's version in its records).
 set -uo pipefail
 export PYTHONUNBUFFERED=1
@@ -194,9 +195,9 @@ CMP="benchmarks/compare.py $PIN --skip-existing --out $TT"
         step 130 python3 benchmarks/compare.py --n-envs 4096 \
             --methods shared,model-1 --no-brax-default --out "$TT" --deadline-s "$(left 140)"
         for env in halfcheetah ant; do
-            step 5 python3 benchmarks/phase_profile.py --env $env --n-envs 4096 --rollout-length 16 \
+            step 5 python3 benchmarks/kernel_profile.py --env $env --n-envs 4096 --rollout-length 16 \
                 --credit model --samples 1 --repeats 3 --label "${LABEL:-}" \
-                --out "$OUT/phase_profile_gpu.json"
+                --out "$OUT/kernel_profile_gpu.json"
         done
         ;;
     *) echo "$USAGE" >&2; exit 2 ;;
