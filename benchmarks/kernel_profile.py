@@ -4,18 +4,19 @@ each phase runs, how much of its time the device is busy, and where that time go
     python benchmarks/kernel_profile.py --env ant --n-envs 4096          # GPU, figure 1's settings
     python benchmarks/kernel_profile.py --env ant --n-envs 8 --rollout-length 4   # CPU, tiny
 
-The phases are phase_profile.py's (each jitted alone on the inputs it gets in an iteration,
-`phase_profile.phase_calls`), with the same configuration flags, and the fused iteration. Each phase is warmed up, timed
-(median of --repeats calls) and then traced for one call. On a GPU the trace's kernels are the
-events on the device's streams; on a CPU, XLA's thunks (events named like an instruction of the
-phase's compiled program, loops left out). Per phase: kernels, kernels per sequential
-step (its optimizer steps, or the rollout's env steps), the busy time (union of the kernels'
-intervals) against the span from the first kernel's start to the last one's end, and the
-costliest kernels by name. A busy share well below 1 with many short kernels means the phase
-waits on launches, not on arithmetic. Prints a table and appends one JSON record to --out;
---trace-dir keeps the raw traces (<phase>.trace.json.gz, for ui.perfetto.dev). Raw stepping of
-the same envs from the same state (collect_profile.py's first stage) is profiled first: what
-collect runs beyond it is the policy's and the stored batch's.
+Raw stepping of the same envs from the same state (collect_profile.py's first stage: collect's
+floor), then phase_profile.py's phases (each jitted alone on the inputs it gets in an
+iteration, `phase_profile.phase_calls`, with the same configuration flags) and the fused
+iteration. Each is warmed up, timed (median of --repeats calls), then traced for one call. On a
+GPU the trace's kernels are the events on the device's streams; on a CPU, XLA's thunks (events
+named like an instruction of the call's compiled program, loops left out). Per call: kernels,
+kernels per sequential step (its optimizer steps, or the rollout's env steps), the busy time
+(union of the kernels' intervals) against the span from the first kernel's start to the last
+one's end, and every kernel name with its count and time. Busy well below 1 with many short
+kernels means the device waits on launches; close to 1, on the kernels themselves. Tracing
+stretches the span of a call with tens of thousands of kernels (collect), so its busy share
+reads low. Prints a table and appends one JSON record to --out; --trace-dir keeps the raw
+traces (<name>.trace.json.gz, for ui.perfetto.dev).
 """
 
 from __future__ import annotations
@@ -172,14 +173,16 @@ def profile(cfg: TrainConfig, repeats: int, trace_dir: str | None = None) -> dic
 
 
 def table(phases: dict[str, dict]) -> str:
-    head = f"{'phase':10s} {'wall ms':>9s} {'steps':>6s} {'kernels':>8s} {'/step':>7s} {'busy ms':>9s} {'busy':>5s} {'µs/kernel':>9s}"
-    rows = [head]
+    rows = [
+        f"{'phase':12s} {'wall ms':>9s} {'steps':>6s} {'kernels':>8s} {'/step':>7s} "
+        f"{'busy ms':>9s} {'busy':>5s} {'µs/kernel':>9s}"
+    ]
     for name, p in phases.items():
         if not p["kernels"]:
-            rows.append(f"{name:10s} {p['wall_ms']:9.2f} {p['steps']:6d} {0:8d}")
+            rows.append(f"{name:12s} {p['wall_ms']:9.2f} {p['steps']:6d} {0:8d}")
             continue
         rows.append(
-            f"{name:10s} {p['wall_ms']:9.2f} {p['steps']:6d} {p['kernels']:8d} "
+            f"{name:12s} {p['wall_ms']:9.2f} {p['steps']:6d} {p['kernels']:8d} "
             f"{p['kernels_per_step']:7.1f} {p['busy_ms']:9.2f} {p['busy_share']:5.2f} "
             f"{p['mean_kernel_us']:9.1f}"
         )
@@ -211,10 +214,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     phases = profile(cfg, args.repeats, args.trace_dir)
     if not any(p["kernels"] for p in phases.values()):
         raise SystemExit(
-            "the traces hold no kernels (on a GPU the profiler needs CUPTI: pip's nvidia-cuda-cupti)"
+            "the traces hold no kernels (on a GPU the profiler needs CUPTI: "
+            "pip's nvidia-cuda-cupti)"
         )
     print(
-        f"{args.env} {args.n_envs} envs x {args.rollout_length} steps, credit={args.credit} M={args.samples} on {card}"
+        f"{args.env} {args.n_envs} envs x {args.rollout_length} steps, credit={args.credit} "
+        f"M={args.samples} on {card}"
     )
     print(table(phases))
     c = cfg.resolved()
