@@ -158,12 +158,23 @@ def calls_to_profile(cfg: TrainConfig) -> dict[str, tuple[Callable, tuple]]:
     return {"raw stepping": (jax.jit(raw), (ts.env, key)), **calls}
 
 
-def profile(cfg: TrainConfig, repeats: int, trace_dir: str | None = None) -> dict[str, dict]:
-    """Per call of `calls_to_profile`: its median wall time (ms) and the summary of one
-    traced call (the traces kept in `trace_dir` as <name>.trace.json.gz where given)."""
-    steps = sequential_steps(cfg)
+def profile(
+    cfg: TrainConfig,
+    repeats: int,
+    trace_dir: str | None = None,
+    only: Iterable[str] | None = None,
+) -> dict[str, dict]:
+    """Per call of `calls_to_profile` (those named in `only`, where given): its median wall
+    time (ms) and the summary of one traced call (the traces kept in `trace_dir` as
+    <name>.trace.json.gz where given)."""
+    steps = sequential_steps(cfg)  # one entry per call, in calls_to_profile's order
+    only = list(steps) if only is None else list(only)
+    if unknown := sorted(set(only) - set(steps)):
+        raise ValueError(f"unknown calls {unknown}; known: {', '.join(steps)}")
     out = {}
     for name, (fn, args) in calls_to_profile(cfg).items():
+        if name not in only:
+            continue
         wall, _ = phase_profile.timed(fn, *args, repeats=repeats)
         names = hlo_instruction_names(fn, args) if jax.default_backend() == "cpu" else None
         keep = trace_dir and os.path.join(trace_dir, name.replace(" ", "_") + ".trace.json.gz")
@@ -206,12 +217,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument(
         "--trace-dir", default=None, help="keep the raw traces here (default: discarded)"
     )
+    ap.add_argument(
+        "--calls", default=None, help="comma-separated subset, e.g. 'collect,actor' (default: all)"
+    )
     ap.add_argument("--label", default="", help="stored in the record (e.g. the code's version)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     cfg = phase_profile.config(args)
     card = card_name()
-    phases = profile(cfg, args.repeats, args.trace_dir)
+    only = args.calls.split(",") if args.calls else None
+    phases = profile(cfg, args.repeats, args.trace_dir, only)
     if not any(p["kernels"] for p in phases.values()):
         raise SystemExit(
             "the traces hold no kernels (on a GPU the profiler needs CUPTI: "

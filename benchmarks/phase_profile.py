@@ -60,7 +60,7 @@ def phase_calls(cfg: TrainConfig) -> dict[str, tuple[Callable, tuple]]:
     adv, _ = add("credit", ph["credit"], ts, key, d)
     add("actor", ph["actor"], ts, key, batch, adv)
     add("critic", ph["critic"], ts, key, d)
-    add("iteration", tr.iteration, ts)
+    calls["iteration"] = (jax.jit(tr.iteration), (ts,))  # compiled where it is first called
     return calls
 
 

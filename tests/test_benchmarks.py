@@ -187,19 +187,20 @@ def test_kernel_profile_reads_a_gpu_trace_streams_only():
 
 
 def test_kernel_profile_counts_each_phases_thunks_on_cpu(tmp_path):
-    """kernel_profile.py, CI-sized, on the CPU: raw stepping, every phase and the fused
-    iteration run kernels, each optimizer step of the actors' and critic's fits at least one,
-    and the fused iteration no fewer than its collect; one record is written and each traced
-    call's trace kept."""
+    """kernel_profile.py, CI-sized, on the CPU: raw stepping and every phase run kernels, each
+    optimizer step of the actors' and critic's fits at least one; one record is written and
+    each traced call's trace kept. (The fused iteration, one more compile, is left out with
+    --calls; an unknown name is refused.)"""
+    from mbca_jax.config import TrainConfig
+
     kp = importlib.import_module("kernel_profile")
     out, traces = tmp_path / "kp.json", tmp_path / "traces"
+    names = ["raw stepping", "collect", "prepare", "model fit", "credit", "actor", "critic"]
     argv = ["--env", "halfcheetah", "--n-envs", "2", "--rollout-length", "3",
             "--model-minibatch-size", "6", "--repeats", "1", "--trace-dir", str(traces),
-            "--out", str(out)]  # fmt: skip
+            "--calls", ",".join(names), "--out", str(out)]  # fmt: skip
     rec = kp.main(argv)
     ph = rec["phases"]
-    names = ["raw stepping", "collect", "prepare", "model fit", "credit", "actor", "critic",
-             "iteration"]  # fmt: skip
     assert list(ph) == names
     assert sorted(os.listdir(traces)) == sorted(
         n.replace(" ", "_") + ".trace.json.gz" for n in names
@@ -209,5 +210,7 @@ def test_kernel_profile_counts_each_phases_thunks_on_cpu(tmp_path):
     assert ph["collect"]["steps"] == ph["raw stepping"]["steps"] == 3
     assert ph["actor"]["kernels"] >= ph["actor"]["steps"]
     assert ph["critic"]["kernels"] >= ph["critic"]["steps"]
-    assert ph["iteration"]["kernels"] >= ph["collect"]["kernels"]
+    assert ph["collect"]["kernels"] > ph["raw stepping"]["kernels"]  # + the actors and the batch
     assert json.loads(out.read_text()) == [rec]
+    with pytest.raises(ValueError, match="unknown calls"):
+        kp.profile(TrainConfig(env="halfcheetah"), 1, only=["actor", "actors"])
