@@ -237,19 +237,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         f"M={args.samples} on {card}"
     )
     print(table(phases))
-    c = cfg.resolved()
-    rec = {
-        **records.stamp(card),
-        "label": args.label,
-        "env": args.env,
-        "n_envs": args.n_envs,
-        "rollout_length": args.rollout_length,
-        "credit": args.credit,
-        "samples": args.samples,
-        "model_minibatch_size": c.model_minibatch_size,
-        "ppo_minibatches": c.ppo_minibatches,
-        "phases": phases,
-    }
+    rec = {**records.stamp(card), **phase_profile.config_fields(args, cfg), "phases": phases}
     out = args.out or f"benchmarks/results/kernel_profile_{jax.default_backend()}.json"
     records.save(out, records.load(out) + [rec])
     return rec

@@ -109,6 +109,20 @@ def config(args: argparse.Namespace) -> TrainConfig:
     )
 
 
+def config_fields(args: argparse.Namespace, cfg: TrainConfig) -> dict:
+    """The configuration a record was measured at (with `--label`, the code's version)."""
+    return {
+        "label": args.label,
+        "env": args.env,
+        "n_envs": args.n_envs,
+        "rollout_length": args.rollout_length,
+        "credit": args.credit,
+        "samples": args.samples,
+        "model_minibatch_size": cfg.model_minibatch_size,
+        "ppo_minibatches": cfg.ppo_minibatches,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -140,18 +154,7 @@ def main() -> None:
             f"{raw * 1e3:.2f} ms: collect {r['phases_s']['collect'] / raw:.2f} x, "
             f"iteration {r['iteration_s'] / raw:.2f} x"
         )
-    rec = {
-        **records.stamp(card),
-        "label": args.label,
-        "env": args.env,
-        "n_envs": args.n_envs,
-        "rollout_length": args.rollout_length,
-        "credit": args.credit,
-        "samples": args.samples,
-        "model_minibatch_size": cfg.model_minibatch_size,
-        "ppo_minibatches": cfg.ppo_minibatches,
-        **r,
-    }
+    rec = {**records.stamp(card), **config_fields(args, cfg), **r}
     out = args.out or f"benchmarks/results/phase_profile_{jax.devices()[0].platform}.json"
     records.save(out, records.load(out) + [rec])
 
