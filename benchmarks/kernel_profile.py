@@ -12,7 +12,8 @@ GPU the trace's kernels are the events on the device's streams; on a CPU, XLA's 
 named like an instruction of the call's compiled program, loops left out). Per call: kernels,
 kernels per sequential step (its optimizer steps, or the rollout's env steps), the busy time
 (union of the kernels' intervals) against the span from the first kernel's start to the last
-one's end, and every kernel name with its count and time. Busy well below 1 with many short
+one's end, the kernels of each kind per step (GEMMs, reductions, elementwise, copies, ...)
+and every kernel name with its count and time. Busy well below 1 with many short
 kernels means the device waits on launches; close to 1, on the kernels themselves. Tracing
 stretches the span of a call with tens of thousands of kernels (collect), so its busy share
 reads low. Prints a table and appends one JSON record to --out; --trace-dir keeps the raw
@@ -98,18 +99,49 @@ def kernel_events(trace: dict[str, Any], hlo_names: set[str] | None = None) -> l
     return [{"name": e["name"], "ts": float(e["ts"]), "dur": float(e["dur"])} for e in device]
 
 
+KINDS = (  # (kind, substrings of a kernel's name), the first match wins
+    # cuSOLVER / batched cuBLAS and the pointer arrays they are called with
+    ("solver", ("potrf", "trsm", "getrf", "getrs", "syevj", "batchpointers")),
+    ("gemm", ("gemm", "xmma", "cutlass", "cublas")),
+    ("reduction", ("reduce",)),
+    ("update-slice", ("dynamic_update_slice",)),
+    ("copy", ("memcpy", "memset", "copy")),
+    ("sort", ("sort",)),
+    ("elementwise", ("loop_", "input_", "wrapped_")),
+)
+
+
+def kind_of(name: str) -> str:
+    """The kind of a kernel by its name (KINDS), "other" where none matches."""
+    low = name.lower()
+    return next((k for k, subs in KINDS if any(x in low for x in subs)), "other")
+
+
+def kinds(top: list[dict], steps: int) -> dict[str, dict[str, float]]:
+    """Kernels per sequential step and total time (ms) of each kind, from `summarize`'s
+    per-name table."""
+    out: dict[str, dict[str, float]] = {}
+    for t in top:
+        k = out.setdefault(kind_of(t["name"]), {"per_step": 0.0, "total_ms": 0.0})
+        k["per_step"] += t["count"] / steps
+        k["total_ms"] += t["total_ms"]
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]["total_ms"]))
+
+
 def summarize(kernels: list[dict], steps: int) -> dict[str, Any]:
-    """Count, busy time and span (ms), busy share, kernels per step, mean kernel time (µs)
-    and every kernel name (trailing `.N` dropped) with its count and time, costliest first,
-    of one traced call."""
+    """Count, busy time and span (ms), busy share, kernels per step, mean kernel time (µs),
+    the kernels of each kind (`kinds`) and every kernel name (trailing `.N` dropped) with its
+    count and time, costliest first, of one traced call."""
     if not kernels:
-        return {"kernels": 0, "busy_ms": 0.0, "span_ms": 0.0, "busy_share": None, "top": []}
+        return {"kernels": 0, "busy_ms": 0.0, "span_ms": 0.0, "busy_share": None, "kinds": {},
+                "top": []}  # fmt: skip
     busy = union_length((k["ts"], k["ts"] + k["dur"]) for k in kernels) / 1e3
     span = (max(k["ts"] + k["dur"] for k in kernels) - min(k["ts"] for k in kernels)) / 1e3
     by_name: dict[str, list[float]] = collections.defaultdict(list)
     for k in kernels:
         by_name[re.sub(r"\.\d+$", "", k["name"])].append(k["dur"])
     ranked = sorted(by_name.items(), key=lambda kv: -sum(kv[1]))
+    top = [{"name": n, "count": len(d), "total_ms": sum(d) / 1e3} for n, d in ranked]
     return {
         "kernels": len(kernels),
         "kernels_per_step": len(kernels) / steps,
@@ -117,7 +149,8 @@ def summarize(kernels: list[dict], steps: int) -> dict[str, Any]:
         "span_ms": span,
         "busy_share": busy / span if span > 0 else None,
         "mean_kernel_us": 1e3 * busy / len(kernels),
-        "top": [{"name": n, "count": len(d), "total_ms": sum(d) / 1e3} for n, d in ranked],
+        "kinds": kinds(top, steps),
+        "top": top,
     }
 
 
@@ -197,6 +230,15 @@ def table(phases: dict[str, dict]) -> str:
             f"{p['kernels_per_step']:7.1f} {p['busy_ms']:9.2f} {p['busy_share']:5.2f} "
             f"{p['mean_kernel_us']:9.1f}"
         )
+    for name, p in phases.items():
+        if p["kinds"]:
+            rows.append(
+                f"{name} per step: "
+                + ", ".join(
+                    f"{k} {v['per_step']:.1f} ({v['total_ms']:.2f} ms)"
+                    for k, v in p["kinds"].items()
+                )
+            )
     for name, p in phases.items():
         if p["top"]:
             rows.append(

@@ -184,6 +184,14 @@ def test_kernel_profile_reads_a_gpu_trace_streams_only():
     assert s["busy_ms"] == pytest.approx(4e-3) and s["span_ms"] == pytest.approx(11e-3)
     assert s["top"][0] == {"name": "loop_add_fusion", "count": 2, "total_ms": pytest.approx(3e-3)}
     assert kp.union_length([(0, 2), (1, 3), (5, 6), (5.5, 5.7)]) == pytest.approx(4.0)
+    assert s["kinds"] == {"elementwise": {"per_step": pytest.approx(2 / 3), "total_ms": pytest.approx(3e-3)},
+                          "gemm": {"per_step": pytest.approx(1 / 3), "total_ms": pytest.approx(2e-3)}}  # fmt: skip
+    names = {"void potrf_cta_lower_batch<float, float, 16>": "solver", "MakeBatchPointers": "solver",
+             "gemm_fusion_dot_general_12": "gemm", "input_reduce_fusion_17": "reduction",
+             "loop_dynamic_update_slice_fusion_2": "update-slice", "memcpy32_post": "copy",
+             "loop_add_fusion_4": "elementwise", "DeviceRadixSortOnesweepKernel": "sort",
+             "mystery": "other"}  # fmt: skip
+    assert {n: kp.kind_of(n) for n in names} == names
 
 
 def test_kernel_profile_counts_each_phases_thunks_on_cpu(tmp_path):
@@ -211,6 +219,10 @@ def test_kernel_profile_counts_each_phases_thunks_on_cpu(tmp_path):
     assert ph["actor"]["kernels"] >= ph["actor"]["steps"]
     assert ph["critic"]["kernels"] >= ph["critic"]["steps"]
     assert ph["collect"]["kernels"] > ph["raw stepping"]["kernels"]  # + the actors and the batch
+    for p in ph.values():  # every kernel is of one kind
+        assert sum(k["per_step"] for k in p["kinds"].values()) * p["steps"] == pytest.approx(
+            p["kernels"]
+        )
     assert json.loads(out.read_text()) == [rec]
     with pytest.raises(ValueError, match="unknown calls"):
         kp.profile(TrainConfig(env="halfcheetah"), 1, only=["actor", "actors"])
