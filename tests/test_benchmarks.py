@@ -1,6 +1,6 @@
 """The benchmark scripts: the throughput comparison (compare.py: ratios only within one run,
 records keyed by the trainer settings they were measured at), the collection and kernel
-profiles, and the CPU path of each end to end."""
+profiles, cost growth and the semivalue kernels, and the CPU path of each end to end."""
 
 import importlib
 import json
@@ -226,3 +226,64 @@ def test_kernel_profile_counts_each_phases_thunks_on_cpu(tmp_path):
     assert json.loads(out.read_text()) == [rec]
     with pytest.raises(ValueError, match="unknown calls"):
         kp.profile(TrainConfig(env="halfcheetah"), 1, only=["actor", "actors"])
+
+
+def test_cost_growth_counts_coalitions_and_reuses_points(tmp_path, monkeypatch):
+    """cost_growth.py's CPU path with the trainer's timing stubbed (no compile): each point
+    records its agents and coalition values per state (2·n·M sampled, 2^n exact), a second run
+    with --reuse takes the points the first wrote instead of measuring them, and the plot is
+    written."""
+    cg = importlib.import_module("cost_growth")
+    calls = []
+
+    def fake_measure(cfg, warmup, repeats):
+        calls.append((cfg.partition, cfg.credit, cfg.samples))
+        return {"steps_per_sec": 1e3, "seconds_per_iteration": 0.01 * (1 + len(calls))}
+
+    monkeypatch.setattr(cg.tt, "measure", fake_measure)
+    monkeypatch.setattr(cg.tt, "use_compile_cache", lambda path: None)  # keep the suite's cache
+    argv = ["--n-envs", "4", "--partitions", "2x4,8x1", "--methods", "shared,model-1,model-0"]
+    first, second = tmp_path / "a.json", tmp_path / "b.json"
+    monkeypatch.setattr(sys, "argv", ["cost_growth.py", *argv, "--out", str(first)])
+    cg.main()
+    recs = {(r["partition"], r["method"]): r for r in json.loads(first.read_text())}
+    assert len(calls) == 6 and all(r["reused_from"] is None for r in recs.values())
+    want = {("2x4", "model-1"): (2, 2 * 2 * 1), ("2x4", "model-0"): (2, 2**2),
+            ("8x1", "model-1"): (8, 2 * 8 * 1), ("8x1", "model-0"): (8, 2**8)}  # fmt: skip
+    for k, (n, coalitions) in want.items():
+        assert (recs[k]["n_agents"], recs[k]["coalitions_per_state"]) == (n, coalitions), k
+    assert (tmp_path / "a.png").stat().st_size > 0
+    monkeypatch.setattr(sys, "argv", ["cost_growth.py", *argv, "--reuse", str(first),
+                                      "--out", str(second)])  # fmt: skip
+    cg.main()
+    again = {(r["partition"], r["method"]): r for r in json.loads(second.read_text())}
+    assert len(calls) == 6, "a point the reused file holds was measured again"
+    assert all(r["reused_from"] == "a.json" for r in again.values())
+    assert {k: r["seconds_per_iteration"] for k, r in again.items()} == {
+        k: r["seconds_per_iteration"] for k, r in recs.items()
+    }
+
+
+def test_semivalue_kernels_cpu_path(tmp_path, monkeypatch):
+    """semivalue_kernels.py, CI-sized (64 states, HalfCheetah's 6 agents): one record per
+    run (M = 1, exact, the plain-MLP baseline) with its coalition values per state and the
+    MLPs' matmul FLOPs per value, and rates that follow from its own timing."""
+    sk = importlib.import_module("semivalue_kernels")
+    out = tmp_path / "sk.json"
+    argv = ["--n", "6", "--samples", "1,0", "--states", "64", "--repeats", "1",
+            "--matmul-size", "64", "--out", str(out)]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", ["semivalue_kernels.py", *argv])
+    sk.main()
+    recs = {r["samples"]: r for r in json.loads(out.read_text())}
+    assert set(recs) == {1, 0, "plain"}
+    assert {m: r["coalitions_per_state"] for m, r in recs.items()} == {1: 12, 0: 64, "plain": 64}
+    sd, n = 17, 6  # f_s 4x128 -> 17, f_r 3x128 -> 1, V 3x32 on the state
+    fpv = 2 * ((sd + n) * 128 + 3 * 128 * 128 + 128 * sd)
+    fpv += 2 * ((sd + n) * 128 + 2 * 128 * 128 + 128)
+    fpv += 2 * (sd * 32 + 2 * 32 * 32 + 32)
+    for m, r in recs.items():
+        assert r["flops_per_coalition_value"] == fpv and r["state_dim"] == sd
+        assert r["coalition_values_per_sec"] == pytest.approx(
+            64 * r["coalitions_per_state"] / r["seconds"]
+        )
+        assert (r["semivalues_per_sec"] is None) == (m == "plain")
