@@ -54,9 +54,13 @@
 #           (every ratio from this run); then one kernel profile per robot at those settings
 #           (kernel_profile.py: each phase's time and kernels, raw stepping of the same call)
 #           (LABEL=... names the code's version in its records).
+#   figure1-16384 (8, ~7 min): figure1's compare.py run at 16384 envs, Brax PPO at 16384 too.
+#   cost-growth-figure1 (9, ~9 min): cost_growth.py (Ant 2x4/4x2/8x1 x shared, M = 1/3/5,
+#           exact) at figure 1's settings at 4096 envs, 8x1's shared and model-1 points reused
+#           from trainer_throughput.json where the card has them.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
-USAGE="usage: bash benchmarks/gpu_suite.sh quick4096|all4096|envcounts|kernels-fidelity|ant-raw-fidelity|ant-vs-brax|brax-envcounts|figure1 (or 0-7)"
+USAGE="usage: bash benchmarks/gpu_suite.sh quick4096|all4096|envcounts|kernels-fidelity|ant-raw-fidelity|ant-vs-brax|brax-envcounts|figure1|figure1-16384|cost-growth-figure1 (or 0-9)"
 case "${1:?$USAGE}" in  # the numbers are aliases of the names
 0) PART=quick4096 ;;
 1) PART=all4096 ;;
@@ -66,6 +70,8 @@ case "${1:?$USAGE}" in  # the numbers are aliases of the names
 5) PART=ant-vs-brax ;;
 6) PART=brax-envcounts ;;
 7) PART=figure1 ;;
+8) PART=figure1-16384 ;;
+9) PART=cost-growth-figure1 ;;
 *) PART=$1 ;;
 esac
 OUT=${OUT:-benchmarks/results}
@@ -199,6 +205,15 @@ CMP="benchmarks/compare.py $PIN --skip-existing --out $TT"
                 --credit model --samples 1 --repeats 3 --label "${LABEL:-}" \
                 --out "$OUT/kernel_profile_gpu.json"
         done
+        ;;
+    figure1-16384)  # ~7 min: figure1's same-run table at 16384 envs (Brax PPO at 16384 too)
+        step 5 python3 benchmarks/compare.py --n-envs 16384 --brax-n-envs 16384 \
+            --methods shared,model-1 --no-brax-default --out "$TT" --deadline-s "$(left 15)"
+        ;;
+    cost-growth-figure1)  # ~9 min: cost_growth.py at figure 1's settings, Ant at 4096 envs
+        # (8x1's shared and model-1 points taken from $TT where this card has them)
+        step 5 python3 benchmarks/cost_growth.py --n-envs 4096 --reuse "$TT" \
+            --out "$OUT/cost_growth_figure1_gpu.json" --deadline-s "$(left 15)"
         ;;
     *) echo "$USAGE" >&2; exit 2 ;;
     esac
