@@ -185,9 +185,10 @@ def trace_one(fn, args, keep_as: str | None = None) -> dict[str, Any]:
 def calls_to_profile(cfg: TrainConfig) -> dict[str, tuple[Callable, tuple]]:
     """Raw stepping of the same envs from the same state (collect's floor, collect_profile's
     first stage), the phases and the fused iteration: name -> (jitted fn, args)."""
-    calls = phase_profile.phase_calls(cfg)
+    tr = make_trainer(cfg)
+    calls = phase_profile.phase_calls(tr)
     ts, key = calls["collect"][1]
-    raw = collect_profile.stage_fns(make_trainer(cfg), ts)["raw"]
+    raw = collect_profile.stage_fns(tr, ts)["raw"]
     return {"raw stepping": (jax.jit(raw), (ts.env, key)), **calls}
 
 

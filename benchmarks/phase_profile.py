@@ -21,7 +21,7 @@ import records
 
 from mbca_jax.config import TrainConfig
 from mbca_jax.hardware import card_name
-from mbca_jax.train import make_trainer
+from mbca_jax.train import Trainer, make_trainer
 
 
 def timed(fn, *args, repeats: int = 5) -> tuple[float, object]:
@@ -39,11 +39,11 @@ def timed(fn, *args, repeats: int = 5) -> tuple[float, object]:
     return ts[len(ts) // 2], out
 
 
-def phase_calls(cfg: TrainConfig) -> dict[str, tuple[Callable, tuple]]:
-    """Each phase of one iteration jitted alone, with the inputs it gets in the iteration (the
-    phases run once here, in order, each on its predecessors' outputs), and the fused
-    iteration on the state before the actor and critic updates: name -> (jitted fn, args)."""
-    tr = make_trainer(cfg)
+def phase_calls(tr: Trainer) -> dict[str, tuple[Callable, tuple]]:
+    """Each phase of one iteration of `tr` jitted alone, with the inputs it gets in the
+    iteration (the phases run once here, in order, each on its predecessors' outputs), and the
+    fused iteration on the state before the actor and critic updates: name -> (jitted fn,
+    args)."""
     ph = tr.phases
     calls: dict[str, tuple[Callable, tuple]] = {}
 
@@ -66,7 +66,8 @@ def phase_calls(cfg: TrainConfig) -> dict[str, tuple[Callable, tuple]]:
 
 def profile(cfg: TrainConfig, repeats: int) -> dict:
     times = {
-        name: timed(fn, *args, repeats=repeats)[0] for name, (fn, args) in phase_calls(cfg).items()
+        name: timed(fn, *args, repeats=repeats)[0]
+        for name, (fn, args) in phase_calls(make_trainer(cfg)).items()
     }
     t_iter = times.pop("iteration")
     return {"phases_s": times, "sum_s": sum(times.values()), "iteration_s": t_iter}
