@@ -287,3 +287,24 @@ def test_semivalue_kernels_cpu_path(tmp_path, monkeypatch):
             64 * r["coalitions_per_state"] / r["seconds"]
         )
         assert (r["semivalues_per_sec"] is None) == (m == "plain")
+
+
+def test_actor_step_cpu_path(tmp_path, monkeypatch):
+    """actor_step.py, CI-sized (Ant's 8 agents, 8 envs x 16 steps, the Pallas kernels in
+    interpret mode): its record, the same parameters after the iteration's 16
+    steps on both sides, rates from its own timing, and each side's kernels traced."""
+    ast = importlib.import_module("actor_step")
+    out = tmp_path / "as.json"
+    argv = ["--envs", "ant", "--n-envs", "8", "--rows", "8", "--repeats", "1", "--profile",
+            "--out", str(out)]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", ["actor_step.py", *argv])
+    ast.main()
+    recs = json.loads(out.read_text())
+    assert [r["rows"] for r in recs] == [8]
+    for r in recs:
+        assert (r["batch"], r["minibatches"], r["steps"]) == (128, 4, 16)
+        assert r["max_param_diff"] < 1e-5
+        assert r["xla_us_per_step"] == pytest.approx(1e3 * r["xla_ms"] / 16)
+        assert r["speedup"] == pytest.approx(r["xla_ms"] / r["pallas_ms"])
+        assert r["kernels"]["xla"]["kernels_per_step"] > 0
+        assert r["kernels"]["pallas"]["busy_ms"] > 0

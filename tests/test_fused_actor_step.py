@@ -1,0 +1,85 @@
+"""mbca_jax.fused_actor_step: the actors' PPO epochs as Pallas kernels (interpret mode on the
+CPU) against XLA's `ppo.minibatch_epochs` of `algorithm._actor_loss` with the trainer's
+clipped Adam: the same parameters, optimizer state and statistics after several steps."""
+
+import functools
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from mbca_jax import algorithm, ppo
+from mbca_jax import fused_actor_step as fas
+from mbca_jax import networks as nets
+
+N, OBS, A, HIDDEN, BATCH, EPOCHS, MINIBATCHES = 3, 5, 2, (8, 8), 64, 2, 4
+
+
+def _problem(max_norm: float):
+    k = jax.random.split(jax.random.PRNGKey(0), 7)
+    actor = nets.actor_init(k[0], N, OBS, A, HIDDEN)
+    actor = actor._replace(log_std=actor.log_std + 0.1 * jax.random.normal(k[6], (N, A)))
+    mask = jnp.ones((N, A)).at[0, A - 1].set(0.0)  # agent 0 drives one joint: a padded slot
+    tx = optax.chain(optax.clip_by_global_norm(max_norm), optax.adam(3e-3))
+    obs = jax.random.normal(k[1], (BATCH, N, OBS))
+    mean = nets.actor_apply(actor, obs)
+    act = mean + 0.6 * jax.random.normal(k[2], mean.shape)
+    logp = ppo.gaussian_log_prob(mean, actor.log_std, act, mask)
+    logp = logp + 0.3 * jax.random.normal(k[3], logp.shape)  # ratios outside the clip range
+    data = {"obs": obs, "action": act, "logp": logp, "adv": jax.random.normal(k[4], (BATCH, N))}
+    return k[5], data, actor, tx, mask
+
+
+@pytest.mark.parametrize(
+    "fixed_std,entropy_coef,max_norm",
+    [(False, 0.01, 0.5), (True, 0.0, 100.0)],  # clipping active / inactive
+)
+def test_pallas_actor_epochs_match_xla(fixed_std, entropy_coef, max_norm):
+    key, data, actor, tx, mask = _problem(max_norm)
+    opt = tx.init(actor)
+    cfg = types.SimpleNamespace(fixed_std=fixed_std, clip_eps=0.2, entropy_coef=entropy_coef)
+    loss = functools.partial(algorithm._actor_loss, types.SimpleNamespace(cfg=cfg, act_mask=mask))
+    update = functools.partial(algorithm._fit, tx, loss)
+    (ref, ref_opt), ref_info = jax.jit(
+        lambda: ppo.minibatch_epochs(key, data, EPOCHS, MINIBATCHES, update, (actor, opt))
+    )()
+    (got, got_opt), info = jax.jit(
+        lambda: fas.actor_epochs(
+            key,
+            data,
+            actor,
+            opt,
+            mask,
+            num_epochs=EPOCHS,
+            num_minibatches=MINIBATCHES,
+            clip_eps=0.2,
+            entropy_coef=entropy_coef,
+            lr=3e-3,
+            max_grad_norm=max_norm,
+            fixed_std=fixed_std,
+            rows=8,
+        )  # fmt: skip
+    )()
+    assert jax.tree.structure((got, got_opt)) == jax.tree.structure((ref, ref_opt))
+    moved = jax.tree.leaves(
+        jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))), ref.net, actor.net)
+    )
+    assert min(moved) > 1e-4  # every layer took real steps...
+    for a, b in zip(jax.tree.leaves((got, got_opt)), jax.tree.leaves((ref, ref_opt)), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=2e-6)  # ...and the same ones
+    assert int(fas._adam_state(got_opt).count) == EPOCHS * MINIBATCHES
+    if fixed_std:
+        np.testing.assert_array_equal(got.log_std, actor.log_std)
+    assert float(ref_info["clip_fraction"]) > 0.1
+    for name in ("actor_loss", "approx_kl", "clip_fraction", "entropy"):
+        np.testing.assert_allclose(info[name], ref_info[name], rtol=1e-5, atol=1e-7)
+
+
+def test_padded_widths_and_row_block_check():
+    assert [fas.padded(d) for d in (1, 9, 16, 17, 32, 33)] == [16, 16, 16, 32, 32, 64]
+    with pytest.raises(ValueError, match="not a multiple of the row block"):
+        fas.make_step(2, (16, 16, 16), 24, clip_eps=0.2, entropy_coef=0.0, lr=1e-3,
+                      max_grad_norm=0.5, rows=16, interpret=True)  # fmt: skip
