@@ -72,16 +72,22 @@ def base_config(
     )
 
 
+PALLAS = "+pallas"  # a method name's suffix: the actors' PPO step as Pallas kernels
+
+
 def parse_method(method: str) -> tuple[str, int]:
     """(credit, samples) of a method name: "shared" -> ("shared", 1), "model-M" / "q-M" ->
-    (credit, M) with M >= 0 (0: exact); ValueError naming the accepted forms otherwise."""
+    (credit, M) with M >= 0 (0: exact), each optionally with the suffix "+pallas"
+    (`--actor-step pallas`); ValueError naming the accepted forms otherwise."""
+    method = method.removesuffix(PALLAS)
     if method == "shared":
         return "shared", 1
     credit, _, m = method.partition("-")
     if credit in ("model", "q") and m.isdigit():
         return credit, int(m)
     raise ValueError(
-        f"method {method!r}: expected shared, model-M or q-M (M coalitions per agent, 0 = exact)"
+        f"method {method!r}: expected shared, model-M or q-M (M coalitions per agent, 0 = exact),"
+        f" optionally ending in {PALLAS}"
     )
 
 
@@ -96,8 +102,11 @@ def check_methods(ap: argparse.ArgumentParser, methods: str) -> None:
 
 
 def method_config(base: TrainConfig, method: str) -> TrainConfig:
-    """`base` with the credit method `method` ("shared", "model-M", "q-M")."""
+    """`base` with the credit method `method` ("shared", "model-M", "q-M", each with an optional
+    "+pallas": the actors' step as Pallas kernels)."""
     credit, samples = parse_method(method)
+    if method.endswith(PALLAS):
+        base = dataclasses.replace(base, actor_step="pallas")
     if credit == "shared":
         return dataclasses.replace(base, credit="shared")
     return dataclasses.replace(base, credit=credit, samples=samples)

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import optax
 
 from mbca_jax import credit as credit_lib
-from mbca_jax import credit_modes, ppo, rollout
+from mbca_jax import credit_modes, fused_actor_step, ppo, rollout
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
 from mbca_jax.config import TrainConfig
@@ -281,10 +281,18 @@ def update_actors(
         "logp": _flat(batch.log_prob),
         "adv": adv,
     }
-    update = functools.partial(_fit, setup.actor_tx, functools.partial(_actor_loss, setup))
-    (actor, actor_opt), info = ppo.minibatch_epochs(
-        key, data, cfg.ppo_epochs, cfg.ppo_minibatches, update, (ts.actor, ts.actor_opt)
-    )
+    if cfg.actor_step == "pallas":
+        (actor, actor_opt), info = fused_actor_step.actor_epochs(
+            key, data, ts.actor, ts.actor_opt, setup.act_mask, num_epochs=cfg.ppo_epochs,
+            num_minibatches=cfg.ppo_minibatches, clip_eps=cfg.clip_eps,
+            entropy_coef=cfg.entropy_coef, lr=cfg.actor_lr, max_grad_norm=cfg.max_grad_norm,
+            fixed_std=cfg.fixed_std,
+        )  # fmt: skip
+    else:
+        update = functools.partial(_fit, setup.actor_tx, functools.partial(_actor_loss, setup))
+        (actor, actor_opt), info = ppo.minibatch_epochs(
+            key, data, cfg.ppo_epochs, cfg.ppo_minibatches, update, (ts.actor, ts.actor_opt)
+        )
     if cfg.actor_warmup_iterations > 0:
         hold = ts.iteration < cfg.actor_warmup_iterations
         keep = lambda old, new: jax.tree.map(lambda a, b: jnp.where(hold, a, b), old, new)

@@ -350,7 +350,7 @@ def actor_epochs(
       data: obs (B, N, O), action (B, N, A), logp (B, N), adv (B, N).
       actor, opt_state: the actors and their optimizer state (the chain's).
       act_mask: (N, A) 1 where an action slot drives a joint.
-      rows, num_warps, split: `make_step`'s.
+      rows, num_warps, split: `make_step`'s; the row block taken is gcd(rows, minibatch).
       interpret: None = interpret mode unless the default backend is a GPU.
 
     Returns:
@@ -371,7 +371,7 @@ def actor_epochs(
     widths = [padded(obs_dim)] + [padded(w.shape[-1]) for w in leaves[: len(leaves) // 2]]
     step = make_step(
         n_agents, widths, mb_size, clip_eps=clip_eps, entropy_coef=entropy_coef, lr=lr,
-        max_grad_norm=max_grad_norm, learn_std=not fixed_std, rows=min(rows, mb_size),
+        max_grad_norm=max_grad_norm, learn_std=not fixed_std, rows=math.gcd(rows, mb_size),
         num_warps=num_warps, split=split, interpret=interpret,
     )  # fmt: skip
     o_p, a_p = widths[0], widths[-1]

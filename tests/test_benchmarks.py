@@ -100,7 +100,11 @@ def test_a_bad_method_name_is_refused_before_anything_runs(capsys):
     assert compare.tt.parse_method("model-3") == ("model", 3)
     assert compare.tt.parse_method("q-0") == ("q", 0)
     assert compare.tt.parse_method("shared") == ("shared", 1)
-    for bad in ("model", "model-x", "mappo", "q-1-2"):
+    assert compare.tt.parse_method("model-1+pallas") == ("model", 1)
+    base = compare.tt.base_config("ant", 64)
+    assert compare.tt.method_config(base, "model-1+pallas").actor_step == "pallas"
+    assert compare.tt.method_config(base, "model-1").actor_step == "xla"
+    for bad in ("model", "model-x", "mappo", "q-1-2", "model-1+triton"):
         with pytest.raises(ValueError, match="expected shared, model-M or q-M"):
             compare.tt.parse_method(bad)
     with pytest.raises(SystemExit):

@@ -2,6 +2,7 @@
 CPU) against XLA's `ppo.minibatch_epochs` of `algorithm._actor_loss` with the trainer's
 clipped Adam: the same parameters, optimizer state and statistics after several steps."""
 
+import dataclasses
 import functools
 import types
 
@@ -83,3 +84,13 @@ def test_padded_widths_and_row_block_check():
     with pytest.raises(ValueError, match="not a multiple of the row block"):
         fas.make_step(2, (16, 16, 16), 24, clip_eps=0.2, entropy_coef=0.0, lr=1e-3,
                       max_grad_norm=0.5, rows=16, interpret=True)  # fmt: skip
+
+
+def test_pallas_actor_step_needs_minibatches_of_16s():
+    from test_train import TINY  # 32 transitions per iteration
+
+    from mbca_jax.config import ConfigError
+
+    dataclasses.replace(TINY, actor_step="pallas", num_minibatches=2).validate_fields()
+    with pytest.raises(ConfigError, match="multiple of 16 transitions, got 8"):
+        dataclasses.replace(TINY, actor_step="pallas", num_minibatches=4).validate_fields()

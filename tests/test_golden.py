@@ -13,6 +13,7 @@ with AVX-512, family 26, against -1.3875 recorded; every other field of every ca
 more, and moves the losses and actors too.
 """
 
+import dataclasses
 import json
 
 import numpy as np
@@ -40,14 +41,29 @@ def _rtol(key: str) -> float:
     return EPISODE_RTOL if key in EPISODE_FIELDS else RTOL
 
 
-@pytest.mark.parametrize("label", list(CASES))
-def test_trainer_matches_its_recorded_outputs(label):
+def _reference(label: str) -> dict:
     with open(path(label)) as f:
         ref = json.load(f)
-    cfg = case_config(label)
     # (a recorded config.json still loads: fields added since take their defaults)
-    assert TrainConfig.from_json(ref["config"]) == cfg, "the case changed: re-record (record.py)"
-    got = outputs(cfg)
+    assert TrainConfig.from_json(ref["config"]) == case_config(label), (
+        "the case changed: re-record (record.py)"
+    )
+    return ref
+
+
+@pytest.mark.parametrize("label", list(CASES))
+def test_trainer_matches_its_recorded_outputs(label):
+    _assert_matches(outputs(case_config(label)), _reference(label), label)
+
+
+def test_pallas_actor_step_keeps_the_recorded_outputs():
+    """--actor-step pallas (fused_actor_step, interpret mode here) in the whole trainer: the
+    recorded outputs of XLA's actor step, to the same tolerances."""
+    cfg = dataclasses.replace(case_config("model"), actor_step="pallas")
+    _assert_matches(outputs(cfg), _reference("model"), "model, pallas actor step")
+
+
+def _assert_matches(got: dict, ref: dict, label: str) -> None:
     assert len(got["records"]) == len(ref["records"])
     for i, (g, r) in enumerate(zip(got["records"], ref["records"], strict=True)):
         assert set(g) == set(r), (i, sorted(set(g) ^ set(r)))
