@@ -72,13 +72,13 @@ def base_config(
     )
 
 
-PALLAS = "+pallas"  # a method name's suffix: the actors' PPO step as Pallas kernels
+PALLAS = "+pallas"  # a method name's suffix: --fit-kernels pallas
 
 
 def parse_method(method: str) -> tuple[str, int]:
     """(credit, samples) of a method name: "shared" -> ("shared", 1), "model-M" / "q-M" ->
     (credit, M) with M >= 0 (0: exact), each optionally with the suffix "+pallas"
-    (`--actor-step pallas`); ValueError naming the accepted forms otherwise."""
+    (`--fit-kernels pallas`); ValueError naming the accepted forms otherwise."""
     method = method.removesuffix(PALLAS)
     if method == "shared":
         return "shared", 1
@@ -103,10 +103,10 @@ def check_methods(ap: argparse.ArgumentParser, methods: str) -> None:
 
 def method_config(base: TrainConfig, method: str) -> TrainConfig:
     """`base` with the credit method `method` ("shared", "model-M", "q-M", each with an optional
-    "+pallas": the actors' step as Pallas kernels)."""
+    "+pallas": the actors' and critic's steps as Pallas kernels)."""
     credit, samples = parse_method(method)
     if method.endswith(PALLAS):
-        base = dataclasses.replace(base, actor_step="pallas")
+        base = dataclasses.replace(base, fit_kernels="pallas")
     if credit == "shared":
         return dataclasses.replace(base, credit="shared")
     return dataclasses.replace(base, credit=credit, samples=samples)

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import optax
 
 from mbca_jax import credit as credit_lib
-from mbca_jax import credit_modes, fused_actor_step, ppo, rollout
+from mbca_jax import credit_modes, fused_actor_step, fused_critic_step, ppo, rollout
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
 from mbca_jax.config import TrainConfig
@@ -281,7 +281,7 @@ def update_actors(
         "logp": _flat(batch.log_prob),
         "adv": adv,
     }
-    if cfg.actor_step == "pallas":
+    if cfg.fit_kernels == "pallas":
         (actor, actor_opt), info = fused_actor_step.actor_epochs(
             key, data, ts.actor, ts.actor_opt, setup.act_mask, num_epochs=cfg.ppo_epochs,
             num_minibatches=cfg.ppo_minibatches, clip_eps=cfg.clip_eps,
@@ -311,6 +311,17 @@ def _critic_loss(setup: Setup, ts: TrainState, critic: Any, mb: dict) -> tuple[A
 def update_critic(setup: Setup, ts: TrainState, key: Array, d: Derived) -> tuple[TrainState, dict]:
     """Critic regression on λ-returns (Alg. 1 lines 17-18)."""
     cfg = setup.cfg
+    if cfg.fit_kernels == "pallas":  # the same loss on the critic's own inputs and units
+        s = norm.normalize(ts.state_stats, d.s) if cfg.obs_norm else d.s
+        ret = d.ret
+        if cfg.value_norm:
+            ret = (ret - ts.return_stats.mean) / norm.std(ts.return_stats)
+        (critic, critic_opt), info = fused_critic_step.critic_epochs(
+            key, s, ret, ts.critic, ts.critic_opt, num_epochs=cfg.critic_epochs,
+            num_minibatches=cfg.ppo_minibatches, lr=cfg.critic_lr,
+            max_grad_norm=cfg.max_grad_norm,
+        )  # fmt: skip
+        return ts.replace(critic=critic, critic_opt=critic_opt), info
     update = functools.partial(_fit, setup.critic_tx, functools.partial(_critic_loss, setup, ts))
     (critic, critic_opt), info = ppo.minibatch_epochs(
         key,

@@ -31,7 +31,7 @@ CREDIT_TERMINATIONS = ("observed", "model")
 CREDIT_GRANDS = ("model", "observed")
 CREDIT_BOOTSTRAPS = ("value", "none")
 ADV_NORM_SCOPES = ("agent", "team")
-ACTOR_STEPS = ("xla", "pallas")  # how one PPO step of the actors is compiled
+FIT_KERNELS = ("xla", "pallas")  # how the actors' and critic's optimizer steps are compiled
 _SEMIVALUE_RE = re.compile(r"^(shapley|banzhaf|loo|size-(\d+))$")
 _NUMBER = r"\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*"
 _P_VECTOR_RE = re.compile(rf"^{_NUMBER}(,{_NUMBER})*$")  # a user's own p: "0.5,0,0,0,0,0.5"
@@ -116,7 +116,7 @@ class TrainConfig:
     adv_norm_scope: str = "agent"  # one std per agent | one for the team (keeps credit shares)
     value_norm: bool = False  # critic regresses λ-returns normalised by their running stats
     actor_warmup_iterations: int = 0  # first iterations fit only model and critic
-    actor_step: str = "xla"  # xla | pallas (fused_actor_step: three kernels per PPO step)
+    fit_kernels: str = "xla"  # xla | pallas (actors' and critic's steps as 3 kernels each)
     # Models (f_s, f_r, Q)
     model_lr: float = 1e-3
     model_epochs: int = (
@@ -345,7 +345,7 @@ FIELD_GROUPS: dict[str, tuple[str, ...]] = {
     "ppo": (
         "gamma", "gae_lambda", "clip_eps", "ppo_epochs", "num_minibatches", "entropy_coef",
         "actor_lr", "critic_lr", "critic_epochs", "max_grad_norm", "init_log_std", "fixed_std",
-        "obs_norm", "adv_norm", "adv_norm_scope", "value_norm", "actor_warmup_iterations", "actor_step", "actor_hidden",
+        "obs_norm", "adv_norm", "adv_norm_scope", "value_norm", "actor_warmup_iterations", "fit_kernels", "actor_hidden",
         "critic_hidden",
     ),
     "run": (
@@ -441,10 +441,10 @@ def _check_ppo(c: TrainConfig) -> None:
             "--adv-norm-scope", "only means something with advantage normalisation on"
         )
     _hidden_sizes({"--actor-hidden": c.actor_hidden, "--critic-hidden": c.critic_hidden})
-    _one_of("--actor-step", c.actor_step, ACTOR_STEPS)
-    if c.actor_step == "pallas" and (batch // c.ppo_minibatches) % 16:
+    _one_of("--fit-kernels", c.fit_kernels, FIT_KERNELS)
+    if c.fit_kernels == "pallas" and (batch // c.ppo_minibatches) % 16:
         raise ConfigError(
-            "--actor-step",
+            "--fit-kernels",
             f"pallas needs PPO minibatches of a multiple of 16 transitions, got "
             f"{batch // c.ppo_minibatches} ({batch} / {c.ppo_minibatches} minibatches)",
         )
@@ -720,9 +720,10 @@ _HELP = {
     "small updates (the same as agent for MAPPO's shared advantage)",
     "actor_warmup_iterations": "iterations at the start that fit only the model and critic "
     "(the actors act but are not updated)",
-    "actor_step": "how one PPO optimizer step of the actors runs: xla (XLA's kernels, ~50 per "
-    "step) or pallas (three Pallas kernels, mbca_jax/fused_actor_step.py: the same arithmetic; "
-    "on a CPU in Pallas' interpret mode, slow)",
+    "fit_kernels": "how each optimizer step of the actors' PPO and the critic's regression "
+    "runs: xla (XLA's kernels, ~40-55 per step) or pallas (three Pallas kernels each, "
+    "mbca_jax/fused_actor_step.py and fused_critic_step.py: the same arithmetic, 2.5 x faster "
+    "steps on an H100; on a CPU in Pallas' interpret mode, slow)",
     "model_lr": "dynamics/reward/Q model Adam learning rate (paper: 1e-3)",
     "model_epochs": "f_s/f_r fitting epochs per iteration (the Q critic takes the critic's "
     "--critic-epochs x --num-minibatches)",

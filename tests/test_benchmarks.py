@@ -102,8 +102,8 @@ def test_a_bad_method_name_is_refused_before_anything_runs(capsys):
     assert compare.tt.parse_method("shared") == ("shared", 1)
     assert compare.tt.parse_method("model-1+pallas") == ("model", 1)
     base = compare.tt.base_config("ant", 64)
-    assert compare.tt.method_config(base, "model-1+pallas").actor_step == "pallas"
-    assert compare.tt.method_config(base, "model-1").actor_step == "xla"
+    assert compare.tt.method_config(base, "model-1+pallas").fit_kernels == "pallas"
+    assert compare.tt.method_config(base, "model-1").fit_kernels == "xla"
     for bad in ("model", "model-x", "mappo", "q-1-2", "model-1+triton"):
         with pytest.raises(ValueError, match="expected shared, model-M or q-M"):
             compare.tt.parse_method(bad)
@@ -293,20 +293,20 @@ def test_semivalue_kernels_cpu_path(tmp_path, monkeypatch):
         assert (r["semivalues_per_sec"] is None) == (m == "plain")
 
 
-def test_actor_step_cpu_path(tmp_path, monkeypatch):
-    """actor_step.py, CI-sized (Ant's 8 agents, 8 envs x 16 steps, the Pallas kernels in
-    interpret mode): its record, the same parameters after the iteration's 16
-    steps on both sides, rates from its own timing, and each side's kernels traced."""
-    ast = importlib.import_module("actor_step")
-    out = tmp_path / "as.json"
+def test_fit_steps_cpu_path(tmp_path, monkeypatch):
+    """fit_steps.py, CI-sized (Ant: 8 agents, 8 envs x 16 steps, the Pallas kernels in
+    interpret mode): a record per fit, the same parameters after the iteration's 16 steps on
+    both sides, rates from its own timing, and each side's kernels traced."""
+    fs = importlib.import_module("fit_steps")
+    out = tmp_path / "fs.json"
     argv = ["--envs", "ant", "--n-envs", "8", "--rows", "8", "--repeats", "1", "--profile",
             "--out", str(out)]  # fmt: skip
-    monkeypatch.setattr(sys, "argv", ["actor_step.py", *argv])
-    ast.main()
+    monkeypatch.setattr(sys, "argv", ["fit_steps.py", *argv])
+    fs.main()
     recs = json.loads(out.read_text())
-    assert [r["rows"] for r in recs] == [8]
+    assert [r["fit"] for r in recs] == ["actor", "critic"]
     for r in recs:
-        assert (r["batch"], r["minibatches"], r["steps"]) == (128, 4, 16)
+        assert (r["batch"], r["minibatches"], r["steps"], r["rows"]) == (128, 4, 16, 8)
         assert r["max_param_diff"] < 1e-5
         assert r["xla_us_per_step"] == pytest.approx(1e3 * r["xla_ms"] / 16)
         assert r["speedup"] == pytest.approx(r["xla_ms"] / r["pallas_ms"])

@@ -56,11 +56,11 @@ def test_trainer_matches_its_recorded_outputs(label):
     _assert_matches(outputs(case_config(label)), _reference(label), label)
 
 
-def test_pallas_actor_step_keeps_the_recorded_outputs():
-    """--actor-step pallas (fused_actor_step, interpret mode here) in the whole trainer: the
-    recorded outputs of XLA's actor step, to the same tolerances."""
-    cfg = dataclasses.replace(case_config("model"), actor_step="pallas")
-    _assert_matches(outputs(cfg), _reference("model"), "model, pallas actor step")
+def test_pallas_fit_kernels_keep_the_recorded_outputs():
+    """--fit-kernels pallas (fused_actor_step and fused_critic_step, interpret mode here) in the whole trainer: the
+    recorded outputs of XLA's steps, to the same tolerances."""
+    cfg = dataclasses.replace(case_config("model"), fit_kernels="pallas")
+    _assert_matches(outputs(cfg), _reference("model"), "model, pallas fit kernels")
 
 
 def _assert_matches(got: dict, ref: dict, label: str) -> None:

@@ -1,6 +1,7 @@
-"""mbca_jax.fused_actor_step: the actors' PPO epochs as Pallas kernels (interpret mode on the
-CPU) against XLA's `ppo.minibatch_epochs` of `algorithm._actor_loss` with the trainer's
-clipped Adam: the same parameters, optimizer state and statistics after several steps."""
+"""mbca_jax.fused_actor_step and fused_critic_step: the actors' PPO epochs and the critic's
+regression as Pallas kernels (interpret mode on the CPU) against XLA's `ppo.minibatch_epochs`
+of `algorithm._actor_loss` / `_critic_loss` with the trainer's clipped Adam: the same
+parameters, optimizer state and statistics after several steps."""
 
 import dataclasses
 import functools
@@ -14,6 +15,7 @@ import pytest
 
 from mbca_jax import algorithm, ppo
 from mbca_jax import fused_actor_step as fas
+from mbca_jax import fused_fit as ff
 from mbca_jax import networks as nets
 
 N, OBS, A, HIDDEN, BATCH, EPOCHS, MINIBATCHES = 3, 5, 2, (8, 8), 64, 2, 4
@@ -71,7 +73,7 @@ def test_pallas_actor_epochs_match_xla(fixed_std, entropy_coef, max_norm):
     assert min(moved) > 1e-4  # every layer took real steps...
     for a, b in zip(jax.tree.leaves((got, got_opt)), jax.tree.leaves((ref, ref_opt)), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=2e-6)  # ...and the same ones
-    assert int(fas._adam_state(got_opt).count) == EPOCHS * MINIBATCHES
+    assert int(ff.adam_state(got_opt).count) == EPOCHS * MINIBATCHES
     if fixed_std:
         np.testing.assert_array_equal(got.log_std, actor.log_std)
     assert float(ref_info["clip_fraction"]) > 0.1
@@ -80,17 +82,52 @@ def test_pallas_actor_epochs_match_xla(fixed_std, entropy_coef, max_norm):
 
 
 def test_padded_widths_and_row_block_check():
-    assert [fas.padded(d) for d in (1, 9, 16, 17, 32, 33)] == [16, 16, 16, 32, 32, 64]
+    assert [ff.padded(d) for d in (1, 9, 16, 17, 32, 33)] == [16, 16, 16, 32, 32, 64]
     with pytest.raises(ValueError, match="not a multiple of the row block"):
         fas.make_step(2, (16, 16, 16), 24, clip_eps=0.2, entropy_coef=0.0, lr=1e-3,
                       max_grad_norm=0.5, rows=16, interpret=True)  # fmt: skip
 
 
-def test_pallas_actor_step_needs_minibatches_of_16s():
+def test_pallas_fit_kernels_need_minibatches_of_16s():
     from test_train import TINY  # 32 transitions per iteration
 
     from mbca_jax.config import ConfigError
 
-    dataclasses.replace(TINY, actor_step="pallas", num_minibatches=2).validate_fields()
+    dataclasses.replace(TINY, fit_kernels="pallas", num_minibatches=2).validate_fields()
     with pytest.raises(ConfigError, match="multiple of 16 transitions, got 8"):
-        dataclasses.replace(TINY, actor_step="pallas", num_minibatches=4).validate_fields()
+        dataclasses.replace(TINY, fit_kernels="pallas", num_minibatches=4).validate_fields()
+
+
+def test_pallas_critic_update_matches_xla():
+    """algorithm.update_critic with --fit-kernels pallas (fused_critic_step on the normalised
+    states, targets in the critic's units of --value-norm) against XLA's: the same critic,
+    optimizer state and loss after two epochs' minibatches, with running state and return
+    statistics that are not the identity (without --value-norm: test_golden's pallas case)."""
+    from test_train import TINY
+
+    from mbca_jax import normalization as norm
+    from mbca_jax import train
+    from mbca_jax.train_state import Derived
+
+    cfg = dataclasses.replace(TINY, value_norm=True, critic_epochs=2)
+    tr = {k: train.make_trainer(dataclasses.replace(cfg, fit_kernels=k)) for k in ("xla", "pallas")}
+    ts = jax.jit(tr["xla"].init)(jax.random.PRNGKey(0))
+    k = jax.random.split(jax.random.PRNGKey(1), 4)
+    batch, sd = cfg.steps_per_iteration, ts.state_stats.mean.shape[-1]
+    s = 2.0 + 3.0 * jax.random.normal(k[0], (batch, sd))
+    ret = 5.0 + 4.0 * jax.random.normal(k[1], (batch,))
+    ts = ts.replace(
+        state_stats=norm.RunningStats(jnp.full((sd,), 1.5), jnp.full((sd,), 4.0), jnp.float32(9)),
+        return_stats=norm.RunningStats(jnp.float32(4.0), jnp.float32(9.0), jnp.float32(9)),
+    )
+    d = Derived(*([None] * len(Derived._fields)))._replace(s=s, ret=ret)
+    got, ref = (jax.jit(tr[x].phases["critic"])(ts, k[2], d) for x in ("pallas", "xla"))
+    moved = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))), ref[0].critic, ts.critic)
+    assert min(jax.tree.leaves(moved)) > 1e-4
+    for a, b in zip(
+        jax.tree.leaves((got[0].critic, got[0].critic_opt)),
+        jax.tree.leaves((ref[0].critic, ref[0].critic_opt)),
+        strict=True,
+    ):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=2e-6)
+    np.testing.assert_allclose(got[1]["critic_loss"], ref[1]["critic_loss"], rtol=1e-5)
