@@ -38,7 +38,7 @@ def _grad_kernel(
     learn_std: bool, *refs: Any,
 ) -> None:  # fmt: skip
     """Partial gradients of agent i = program_id(0) on rows [off + j*rows, off + (j+1)*rows)
-    (block j = 0 also takes the entropy bonus' gradient)."""
+    (each of the mb_size / rows blocks takes its share of the entropy bonus' gradient)."""
     off_ref, obs_ref, act_ref, lpo_ref, adv_ref, mask_ref = refs[:6]
     w_refs, b_refs = refs[6 : 6 + n_layers], refs[6 + n_layers : 6 + 2 * n_layers]
     log_std_ref = refs[6 + 2 * n_layers]
@@ -66,7 +66,7 @@ def _grad_kernel(
     clip_ref[i, j] = jnp.sum(jnp.where(jnp.abs(ratio - 1.0) > clip_eps, 1.0, 0.0))
     if learn_std:
         d_ls = jnp.sum(d_lp[:, None] * (z * z - 1.0), axis=0) * mask
-        dls_ref[i, j] = d_ls - jnp.where(j == 0, entropy_coef, 0.0) * mask
+        dls_ref[i, j] = d_ls - (entropy_coef * rows / mb_size) * mask
     else:
         dls_ref[i, j] = jnp.zeros_like(log_std)
     d = d_lp[:, None] * z * inv_std[None, :] * mask[None, :] * (1.0 - mean * mean)

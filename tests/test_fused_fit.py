@@ -131,3 +131,31 @@ def test_pallas_critic_update_matches_xla():
     ):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=2e-6)
     np.testing.assert_allclose(got[1]["critic_loss"], ref[1]["critic_loss"], rtol=1e-5)
+
+
+@pytest.mark.parametrize("n,obs_dim,act_dim", [(8, 14, 1), (6, 9, 1), (2, 30, 4)])
+def test_kernels_lower_for_a_gpu(n, obs_dim, act_dim):
+    """The GPU (Triton) lowering of both fits' kernels, done here on the CPU (what interpret
+    mode does not check: power-of-two blocks, Triton's types): Ant 8x1, HalfCheetah 6x1 and a
+    two-agent partition."""
+    from mbca_jax import fused_critic_step as fcs
+
+    b, sd = 1024, 27
+    actor = nets.actor_init(jax.random.PRNGKey(0), n, obs_dim, act_dim)
+    critic = nets.critic_init(jax.random.PRNGKey(0), sd)
+    tx = optax.chain(optax.clip_by_global_norm(0.5), optax.adam(3e-4))
+    data = {"obs": jnp.zeros((b, n, obs_dim)), "action": jnp.zeros((b, n, act_dim)),
+            "logp": jnp.zeros((b, n)), "adv": jnp.zeros((b, n))}  # fmt: skip
+    kw = dict(num_epochs=2, num_minibatches=4, lr=3e-4, max_grad_norm=0.5, interpret=False)
+    actor_fit = lambda k, d, p, s: fas.actor_epochs(
+        k, d, p, s, jnp.ones((n, act_dim)), clip_eps=0.2, entropy_coef=0.01, **kw
+    )
+    critic_fit = lambda k, x, y, p, s: fcs.critic_epochs(k, x, y, p, s, **kw)
+    key = jax.random.PRNGKey(1)
+    lowered = [
+        jax.jit(actor_fit).trace(key, data, actor, tx.init(actor)),
+        jax.jit(critic_fit).trace(key, jnp.zeros((b, sd)), jnp.zeros(b), critic, tx.init(critic)),
+    ]
+    for traced in lowered:
+        text = traced.lower(lowering_platforms=("cuda",)).as_text()
+        assert text.count("triton") >= 3  # the three kernels' Triton calls
