@@ -26,7 +26,6 @@ import functools
 import itertools
 import os
 import sys
-import time
 import types
 
 import jax
@@ -36,6 +35,7 @@ import optax
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import kernel_profile as kp  # noqa: E402
 from records import load, save, stamp  # noqa: E402
+from semivalue_kernels import timeit  # noqa: E402
 
 from mbca_jax import algorithm, envs, ppo  # noqa: E402
 from mbca_jax import fused_actor_step as fas  # noqa: E402
@@ -97,16 +97,6 @@ def critic_problem(cfg: TrainConfig, env, rows: int, warps: int, key: jax.Array)
     return jax.jit(xla), jax.jit(pallas), (data, critic, tx.init(critic))
 
 
-def best_ms(fn, args, repeats: int) -> float:
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return 1e3 * min(times)
-
-
 def measure(
     env_name: str, n_envs: int, fit: str, rows: int, warps: int, repeats: int, profile: bool
 ) -> dict:
@@ -120,7 +110,7 @@ def measure(
     diff = max(jax.tree.leaves(jax.tree.map(lambda x, y: float(jnp.max(jnp.abs(x - y))), xp, pp)))
     epochs = cfg.ppo_epochs if fit == "actor" else cfg.critic_epochs
     steps = epochs * cfg.ppo_minibatches
-    xla_ms, pallas_ms = best_ms(xla, args, repeats), best_ms(pallas, args, repeats)
+    xla_ms, pallas_ms = (1e3 * min(timeit(f, *args, repeats=repeats)) for f in (xla, pallas))
     kernels = {}
     if profile:
         for name, fn in (("xla", xla), ("pallas", pallas)):
