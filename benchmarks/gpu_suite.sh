@@ -58,9 +58,13 @@
 #   cost-growth-figure1 (9, ~9 min): cost_growth.py (Ant 2x4/4x2/8x1 x shared, M = 1/3/5,
 #           exact) at figure 1's settings at 4096 envs, 8x1's shared and model-1 points reused
 #           from trainer_throughput.json where the card has them.
+#   fit-kernels (10, ~8 min): fit_steps.py (both fits, both robots, traced), then compare.py at
+#           4096 envs: raw, Brax PPO, MB-Shapley M = 1 and MAPPO, each with XLA's steps and with
+#           --fit-kernels pallas (trainer_throughput_fit_kernels_gpu.json), then Ant's kernel
+#           profile with the kernels.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
-USAGE="usage: bash benchmarks/gpu_suite.sh quick4096|all4096|envcounts|kernels-fidelity|ant-raw-fidelity|ant-vs-brax|brax-envcounts|figure1|figure1-16384|cost-growth-figure1 (or 0-9)"
+USAGE="usage: bash benchmarks/gpu_suite.sh quick4096|all4096|envcounts|kernels-fidelity|ant-raw-fidelity|ant-vs-brax|brax-envcounts|figure1|figure1-16384|cost-growth-figure1|fit-kernels (or 0-10)"
 case "${1:?$USAGE}" in  # the numbers are aliases of the names
 0) PART=quick4096 ;;
 1) PART=all4096 ;;
@@ -72,6 +76,7 @@ case "${1:?$USAGE}" in  # the numbers are aliases of the names
 7) PART=figure1 ;;
 8) PART=figure1-16384 ;;
 9) PART=cost-growth-figure1 ;;
+10) PART=fit-kernels ;;
 *) PART=$1 ;;
 esac
 OUT=${OUT:-benchmarks/results}
@@ -214,6 +219,16 @@ CMP="benchmarks/compare.py $PIN --skip-existing --out $TT"
         # (8x1's shared and model-1 points taken from $TT where this card has them)
         step 5 python3 benchmarks/cost_growth.py --n-envs 4096 --reuse "$TT" \
             --out "$OUT/cost_growth_figure1_gpu.json" --deadline-s "$(left 15)"
+        ;;
+    fit-kernels)  # ~8 min: --fit-kernels pallas against XLA's steps at figure 1's settings
+        step 330 python3 benchmarks/fit_steps.py --profile --out "$OUT/fit_steps_gpu.json"
+        step 90 python3 benchmarks/compare.py --n-envs 4096 \
+            --methods model-1,model-1+pallas,shared,shared+pallas --no-brax-default \
+            --out "$OUT/trainer_throughput_fit_kernels_gpu.json" --deadline-s "$(left 100)"
+        step 5 python3 benchmarks/kernel_profile.py --env ant --n-envs 4096 --rollout-length 16 \
+            --fit-kernels pallas --repeats 3 --label "fit kernels pallas" \
+            --out "$OUT/kernel_profile_gpu.json"
+        TT="$OUT/trainer_throughput_fit_kernels_gpu.json"
         ;;
     *) echo "$USAGE" >&2; exit 2 ;;
     esac

@@ -92,6 +92,7 @@ def add_config_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--samples", type=int, default=1)
     ap.add_argument("--model-minibatch-size", type=int, default=8192, help="figure 1's")
     ap.add_argument("--num-minibatches", type=int, default=0, help="PPO's; 0: automatic")
+    ap.add_argument("--fit-kernels", default="xla", help="xla | pallas (the trainer's flag)")
 
 
 def config(args: argparse.Namespace) -> TrainConfig:
@@ -105,6 +106,7 @@ def config(args: argparse.Namespace) -> TrainConfig:
         samples=args.samples,
         model_minibatch_size=min(args.model_minibatch_size, args.n_envs * args.rollout_length),
         num_minibatches=args.num_minibatches,
+        fit_kernels=args.fit_kernels,
         seeds=1,
         total_steps=1,
     )
@@ -121,6 +123,7 @@ def config_fields(args: argparse.Namespace, cfg: TrainConfig) -> dict:
         "samples": args.samples,
         "model_minibatch_size": cfg.model_minibatch_size,
         "ppo_minibatches": cfg.ppo_minibatches,
+        "fit_kernels": cfg.fit_kernels,
     }
 
 

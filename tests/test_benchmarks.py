@@ -194,7 +194,7 @@ def test_kernel_profile_reads_a_gpu_trace_streams_only():
              "gemm_fusion_dot_general_12": "gemm", "input_reduce_fusion_17": "reduction",
              "loop_dynamic_update_slice_fusion_2": "update-slice", "memcpy32_post": "copy",
              "loop_add_fusion_4": "elementwise", "DeviceRadixSortOnesweepKernel": "sort",
-             "mystery": "other"}  # fmt: skip
+             "fit_reduce": "pallas-fit", "actor_ppo_grads": "pallas-fit", "mystery": "other"}  # fmt: skip
     assert {n: kp.kind_of(n) for n in names} == names
 
 
