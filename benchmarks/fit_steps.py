@@ -6,7 +6,7 @@ Both sides get the same data (random, of the trainer's shapes: B = num_envs x ro
 transitions, the robot's N, O, A and S, the config's widths), the same key (so the same
 minibatches) and run the fit's epochs x minibatches steps in one jitted call; the table gives ms
 per call (best of --repeats), us per optimizer step, and the largest difference of the
-parameters after the call (float rounding, and TF32 in the kernels' dots on a GPU).
+parameters after the call (float rounding in other orders; on a GPU both sides' dots are TF32).
 
     python benchmarks/fit_steps.py                        # GPU: both robots at figure 1's 4096
     python benchmarks/fit_steps.py --envs ant --n-envs 8 --rows 8 --out /tmp/f.json   # CPU
