@@ -196,10 +196,16 @@ class TrainConfig:
         hidden = self.q_hidden if self.credit == "q" else self.dynamics_hidden + self.reward_hidden
         return states * self.coalition_values_per_state(n_agents) * max(hidden) * 4 / 1e9
 
-    def advice(self, n_agents: int | None = None) -> list[str]:
+    def advice(self, n_agents: int | None = None, backend: str | None = None) -> list[str]:
         """Hints about settings that run but are likely slow, learn slowly, or may run out of
-        accelerator memory (printed at the start of a run; `n_agents` enables the memory one)."""
+        accelerator memory (printed at the start of a run; `n_agents` enables the memory one,
+        `backend`, JAX's default backend, the one on Pallas kernels without a GPU)."""
         notes = []
+        if self.fit_kernels == "pallas" and backend not in (None, "gpu"):
+            notes.append(
+                f"--fit-kernels pallas on {backend}: without a GPU its kernels run in Pallas' "
+                "interpret mode, many times slower than --fit-kernels xla (for tests)"
+            )
         gb = 0.0 if n_agents is None else self.credit_layer_gb(n_agents)
         if gb > CREDIT_LAYER_GB_ADVICE:
             states = self.credit_pass_states

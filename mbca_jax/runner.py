@@ -381,7 +381,7 @@ def run(
     else:
         ts, start_chunk = trainer.init_seeds(jax.random.PRNGKey(cfg.seed)), 0
     say(_header(cfg, env, out, num_devices))
-    for note in cfg.advice(env.n_agents):
+    for note in cfg.advice(env.n_agents, jax.default_backend()):
         say(f"note: {note}")
     tc = time.time()
     compiled = trainer.chunk.lower(ts).compile()

@@ -581,6 +581,10 @@ def test_advice_flags_a_slow_model_fit_and_huge_ppo_minibatches_only():
     assert "minibatches of 1,024" in proxy and "--num-minibatches 32" in proxy
     (odd,) = TrainConfig(num_envs=100, rollout_length=30, num_minibatches=1).advice()
     assert "--num-minibatches 30" in odd  # 3,000 transitions: the largest divisor <= 32
+    pallas = TrainConfig(fit_kernels="pallas")
+    assert pallas.advice(backend="gpu") == [] and pallas.advice() == []
+    (interpret,) = pallas.advice(backend="cpu")
+    assert "interpret mode" in interpret and "--fit-kernels xla" in interpret
 
 
 def test_advice_flags_a_credit_pass_that_may_exhaust_memory():
