@@ -351,8 +351,8 @@ FIELD_GROUPS: dict[str, tuple[str, ...]] = {
     "ppo": (
         "gamma", "gae_lambda", "clip_eps", "ppo_epochs", "num_minibatches", "entropy_coef",
         "actor_lr", "critic_lr", "critic_epochs", "max_grad_norm", "init_log_std", "fixed_std",
-        "obs_norm", "adv_norm", "adv_norm_scope", "value_norm", "actor_warmup_iterations", "fit_kernels", "actor_hidden",
-        "critic_hidden",
+        "obs_norm", "adv_norm", "adv_norm_scope", "value_norm", "actor_warmup_iterations",
+        "fit_kernels", "actor_hidden", "critic_hidden",
     ),
     "run": (
         "seeds", "seed", "num_envs", "rollout_length", "total_steps", "iterations_per_chunk",
