@@ -112,9 +112,9 @@ def _reduce_kernel(n_leaves: int, n_blocks: int, n_stats: int, track: bool, *ref
             track_out[0][i] = track_in[i] + tracked[i]
 
 
-def _adam_kernel(n_leaves: int, n_nets: int, lr: float, max_norm: float | None, *refs: Any) -> None:
-    """Program (i, k): clipping by the global norm over every net's leaves (none for max_norm
-    None), then Adam on leaf k of net i."""
+def _adam_kernel(n_leaves: int, n_nets: int, lr: float, max_norm: float, *refs: Any) -> None:
+    """Program (i, k): clipping by the global norm over every net's leaves, then Adam on leaf k
+    of net i."""
     bc_ref, sq_ref = refs[:2]
     grads, params, mus, nus = (refs[2 + n * n_leaves : 2 + (n + 1) * n_leaves] for n in range(4))
     outs = refs[2 + 4 * n_leaves :]
@@ -124,14 +124,13 @@ def _adam_kernel(n_leaves: int, n_nets: int, lr: float, max_norm: float | None, 
     for net in range(n_nets):
         for leaf in range(n_leaves):
             sq = sq + sq_ref[net, leaf]
-    keep = jnp.sqrt(sq) < max_norm if max_norm is not None else jnp.bool_(True)
+    keep = jnp.sqrt(sq) < max_norm
     g_norm = jnp.sqrt(jnp.where(keep, 1.0, sq))
     bc1, bc2 = bc_ref[0], bc_ref[1]  # 1 - b^count
 
     def update(leaf: int) -> None:
         g = grads[leaf][i]
-        if max_norm is not None:
-            g = jnp.where(keep, g, (g / g_norm) * max_norm)
+        g = jnp.where(keep, g, (g / g_norm) * max_norm)
         mu = (1.0 - B1) * g + B1 * mus[leaf][i]
         nu = (1.0 - B2) * (g * g) + B2 * nus[leaf][i]
         new_p[leaf][i] = params[leaf][i] - lr * ((mu / bc1) / (jnp.sqrt(nu / bc2) + EPS))
@@ -150,7 +149,7 @@ def make_update(
     track_width: int = 0,
     *,
     lr: float,
-    max_grad_norm: float | None,
+    max_grad_norm: float,
     num_warps: int = 4,
     interpret: bool = False,
 ) -> Callable:
