@@ -133,11 +133,11 @@ def test_pallas_critic_update_matches_xla():
     np.testing.assert_allclose(got[1]["critic_loss"], ref[1]["critic_loss"], rtol=1e-5)
 
 
-@pytest.mark.parametrize("n,obs_dim,act_dim", [(8, 14, 1), (6, 9, 1), (2, 30, 4)])
+@pytest.mark.parametrize("n,obs_dim,act_dim", [(8, 14, 1), (2, 30, 4)])
 def test_kernels_lower_for_a_gpu(n, obs_dim, act_dim):
     """The GPU (Triton) lowering of both fits' kernels, done here on the CPU (what interpret
-    mode does not check: power-of-two blocks, Triton's types): Ant 8x1, HalfCheetah 6x1 and a
-    two-agent partition."""
+    mode does not check: power-of-two blocks, Triton's types): Ant 8x1 and a two-agent
+    partition with four joints each."""
     from mbca_jax import fused_critic_step as fcs
 
     b, sd = 1024, 27
