@@ -57,8 +57,8 @@ def test_trainer_matches_its_recorded_outputs(label):
 
 
 def test_pallas_fit_kernels_keep_the_recorded_outputs():
-    """--fit-kernels pallas (fused_actor_step and fused_critic_step, interpret mode here) in the whole trainer: the
-    recorded outputs of XLA's steps, to the same tolerances."""
+    """--fit-kernels pallas (fused_actor_step and fused_critic_step, interpret mode here) in
+    the whole trainer: the recorded outputs of XLA's steps, to the same tolerances."""
     cfg = dataclasses.replace(case_config("model"), fit_kernels="pallas")
     _assert_matches(outputs(cfg), _reference("model"), "model, pallas fit kernels")
 
