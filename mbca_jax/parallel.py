@@ -57,7 +57,14 @@ def split_devices(seeds: int, num_envs: int, num_devices: int) -> tuple[int, int
 
 
 def plan(cfg: TrainConfig, num_devices: int) -> tuple[int, int]:
-    """`split_devices` for `cfg`, also checking that `num_devices` devices are visible."""
+    """`split_devices` for `cfg`, also checking that `num_devices` devices are visible and that
+    `cfg` may be split over them (`--fit-kernels pallas` runs on one device)."""
+    if cfg.fit_kernels == "pallas" and num_devices > 1:
+        raise ConfigError(
+            "--fit-kernels",
+            "pallas runs on one device: GSPMD does not partition its kernels (custom calls), "
+            "so each device would run every seed's fits; use --devices 1 or --fit-kernels xla",
+        )
     available = jax.device_count()
     if num_devices > available:
         raise ConfigError(

@@ -146,3 +146,7 @@ def test_devices_split_seeds_first_then_envs():
             parallel.split_devices(seeds, envs, d)
     with pytest.raises(ConfigError, match="only 1 device"):
         parallel.plan(TINY, 2)  # this process sees one CPU device
+    pallas = dataclasses.replace(TINY, fit_kernels="pallas")
+    assert parallel.plan(pallas, 1) == (1, 1)
+    with pytest.raises(ConfigError, match="pallas runs on one device"):
+        parallel.plan(pallas, 2)
