@@ -729,7 +729,7 @@ _HELP = {
     "fit_kernels": "how each optimizer step of the actors' PPO and the critic's regression "
     "runs: xla (XLA's kernels, ~40-55 per step) or pallas (three Pallas kernels each, "
     "mbca_jax/fused_actor_step.py and fused_critic_step.py: the same arithmetic, 2.5 x faster "
-    "steps on an H100; on a CPU in Pallas' interpret mode, slow)",
+    "steps on an H100; one device only; on a CPU in Pallas' interpret mode, slow)",
     "model_lr": "dynamics/reward/Q model Adam learning rate (paper: 1e-3)",
     "model_epochs": "f_s/f_r fitting epochs per iteration (the Q critic takes the critic's "
     "--critic-epochs x --num-minibatches)",
