@@ -98,11 +98,16 @@ def _flat(x: Array) -> Array:
     return x.reshape(-1, *x.shape[2:])
 
 
+def _critic_input(cfg: TrainConfig, ts: TrainState, s: Array) -> Array:
+    """What the critic sees of states s (..., S): normalised by their running statistics."""
+    return norm.normalize(ts.state_stats, s) if cfg.obs_norm else s
+
+
 def value(setup: Setup, ts: TrainState, critic: Any, s: Array) -> Array:
     """V(s) (..., S) -> (...) in raw returns: the critic on the normalised state (and, with
     `value_norm`, its output mapped from the λ-returns' normalised units)."""
     cfg = setup.cfg
-    v = nets.critic_apply(critic, norm.normalize(ts.state_stats, s) if cfg.obs_norm else s)
+    v = nets.critic_apply(critic, _critic_input(cfg, ts, s))
     if cfg.value_norm:
         v = v * norm.std(ts.return_stats) + ts.return_stats.mean
     return v
@@ -312,7 +317,7 @@ def update_critic(setup: Setup, ts: TrainState, key: Array, d: Derived) -> tuple
     """Critic regression on λ-returns (Alg. 1 lines 17-18)."""
     cfg = setup.cfg
     if cfg.fit_kernels == "pallas":  # the same loss on the critic's own inputs and units
-        s = norm.normalize(ts.state_stats, d.s) if cfg.obs_norm else d.s
+        s = _critic_input(cfg, ts, d.s)
         ret = d.ret
         if cfg.value_norm:
             ret = (ret - ts.return_stats.mean) / norm.std(ts.return_stats)

@@ -107,8 +107,7 @@ def make_step(
     if mb_size % rows:
         raise ValueError(f"minibatch of {mb_size} rows is not a multiple of the row block {rows}")
     n_layers, n_blocks = len(widths) - 1, mb_size // rows
-    shapes = [(a, b) for a, b in zip(widths[:-1], widths[1:], strict=True)]
-    shapes += [(b,) for b in widths[1:]] + [(widths[-1],)]  # ..., biases, log_std
+    shapes = [*ff.mlp_leaf_shapes(widths), (widths[-1],)]  # the net's leaves, log_std
     f32 = jnp.float32
     grads = pl.pallas_call(
         functools.partial(_grad_kernel, n_layers, rows, mb_size, clip_eps, entropy_coef, learn_std),
@@ -164,22 +163,18 @@ def actor_epochs(
       ((actor, opt_state), info) with info's actor_loss, approx_kl, clip_fraction, entropy
       averaged over all steps, as `update_actors` reports them.
     """
-    if interpret is None:
-        interpret = jax.default_backend() != "gpu"
     batch, n_agents, obs_dim = data["obs"].shape
     act_dim = data["action"].shape[-1]
     chex.assert_shape(data["action"], (batch, n_agents, act_dim))
     chex.assert_shape([data["logp"], data["adv"]], (batch, n_agents))
     chex.assert_shape([act_mask, actor.log_std], (n_agents, act_dim))
-    if batch % num_minibatches:
-        raise ValueError(f"batch {batch} is not divisible by num_minibatches={num_minibatches}")
-    mb_size = batch // num_minibatches
+    mb_size, rows = ff.minibatch_rows(batch, num_minibatches, rows)
     leaves = [*ff.mlp_leaves(actor.net), actor.log_std]
-    widths = (ff.padded(obs_dim), *(ff.padded(w.shape[-1]) for w in leaves[: len(leaves) // 2]))
+    widths = ff.mlp_widths(obs_dim, leaves[:-1])
     step = make_step(
         n_agents, widths, mb_size, clip_eps=clip_eps, entropy_coef=entropy_coef, lr=lr,
-        max_grad_norm=max_grad_norm, learn_std=not fixed_std, rows=math.gcd(rows, mb_size),
-        num_warps=num_warps, interpret=interpret,
+        max_grad_norm=max_grad_norm, learn_std=not fixed_std, rows=rows, num_warps=num_warps,
+        interpret=ff.default_interpret(interpret),
     )  # fmt: skip
     o_p, a_p = widths[0], widths[-1]
     agent_major = lambda x, width: ff.pad_to(jnp.moveaxis(x, 1, 0), (n_agents, batch, width))

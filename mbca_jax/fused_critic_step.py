@@ -13,7 +13,6 @@ Shapes: B batch, S state dim; the kernels see (1, B, S_p) and (1, B).
 from __future__ import annotations
 
 import functools
-import math
 from typing import Any
 
 import chex
@@ -59,8 +58,7 @@ def make_step(
     if mb_size % rows:
         raise ValueError(f"minibatch of {mb_size} rows is not a multiple of the row block {rows}")
     n_layers, n_blocks = len(widths) - 1, mb_size // rows
-    shapes = [(a, b) for a, b in zip(widths[:-1], widths[1:], strict=True)]
-    shapes += [(b,) for b in widths[1:]]
+    shapes = ff.mlp_leaf_shapes(widths)
     f32 = jnp.float32
     grads = pl.pallas_call(
         functools.partial(_grad_kernel, n_layers, rows, mb_size),
@@ -110,19 +108,15 @@ def critic_epochs(
     Returns:
       ((critic, opt_state), {"critic_loss": the loss averaged over all steps}).
     """
-    if interpret is None:
-        interpret = jax.default_backend() != "gpu"
     batch, state_dim = inputs.shape
     chex.assert_shape(targets, (batch,))
-    if batch % num_minibatches:
-        raise ValueError(f"batch {batch} is not divisible by num_minibatches={num_minibatches}")
-    mb_size = batch // num_minibatches
+    mb_size, rows = ff.minibatch_rows(batch, num_minibatches, rows)
     stack = lambda tree: [x[None] for x in ff.mlp_leaves(tree)]  # one net: N = 1
     leaves = stack(critic)
-    widths = (ff.padded(state_dim), *(ff.padded(w.shape[-1]) for w in leaves[: len(leaves) // 2]))
+    widths = ff.mlp_widths(state_dim, leaves)
     step = make_step(
-        widths, mb_size, lr=lr, max_grad_norm=max_grad_norm, rows=math.gcd(rows, mb_size),
-        num_warps=num_warps, interpret=interpret,
+        widths, mb_size, lr=lr, max_grad_norm=max_grad_norm, rows=rows, num_warps=num_warps,
+        interpret=ff.default_interpret(interpret),
     )  # fmt: skip
     packed = (ff.pad_to(inputs, (batch, widths[0]))[None], targets[None])
     col = jnp.zeros((1, widths[-1]), jnp.float32).at[0, 0].set(1.0)

@@ -41,6 +41,33 @@ def pad_to(x: Array, shape: Sequence[int]) -> Array:
     return jnp.pad(x, [(0, t - s) for s, t in zip(x.shape, shape, strict=True)])
 
 
+def mlp_widths(in_dim: int, leaves: Sequence[Array]) -> tuple[int, ...]:
+    """Padded layer widths (D_0, D_1, .., D_L) of an MLP whose `mlp_leaves` (stacked or not)
+    are `leaves` and whose input has `in_dim` features."""
+    kernels = leaves[: len(leaves) // 2]
+    return (padded(in_dim), *(padded(w.shape[-1]) for w in kernels))
+
+
+def mlp_leaf_shapes(widths: Sequence[int]) -> list[tuple[int, ...]]:
+    """The padded shapes of an MLP's `mlp_leaves` (kernels, then biases) of layer `widths`."""
+    kernels = [(a, b) for a, b in zip(widths[:-1], widths[1:], strict=True)]
+    return kernels + [(b,) for b in widths[1:]]
+
+
+def minibatch_rows(batch: int, num_minibatches: int, rows: int) -> tuple[int, int]:
+    """(rows per minibatch, the row block that divides it: gcd(rows, minibatch)); ValueError
+    when the batch does not split into `num_minibatches`."""
+    if batch % num_minibatches:
+        raise ValueError(f"batch {batch} is not divisible by num_minibatches={num_minibatches}")
+    mb_size = batch // num_minibatches
+    return mb_size, math.gcd(rows, mb_size)
+
+
+def default_interpret(interpret: bool | None) -> bool:
+    """`interpret`, or for None: interpret mode unless JAX's default backend is a GPU."""
+    return jax.default_backend() != "gpu" if interpret is None else interpret
+
+
 def call_params(num_warps: int, interpret: bool) -> dict[str, Any]:
     """`pallas_call` keywords: interpret mode, or Triton's warps on a GPU."""
     if interpret:
