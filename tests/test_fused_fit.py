@@ -159,3 +159,80 @@ def test_kernels_lower_for_a_gpu(n, obs_dim, act_dim):
     for traced in lowered:
         text = traced.lower(lowering_platforms=("cuda",)).as_text()
         assert text.count("triton") >= 3  # the three kernels' Triton calls
+
+
+@pytest.mark.parametrize("credit", ["model", "q"])
+def test_pallas_model_fit_matches_xla(credit):
+    """algorithm.fit_model with --fit-kernels pallas (fused_model_step on the mode's
+    `regression`: normalised (s, a) in, normalised targets) against XLA's fit of `fit_loss`:
+    f_s and f_r (or Q) and their Adam state after two epochs' minibatches, with running
+    statistics that are not the identity, and the same logged losses."""
+    from test_train import TINY
+
+    from mbca_jax import normalization as norm
+    from mbca_jax import train
+    from mbca_jax.train_state import Derived
+
+    cfg = dataclasses.replace(TINY, credit=credit, model_epochs=2, critic_epochs=2)
+    tr = {k: train.make_trainer(dataclasses.replace(cfg, fit_kernels=k)) for k in ("xla", "pallas")}
+    ts = jax.jit(tr["xla"].init)(jax.random.PRNGKey(0))
+    k = jax.random.split(jax.random.PRNGKey(1), 7)
+    batch, sd = cfg.steps_per_iteration, ts.state_stats.mean.shape[-1]
+    n, a_dim = tr["xla"].env.n_agents, tr["xla"].env.act_dim
+    stats = lambda shape, m, v: norm.RunningStats(jnp.full(shape, m), jnp.full(shape, v), 9.0)
+    ts = ts.replace(
+        state_stats=stats((sd,), 1.5, 4.0),
+        delta_stats=stats((sd,), -0.2, 0.25),
+        reward_stats=stats((), 0.7, 2.0),
+        return_stats=stats((), 4.0, 9.0),
+    )
+    d = Derived(*([None] * len(Derived._fields)))._replace(
+        s=2.0 + 3.0 * jax.random.normal(k[0], (batch, sd)),
+        a_env=jnp.tanh(jax.random.normal(k[1], (batch, n, a_dim))),
+        delta=0.5 * jax.random.normal(k[2], (batch, sd)),
+        r=jax.random.normal(k[3], (batch,)),
+        ret=5.0 + 4.0 * jax.random.normal(k[4], (batch,)),
+    )
+    got, ref = (jax.jit(tr[x].phases["model fit"])(ts, k[5], d) for x in ("pallas", "xla"))
+    moved = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))), ref[0].model, ts.model)
+    assert min(jax.tree.leaves(moved)) > 1e-4
+    for a, b in zip(
+        jax.tree.leaves((got[0].model, got[0].model_opt)),
+        jax.tree.leaves((ref[0].model, ref[0].model_opt)),
+        strict=True,
+    ):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=2e-6)
+    assert set(got[1]) == set(ref[1]) and len(ref[1]) == (2 if credit == "model" else 1)
+    for name in ref[1]:
+        np.testing.assert_allclose(got[1][name], ref[1][name], rtol=1e-5)
+
+
+def test_pallas_model_fit_needs_minibatches_of_16s():
+    from test_train import TINY
+
+    from mbca_jax.config import ConfigError
+
+    dataclasses.replace(TINY, fit_kernels="pallas", model_minibatch_size=16).validate_fields()
+    with pytest.raises(ConfigError, match="model minibatches of a multiple of 16 transitions"):
+        dataclasses.replace(TINY, fit_kernels="pallas", model_minibatch_size=8).validate_fields()
+
+
+def test_model_kernels_lower_for_a_gpu():
+    """fused_model_step's two kernels lowered for a GPU on the CPU, at the trainer's Ant shapes
+    (f_s 4 x 128 and f_r 3 x 128 on 27 + 8 inputs, model minibatches of 8192)."""
+    from mbca_jax import fused_model_step as fms
+
+    b, sd, n = 16384, 27, 8
+    k = jax.random.split(jax.random.PRNGKey(0), 2)
+    params = {
+        "dynamics": nets.dynamics_init(k[0], sd, n, 1),
+        "reward": nets.reward_init(k[1], sd, n, 1),
+    }
+    fit = lambda key, x, y_s, y_r, p, s: fms.regression_epochs(
+        key, x, {"dynamics": y_s, "reward": y_r}, p, s, num_epochs=2, num_minibatches=2,
+        lr=1e-3, interpret=False,
+    )  # fmt: skip
+    args = (jnp.zeros((b, sd + n)), jnp.zeros((b, sd)), jnp.zeros((b, 1)), params)
+    traced = jax.jit(fit).trace(jax.random.PRNGKey(1), *args, optax.adam(1e-3).init(params))
+    text = traced.lower(lowering_platforms=("cuda",)).as_text()
+    assert text.count("triton") >= 2  # the gradient kernel and the update
