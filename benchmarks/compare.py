@@ -8,7 +8,7 @@
       Brax's own physics and published env count (`brax-ppo-default`);
   (3) mbca_jax's trainer per credit method (`trainer_throughput.measure`): shared (MAPPO),
       model-M (MB-Shapley, M samples, 0 = exact), q-1 (Q-Shapley), any of them with the
-      suffix +pallas (the actors', critic's and model's steps as Pallas kernels, `--fit-kernels
+      suffix +pallas (the actors' and critic's steps as Pallas kernels, `--fit-kernels
       pallas`), one seed at figure 1's learning settings unless told (model minibatches 8192,
       automatic PPO minibatches),
 

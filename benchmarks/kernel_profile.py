@@ -101,7 +101,7 @@ def kernel_events(trace: dict[str, Any], hlo_names: set[str] | None = None) -> l
 
 KINDS = (  # (kind, substrings of a kernel's name), the first match wins
     # --fit-kernels pallas: mbca_jax.fused_fit's kernels (their pallas_call names)
-    ("pallas-fit", ("actor_ppo_grads", "critic_grads", "model_grads", "fit_reduce", "fit_adam")),
+    ("pallas-fit", ("actor_ppo_grads", "critic_grads", "fit_reduce", "fit_adam")),
     # cuSOLVER / batched cuBLAS and the pointer arrays they are called with
     ("solver", ("potrf", "trsm", "getrf", "getrs", "syevj", "batchpointers")),
     ("gemm", ("gemm", "xmma", "cutlass", "cublas")),

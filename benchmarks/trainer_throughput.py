@@ -103,7 +103,7 @@ def check_methods(ap: argparse.ArgumentParser, methods: str) -> None:
 
 def method_config(base: TrainConfig, method: str) -> TrainConfig:
     """`base` with the credit method `method` ("shared", "model-M", "q-M", each with an optional
-    "+pallas": the actors', critic's and model's steps as Pallas kernels)."""
+    "+pallas": the actors' and critic's steps as Pallas kernels)."""
     credit, samples = parse_method(method)
     if method.endswith(PALLAS):
         base = dataclasses.replace(base, fit_kernels="pallas")

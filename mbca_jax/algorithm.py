@@ -26,14 +26,7 @@ import jax.numpy as jnp
 import optax
 
 from mbca_jax import credit as credit_lib
-from mbca_jax import (
-    credit_modes,
-    fused_actor_step,
-    fused_critic_step,
-    fused_model_step,
-    ppo,
-    rollout,
-)
+from mbca_jax import credit_modes, fused_actor_step, fused_critic_step, ppo, rollout
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
 from mbca_jax.config import TrainConfig
@@ -246,17 +239,9 @@ def fit_model(setup: Setup, ts: TrainState, key: Array, d: Derived) -> tuple[Tra
     lines 5-7); nothing for a mode without one (MAPPO)."""
     if setup.mode.fit_loss is None:
         return ts, {}
-    epochs, minibatches = setup.cfg.model_fit_schedule
-    if setup.cfg.fit_kernels == "pallas":  # the same loss, as regression on normalised targets
-        reg = setup.mode.regression(ts, d)
-        (params, opt), losses = fused_model_step.regression_epochs(
-            key, reg.inputs, reg.targets, ts.model, ts.model_opt, num_epochs=epochs,
-            num_minibatches=minibatches, lr=setup.cfg.model_lr,
-        )  # fmt: skip
-        info = {reg.info_keys[name]: loss for name, loss in losses.items()}
-        return ts.replace(model=params, model_opt=opt), info
     update = functools.partial(_fit, setup.model_tx, setup.mode.fit_loss(ts))
     data = {"s": d.s, "a": d.a_env, "delta": d.delta, "r": d.r, "ret": d.ret}
+    epochs, minibatches = setup.cfg.model_fit_schedule
     (params, opt), info = ppo.minibatch_epochs(
         key, data, epochs, minibatches, update, (ts.model, ts.model_opt)
     )

@@ -31,7 +31,7 @@ CREDIT_TERMINATIONS = ("observed", "model")
 CREDIT_GRANDS = ("model", "observed")
 CREDIT_BOOTSTRAPS = ("value", "none")
 ADV_NORM_SCOPES = ("agent", "team")
-FIT_KERNELS = ("xla", "pallas")  # how the fits' optimizer steps (actors, critic, model) run
+FIT_KERNELS = ("xla", "pallas")  # how the actors' and critic's optimizer steps are compiled
 _SEMIVALUE_RE = re.compile(r"^(shapley|banzhaf|loo|size-(\d+))$")
 _NUMBER = r"\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*"
 _P_VECTOR_RE = re.compile(rf"^{_NUMBER}(,{_NUMBER})*$")  # a user's own p: "0.5,0,0,0,0,0.5"
@@ -116,7 +116,7 @@ class TrainConfig:
     adv_norm_scope: str = "agent"  # one std per agent | one for the team (keeps credit shares)
     value_norm: bool = False  # critic regresses λ-returns normalised by their running stats
     actor_warmup_iterations: int = 0  # first iterations fit only model and critic
-    fit_kernels: str = "xla"  # xla | pallas (each fit's optimizer steps as 2-3 Pallas kernels)
+    fit_kernels: str = "xla"  # xla | pallas (actors' and critic's steps as 3 kernels each)
     # Models (f_s, f_r, Q)
     model_lr: float = 1e-3
     model_epochs: int = (
@@ -554,12 +554,6 @@ def _check_credit(c: TrainConfig) -> None:
             f"{c.model_minibatch_size} = {c.model_minibatches} equal minibatches; "
             f"use e.g. {near}",
         )
-    if c.credit == "model" and c.fit_kernels == "pallas" and (batch // c.model_minibatches) % 16:
-        raise ConfigError(
-            "--model-minibatch-size",
-            f"--fit-kernels pallas needs model minibatches of a multiple of 16 transitions, "
-            f"got {batch // c.model_minibatches}",
-        )
     if not (c.model_lr > 0.0 and c.model_lr < float("inf")):
         raise ConfigError("--model-lr", f"must be a positive finite number, got {c.model_lr}")
     _hidden_sizes(
@@ -732,11 +726,10 @@ _HELP = {
     "small updates (the same as agent for MAPPO's shared advantage)",
     "actor_warmup_iterations": "iterations at the start that fit only the model and critic "
     "(the actors act but are not updated)",
-    "fit_kernels": "how each optimizer step of the actors' PPO, the critic's and the credit "
-    "model's (f_s, f_r or Q) regression runs: xla (XLA's kernels, ~40-85 per step) or pallas "
-    "(two or three Pallas kernels each, mbca_jax/fused_actor_step.py, fused_critic_step.py, "
-    "fused_model_step.py: the same arithmetic, 2.5 x faster actor and critic steps on an H100; "
-    "one device only; on a CPU in Pallas' interpret mode, slow)",
+    "fit_kernels": "how each optimizer step of the actors' PPO and the critic's regression "
+    "runs: xla (XLA's kernels, ~40-55 per step) or pallas (three Pallas kernels each, "
+    "mbca_jax/fused_actor_step.py and fused_critic_step.py: the same arithmetic, 2.5 x faster "
+    "steps on an H100; one device only; on a CPU in Pallas' interpret mode, slow)",
     "model_lr": "dynamics/reward/Q model Adam learning rate (paper: 1e-3)",
     "model_epochs": "f_s/f_r fitting epochs per iteration (the Q critic takes the critic's "
     "--critic-epochs x --num-minibatches)",

@@ -4,7 +4,6 @@ A `CreditMode` has one interface, whatever it learns:
 
     params = mode.init(key)                      its learned functions ({} when none)
     loss   = mode.fit_loss(ts)                   (params, minibatch) -> (loss, info), or None
-    reg    = mode.regression(ts, d)              the same fit as `Regression` (fused kernels)
     adv    = mode.advantage(ts, key, d, value)   (B, N) per-agent advantages (Alg. 1 l. 8-13)
 
 `make` builds the configured mode once (the only dispatch on `credit`):
@@ -40,24 +39,9 @@ CoalitionValueFn = Callable[[Array, Array, Any, Array], Array]  # (s, a, extra, 
 AdvantageFn = Callable[[TrainState, Array, Derived, ValueFn], Array]  # -> (B, N)
 LossFn = Callable[[Any, dict], tuple[Array, dict]]
 
-
-class Regression(NamedTuple):
-    """A mode's fit as plain regression (`fused_model_step.regression_epochs`): every net of
-    its parameters sees `inputs` (B, D), the normalised (s, a), and regresses `targets[name]`
-    (B, T) in its output's units; the loss is the sum over nets of their mean squared errors,
-    `fit_loss`'s, reported under `info_keys[name]`."""
-
-    inputs: Array
-    targets: dict[str, Array]
-    info_keys: dict[str, str]
-
-
-RegressionFn = Callable[[TrainState, Derived], Regression]
-
 __all__ = [
     "CreditMode",
     "Game",
-    "Regression",
     "make",
     "model_game",
     "q_game",
@@ -76,7 +60,6 @@ class CreditMode(NamedTuple):
     init: Callable[[Array], dict]  # key -> parameters of its learned functions ({} for none)
     fit_loss: Callable[[TrainState], LossFn] | None  # ts -> minibatch loss; None: no fit
     advantage: AdvantageFn  # (ts, key, d, V) -> (B, N), before advantage normalisation
-    regression: RegressionFn | None = None  # fit_loss's fit as regression targets
 
 
 class Game(NamedTuple):
@@ -128,21 +111,6 @@ def _model_loss(ts: TrainState) -> LossFn:
     return loss
 
 
-def _model_regression(ts: TrainState, d: Derived) -> Regression:
-    """`_model_loss` as regression: (pred - delta) / std = f_s's output - (delta - mean) / std,
-    likewise f_r's."""
-    dstats, rstats = model_stats(ts, ts.delta_stats), model_stats(ts, ts.reward_stats)
-    scaled = lambda x, t: (x - t.mean) / t.std
-    return Regression(
-        inputs=nets.model_input(d.s, d.a_env, dstats.state),
-        targets={
-            "dynamics": scaled(d.delta, dstats.target),
-            "reward": scaled(d.r, rstats.target)[:, None],
-        },
-        info_keys={"dynamics": "model_loss_state", "reward": "model_loss_reward"},
-    )
-
-
 def _q_init(cfg: Any, env: Any) -> Callable[[Array], dict]:
     s_dim, n, a_dim = env.state_dim, env.n_agents, env.act_dim
     return lambda key: {"q": nets.q_init(key, s_dim, n, a_dim, cfg.q_hidden)}
@@ -158,16 +126,6 @@ def _q_loss(ts: TrainState) -> LossFn:
         return l_q, {"q_loss": l_q}
 
     return loss
-
-
-def _q_regression(ts: TrainState, d: Derived) -> Regression:
-    """`_q_loss` as regression on the normalised λ-returns."""
-    qstats = model_stats(ts, ts.return_stats)
-    return Regression(
-        inputs=nets.model_input(d.s, d.a_env, qstats.state),
-        targets={"q": ((d.ret - qstats.target.mean) / qstats.target.std)[:, None]},
-        info_keys={"q": "q_loss"},
-    )
 
 
 # -- games ----------------------------------------------------------------------------------
@@ -266,11 +224,11 @@ def make(cfg: Any, env: Any) -> CreditMode:
         return CreditMode(init=lambda key: {}, fit_loss=None, advantage=shared_advantage(n))
     p = semivalue_p(cfg.semivalue, n)
     if cfg.credit == "model":
-        init, fit_loss, regression = _model_init(cfg, env), _model_loss, _model_regression
+        init, fit_loss = _model_init(cfg, env), _model_loss
         gamma = 0.0 if cfg.credit_bootstrap == "none" else cfg.gamma  # none: v(C) = f_r
         game = model_game(gamma, cfg.credit_horizon, cfg.credit_termination, env)
     else:
-        init, fit_loss, regression, game = _q_init(cfg, env), _q_loss, _q_regression, q_game()
+        init, fit_loss, game = _q_init(cfg, env), _q_loss, q_game()
     if cfg.credit_grand == "observed":
         game = observed_grand(game)
     advantage = semivalue_advantage(game, p, cfg.samples, cfg.credit_chunk)
@@ -278,4 +236,4 @@ def make(cfg: Any, env: Any) -> CreditMode:
         advantage = with_trace(advantage, p[n - 1] if cfg.credit_trace == "grand" else 1.0)
     if cfg.credit_on_gae > 0:
         advantage = on_gae(advantage, cfg.credit_on_gae)
-    return CreditMode(init=init, fit_loss=fit_loss, advantage=advantage, regression=regression)
+    return CreditMode(init=init, fit_loss=fit_loss, advantage=advantage)

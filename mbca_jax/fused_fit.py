@@ -1,6 +1,5 @@
-"""What the fused optimizer steps share (fused_actor_step, fused_critic_step, fused_model_step):
-each minibatch step of a fit as a few Pallas kernels instead of XLA's ~40-83
-(benchmarks/kernel_profile.py, H100).
+"""What the fused optimizer steps share (fused_actor_step, fused_critic_step): each minibatch step
+of a fit as three Pallas kernels instead of XLA's ~40-56 (benchmarks/kernel_profile.py, H100).
 
   1. a gradient kernel, grid (N, nb), of the fit's own (forward, loss, backward of net i on row
      block j): partial gradients (N, nb, ...) per parameter leaf and partial statistics (N, nb);
@@ -8,9 +7,6 @@ each minibatch step of a fit as a few Pallas kernels instead of XLA's ~40-83
      its squared norm; program (i, leaves) the statistics' running sums;
   3. `_adam_kernel`, grid (N, leaves): optax's `clip_by_global_norm` (the norm over all nets'
      leaves) and `adam` on leaf k of net i.
-
-An unclipped Adam (the model's) needs no global norm: `make_tiled_adam` does 2 and 3 in one
-kernel, on row tiles of each leaf, which spreads wide layers' reductions over many programs.
 
 N nets are stacked on a leading axis (the actors; the critic is N = 1). Every width is
 zero-padded to a power of two >= 16 for the GPU (Triton) lowering: padded weights get zero
@@ -84,30 +80,19 @@ def _dot(a: Array, b: Array, trans_a: bool = False, trans_b: bool = False) -> Ar
 
 
 # -- in-kernel pieces of the gradient kernels ------------------------------------------------------
-def _act(activation: str, pre: Array) -> Array:
-    return jnp.tanh(pre) if activation == "tanh" else jnp.maximum(pre, 0.0)
-
-
-def _act_grad(activation: str, h: Array) -> Array:
-    """d act / d pre-activation from the activation's output h (ReLU's is 0 at 0, as jax's)."""
-    return 1.0 - h * h if activation == "tanh" else jnp.where(h > 0.0, 1.0, 0.0)
-
-
-def forward(
-    x: Array, ws: Sequence[Array], b_refs: Sequence[Any], i: Array | int, activation: str = "tanh"
-) -> list[Array]:
-    """Layer inputs of an MLP (hidden `activation` tanh or relu, linear output) on rows x
-    (R, D_0): [x, h_1, .., h_{L-1}, pre-activation of the output layer]."""
+def forward(x: Array, ws: Sequence[Array], b_refs: Sequence[Any], i: Array) -> list[Array]:
+    """Layer inputs of a tanh MLP on rows x (R, D_0): [x, h_1, .., h_{L-1}, pre-activation of
+    the output layer]."""
     hs = [x]
     for layer, (w, b) in enumerate(zip(ws, b_refs, strict=True)):
         pre = _dot(hs[-1], w) + b[i][None, :]
-        hs.append(pre if layer == len(ws) - 1 else _act(activation, pre))
+        hs.append(pre if layer == len(ws) - 1 else jnp.tanh(pre))
     return hs
 
 
 def backprop(
     d: Array, hs: Sequence[Array], ws: Sequence[Array], dw_refs: Sequence[Any],
-    db_refs: Sequence[Any], i: Array | int, j: Array, activation: str = "tanh",
+    db_refs: Sequence[Any], i: Array, j: Array,
 ) -> None:  # fmt: skip
     """Writes the partial gradients of net i on row block j: `d` (R, D_L) is d loss / d output
     pre-activation, `hs` the inputs of each layer (`forward`'s, its last entry unused)."""
@@ -116,15 +101,15 @@ def backprop(
         dw_refs[layer][i, j] = _dot(h, d, trans_a=True)
         db_refs[layer][i, j] = jnp.sum(d, axis=0)
         if layer:
-            d = _dot(d, ws[layer], trans_b=True) * _act_grad(activation, h)
+            d = _dot(d, ws[layer], trans_b=True) * (1.0 - h * h)
 
 
 # -- the reduction and the update ---------------------------------------------------------------
-def _sum_blocks(part: Any, i: Array | int, n_blocks: int, *tile: Any) -> Array:
-    """sum_j part[i, j, *tile]: chunks of up to 8 row blocks loaded at once (a power of two)."""
+def _sum_blocks(part: Any, i: Array, n_blocks: int) -> Array:
+    """sum_j part[i, j]: chunks of up to 8 row blocks loaded at once (a power of two)."""
     chunk = math.gcd(n_blocks, 8)
-    body = lambda c, s: s + jnp.sum(part[(i, pl.ds(c * chunk, chunk), *tile)], axis=0)
-    first = jnp.sum(part[(i, pl.ds(0, chunk), *tile)], axis=0)
+    body = lambda c, s: s + jnp.sum(part[i, pl.ds(c * chunk, chunk)], axis=0)
+    first = jnp.sum(part[i, pl.ds(0, chunk)], axis=0)
     return jax.lax.fori_loop(1, n_blocks // chunk, body, first)
 
 
@@ -154,15 +139,6 @@ def _reduce_kernel(n_leaves: int, n_blocks: int, n_stats: int, track: bool, *ref
             track_out[0][i] = track_in[i] + tracked[i]
 
 
-def _adam(
-    g: Array, p: Array, mu: Array, nu: Array, bc1: Array, bc2: Array, lr: float
-) -> tuple[Array, Array, Array]:
-    """optax.adam's step on gradient g: (new params, mu, nu); bc = 1 - b^count."""
-    mu = (1.0 - B1) * g + B1 * mu
-    nu = (1.0 - B2) * (g * g) + B2 * nu
-    return p - lr * ((mu / bc1) / (jnp.sqrt(nu / bc2) + EPS)), mu, nu
-
-
 def _adam_kernel(n_leaves: int, n_nets: int, lr: float, max_norm: float, *refs: Any) -> None:
     """Program (i, k): clipping by the global norm over every net's leaves, then Adam on leaf k
     of net i."""
@@ -182,8 +158,11 @@ def _adam_kernel(n_leaves: int, n_nets: int, lr: float, max_norm: float, *refs: 
     def update(leaf: int) -> None:
         g = grads[leaf][i]
         g = jnp.where(keep, g, (g / g_norm) * max_norm)
-        p, mu, nu = _adam(g, params[leaf][i], mus[leaf][i], nus[leaf][i], bc1, bc2, lr)
-        new_p[leaf][i], new_mu[leaf][i], new_nu[leaf][i] = p, mu, nu
+        mu = (1.0 - B1) * g + B1 * mus[leaf][i]
+        nu = (1.0 - B2) * (g * g) + B2 * nus[leaf][i]
+        new_p[leaf][i] = params[leaf][i] - lr * ((mu / bc1) / (jnp.sqrt(nu / bc2) + EPS))
+        new_mu[leaf][i] = mu
+        new_nu[leaf][i] = nu
 
     for leaf in range(n_leaves):
         pl.when(k == leaf)(functools.partial(update, leaf))
@@ -249,88 +228,6 @@ def make_update(
             tuple(new[2 * n_leaves :]),
             acc,
         )
-
-    return update
-
-
-def _tile(shape: tuple[int, ...], tile_rows: int) -> tuple[int, int]:
-    """(rows per tile, tiles) of a leaf: a kernel (a, b) in row tiles, a bias (b,) whole."""
-    if len(shape) == 1:
-        return 1, 1
-    rows = min(tile_rows, shape[0])
-    return rows, shape[0] // rows
-
-
-def _reduce_adam_kernel(
-    shapes: Sequence[tuple[int, ...]], tile_rows: int, n_blocks: int, n_stats: int, lr: float,
-    *refs: Any,
-) -> None:  # fmt: skip
-    """Program (k, t), k < leaves: tile t of leaf k: the sum of its partials over the row
-    blocks, then Adam on it (no clipping, so each tile on its own). Program (leaves, 0): the
-    statistics' running sums."""
-    n_leaves = len(shapes)
-    bc_ref, parts = refs[0], refs[1 : 1 + n_leaves]
-    stat_parts = refs[1 + n_leaves : 1 + n_leaves + n_stats]
-    rest = refs[1 + n_leaves + n_stats :]
-    params, mus, nus = (rest[n * n_leaves : (n + 1) * n_leaves] for n in range(3))
-    acc_in, outs = rest[3 * n_leaves], rest[3 * n_leaves + 1 :]
-    new_p, new_mu, new_nu = (outs[n * n_leaves : (n + 1) * n_leaves] for n in range(3))
-    acc_out = outs[3 * n_leaves]
-    k, t = pl.program_id(0), pl.program_id(1)
-    bc1, bc2 = bc_ref[0], bc_ref[1]
-
-    def update(leaf: int, rows: int) -> None:
-        tile = () if len(shapes[leaf]) == 1 else (pl.ds(t * rows, rows), slice(None))
-        at = (0, *tile)
-        g = _sum_blocks(parts[leaf], 0, n_blocks, *tile)
-        p, mu, nu = _adam(g, params[leaf][at], mus[leaf][at], nus[leaf][at], bc1, bc2, lr)
-        new_p[leaf][at], new_mu[leaf][at], new_nu[leaf][at] = p, mu, nu
-
-    for leaf, shape in enumerate(shapes):
-        rows, n_tiles = _tile(shape, tile_rows)
-        pl.when((k == leaf) & (t < n_tiles))(functools.partial(update, leaf, rows))
-
-    @pl.when((k == n_leaves) & (t == 0))
-    def _():
-        for s, part in enumerate(stat_parts):
-            acc_out[s, 0] = acc_in[s, 0] + _sum_blocks(part, 0, n_blocks)
-
-
-def make_tiled_adam(
-    leaf_shapes: Sequence[tuple[int, ...]],
-    n_blocks: int,
-    n_stats: int,
-    *,
-    lr: float,
-    tile_rows: int = 8,
-    num_warps: int = 4,
-    interpret: bool = False,
-) -> Callable:
-    """The second (and last) kernel of an unclipped Adam step of one set of leaves (N = 1):
-    update(parts, leaves, mu, nu, acc, bc) -> (leaves, mu, nu, acc), with `parts` the gradient
-    kernel's leaf partials (1, nb, *shape) then `n_stats` statistics' partials (1, nb),
-    `leaves`, `mu`, `nu` (1, *shape) each, `acc` (n_stats, 1) the statistics' running sums, `bc`
-    as in `make_update`. Grid (leaves + 1, tiles): a (a, b) kernel in tiles of `tile_rows` rows,
-    so the reduction of wide layers' partials spreads over many programs."""
-    f32, n_leaves = jnp.float32, len(leaf_shapes)
-    leaves_out = [jax.ShapeDtypeStruct((1, *s), f32) for s in leaf_shapes]
-    max_tiles = max(_tile(s, tile_rows)[1] for s in leaf_shapes)
-    first_param = 1 + n_leaves + n_stats
-    call = pl.pallas_call(
-        functools.partial(
-            _reduce_adam_kernel, tuple(leaf_shapes), tile_rows, n_blocks, n_stats, lr
-        ),
-        out_shape=[*leaves_out * 3, jax.ShapeDtypeStruct((n_stats, 1), f32)],
-        grid=(n_leaves + 1, max_tiles),
-        input_output_aliases={first_param + k: k for k in range(3 * n_leaves + 1)},
-        name="fit_reduce_adam",
-        **call_params(num_warps, interpret),
-    )
-
-    def update(parts, leaves, mu, nu, acc, bc):
-        new = call(bc, *parts, *leaves, *mu, *nu, acc)
-        split = [tuple(new[n * n_leaves : (n + 1) * n_leaves]) for n in range(3)]
-        return (*split, new[3 * n_leaves])
 
     return update
 

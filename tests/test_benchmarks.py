@@ -296,22 +296,18 @@ def test_semivalue_kernels_cpu_path(tmp_path, monkeypatch):
 def test_fit_steps_cpu_path(tmp_path, monkeypatch):
     """fit_steps.py, CI-sized (Ant: 8 agents, 8 envs x 16 steps, the Pallas kernels in
     interpret mode): a record per fit, the same parameters after the iteration's 16 steps on
-    both sides (the model's: 4 epochs of 4 minibatches of 32), rates from its own timing, and
-    each side's kernels traced."""
+    both sides, rates from its own timing, and each side's kernels traced."""
     fs = importlib.import_module("fit_steps")
     out = tmp_path / "fs.json"
     argv = ["--envs", "ant", "--n-envs", "8", "--rows", "8", "--repeats", "1", "--profile",
-            "--model-minibatch-size", "32", "--out", str(out)]  # fmt: skip
+            "--out", str(out)]  # fmt: skip
     monkeypatch.setattr(sys, "argv", ["fit_steps.py", *argv])
     fs.main()
     recs = json.loads(out.read_text())
-    assert [(r["fit"], r["tile_rows"]) for r in recs] == [
-        ("actor", None), ("critic", None), ("model", 8)
-    ]  # fmt: skip
+    assert [r["fit"] for r in recs] == ["actor", "critic"]
     for r in recs:
         assert (r["batch"], r["minibatches"], r["steps"], r["rows"]) == (128, 4, 16, 8)
-        # rounding only: Adam moves a parameter by up to lr = 3e-4..1e-3 a step
-        assert r["max_param_diff"] < 5e-5
+        assert r["max_param_diff"] < 1e-5
         assert r["xla_us_per_step"] == pytest.approx(1e3 * r["xla_ms"] / 16)
         assert r["speedup"] == pytest.approx(r["xla_ms"] / r["pallas_ms"])
         assert r["kernels"]["xla"]["kernels_per_step"] > 0
