@@ -105,8 +105,7 @@ def method_config(base: TrainConfig, method: str) -> TrainConfig:
     """`base` with the credit method `method` ("shared", "model-M", "q-M", each with an optional
     "+pallas": the actors' and critic's steps as Pallas kernels)."""
     credit, samples = parse_method(method)
-    if method.endswith(PALLAS):
-        base = dataclasses.replace(base, fit_kernels="pallas")
+    base = dataclasses.replace(base, fit_kernels="pallas" if method.endswith(PALLAS) else "xla")
     if credit == "shared":
         return dataclasses.replace(base, credit="shared")
     return dataclasses.replace(base, credit=credit, samples=samples)

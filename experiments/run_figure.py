@@ -221,7 +221,7 @@ def main() -> None:
             {
                 "label": label,
                 "card": card,
-                "config": cfg.resolved().to_json(),
+                "config": res["config"].resolved().to_json(),  # fit kernels as they ran
                 "status": res["status"],
                 "compile_s": res["compile_s"],
                 "wall_s": time.time() - t,

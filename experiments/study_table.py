@@ -45,9 +45,19 @@ from mbca_jax.envs import solver_defaults  # noqa: E402
 # config's credit group, and the advantage normalisation's scope (which splits credit shares).
 CREDIT_FIELDS = frozenset(FIELD_GROUPS["credit"]) | {"adv_norm_scope"}
 # Not settings of the learning problem: the base seed, logging, checkpoints, the step cap
-# (runs stop at their rollout multiple), the seed count.
+# (runs stop at their rollout multiple), the seed count, and how the fits' optimizer steps are
+# compiled (`fit_kernels`: the same arithmetic in another summation order; a record made
+# before the field existed reads as its default).
 IGNORED_FIELDS = frozenset(
-    {"seed", "seeds", "out", "checkpoint_every", "keep_checkpoints", "iterations_per_chunk"}
+    {
+        "seed",
+        "seeds",
+        "out",
+        "checkpoint_every",
+        "keep_checkpoints",
+        "iterations_per_chunk",
+        "fit_kernels",
+    }
 )
 
 

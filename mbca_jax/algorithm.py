@@ -415,9 +415,12 @@ class Trainer(NamedTuple):
 def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
     """The algorithm's functions bound to `cfg`. Without `env`, `cfg` is validated and its
     robot built here; `env` is the robot of a `cfg` already validated with it
-    (`env = cfg.checked_env()`, as `runner.run` does), used as it is."""
+    (`env = cfg.checked_env()`, as `runner.run` does), used as it is. `fit_kernels="auto"` is
+    decided here for this machine (`TrainConfig.on_backend`); `Trainer.config` says what
+    runs."""
     if env is None:
         env = cfg.checked_env()
+    cfg = cfg.on_backend(jax.default_backend(), jax.device_count())  # --fit-kernels auto
     setup = make_setup(cfg, env)
     bind = lambda f: functools.partial(f, setup)
     init_seeds = lambda key: jax.vmap(bind(init))(jax.random.split(key, cfg.seeds))

@@ -31,7 +31,7 @@ CREDIT_TERMINATIONS = ("observed", "model")
 CREDIT_GRANDS = ("model", "observed")
 CREDIT_BOOTSTRAPS = ("value", "none")
 ADV_NORM_SCOPES = ("agent", "team")
-FIT_KERNELS = ("xla", "pallas")  # how the actors' and critic's optimizer steps are compiled
+FIT_KERNELS = ("auto", "xla", "pallas")  # how the actors' and critic's optimizer steps run
 _SEMIVALUE_RE = re.compile(r"^(shapley|banzhaf|loo|size-(\d+))$")
 _NUMBER = r"\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*"
 _P_VECTOR_RE = re.compile(rf"^{_NUMBER}(,{_NUMBER})*$")  # a user's own p: "0.5,0,0,0,0,0.5"
@@ -116,7 +116,7 @@ class TrainConfig:
     adv_norm_scope: str = "agent"  # one std per agent | one for the team (keeps credit shares)
     value_norm: bool = False  # critic regresses λ-returns normalised by their running stats
     actor_warmup_iterations: int = 0  # first iterations fit only model and critic
-    fit_kernels: str = "xla"  # xla | pallas (actors' and critic's steps as 3 kernels each)
+    fit_kernels: str = "auto"  # auto | xla | pallas (actors' and critic's steps as 3 kernels each)
     # Models (f_s, f_r, Q)
     model_lr: float = 1e-3
     model_epochs: int = (
@@ -259,6 +259,18 @@ class TrainConfig:
         return dataclasses.replace(
             self, solver_iterations=its, num_minibatches=self.ppo_minibatches
         )
+
+    def on_backend(self, backend: str, device_count: int) -> TrainConfig:
+        """The config with `fit_kernels` as it runs where JAX's default backend is `backend`
+        with `device_count` devices visible: "auto" becomes pallas on a single GPU where the
+        PPO minibatches are a multiple of 16 transitions (the kernels' row blocks), xla
+        otherwise (several devices: GSPMD does not partition the kernels); xla and pallas
+        stay as they are."""
+        if self.fit_kernels != "auto":
+            return self
+        rows = self.steps_per_iteration // self.ppo_minibatches
+        pallas = backend == "gpu" and device_count == 1 and rows % 16 == 0
+        return dataclasses.replace(self, fit_kernels="pallas" if pallas else "xla")
 
     def env_options(self) -> dict[str, Any]:
         from mbca_jax.envs import task_spec
@@ -727,9 +739,11 @@ _HELP = {
     "actor_warmup_iterations": "iterations at the start that fit only the model and critic "
     "(the actors act but are not updated)",
     "fit_kernels": "how each optimizer step of the actors' PPO and the critic's regression "
-    "runs: xla (XLA's kernels, ~40-55 per step) or pallas (three Pallas kernels each, "
+    "runs: xla (XLA's kernels, ~40-55 per step), pallas (three Pallas kernels each, "
     "mbca_jax/fused_actor_step.py and fused_critic_step.py: the same arithmetic, 2.5 x faster "
-    "steps on an H100; one device only; on a CPU in Pallas' interpret mode, slow)",
+    "steps on an H100; one device only; on a CPU in Pallas' interpret mode, slow) or auto "
+    "(pallas where one GPU is visible and PPO minibatches are a multiple of 16 transitions, "
+    "else xla)",
     "model_lr": "dynamics/reward/Q model Adam learning rate (paper: 1e-3)",
     "model_epochs": "f_s/f_r fitting epochs per iteration (the Q critic takes the critic's "
     "--critic-epochs x --num-minibatches)",

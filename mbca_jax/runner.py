@@ -256,7 +256,9 @@ def _header(cfg: TrainConfig, env, out: str, num_devices: int) -> str:
         + f", {cfg.seeds} seed(s) x {cfg.num_envs} envs, {cfg.num_iterations} iterations"
         f" of {cfg.steps_per_iteration} steps -> {cfg.num_iterations * cfg.steps_per_iteration:,}"
         f" env steps per seed, PPO {cfg.ppo_minibatches} minibatches x {cfg.ppo_epochs} epochs"
-        f"; out={out}" + (f"; {num_devices} devices" if num_devices > 1 else "")
+        f"; out={out}"
+        + (f"; {num_devices} devices" if num_devices > 1 else "")
+        + ("; fit kernels: pallas" if cfg.fit_kernels == "pallas" else "")
     )
 
 
@@ -350,7 +352,8 @@ def run(
     """Trains `cfg`, writing OUT/config.json, metrics.jsonl, checkpoints/ and actors.msgpack
     (and OUT/tensorboard/ event files with `tensorboard`).
 
-    Returns a summary dict (out, env_steps, final record, status). With `resume`, continues
+    Returns a summary dict (out, final record, status, compile_s, and the config as it ran:
+    `fit_kernels="auto"` decided, `TrainConfig.on_backend`). With `resume`, continues
     from OUT's last checkpoint and rewrites metrics.jsonl from there (same numbers as an
     uninterrupted run). Progress goes to `log` (default: stdout, with a progress bar when
     stdout is a terminal, plain lines otherwise). `devices` > 1 shards the seeds and envs over
@@ -368,6 +371,7 @@ def run(
         except ConfigError as e:
             raise RunError(str(e)) from None
     num_devices = _num_devices(cfg, devices)
+    cfg = cfg.on_backend(jax.default_backend(), jax.device_count())  # what config.json records
     _prepare_out(cfg, out, resume)
     trainer = make_trainer(cfg, env)
     if num_devices > 1:
@@ -397,4 +401,4 @@ def run(
     if bar is not None:
         bar.close()
     save_actors(out, ts)
-    return {"out": out, "status": status, "final": rec, "compile_s": compile_s}
+    return {"out": out, "status": status, "final": rec, "compile_s": compile_s, "config": cfg}

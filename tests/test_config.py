@@ -76,6 +76,26 @@ def test_automatic_fields_are_resolved_in_saved_configs(tmp_path):
     assert TrainConfig(env="ant", solver_iterations=3).resolved().solver_iterations == 3
 
 
+def test_auto_fit_kernels_are_pallas_on_one_gpu_only():
+    """--fit-kernels auto (the default): the Pallas kernels where one GPU is visible and the
+    PPO minibatches fit their 16-row blocks; XLA's steps on a CPU, on several devices (GSPMD
+    does not partition the kernels) and for other minibatches; xla and pallas as given."""
+    cfg = TrainConfig(num_envs=64, rollout_length=16, num_minibatches=4)  # 256 rows each
+    assert cfg.fit_kernels == "auto"
+    assert cfg.on_backend("gpu", 1).fit_kernels == "pallas"
+    assert cfg.on_backend("gpu", 2).fit_kernels == "xla"
+    assert cfg.on_backend("cpu", 1).fit_kernels == "xla"
+    assert cfg.on_backend("tpu", 1).fit_kernels == "xla"
+    odd = dataclasses.replace(cfg, num_envs=63, model_minibatch_size=63)  # 4 minibatches of 252
+    odd.validate_fields()
+    assert odd.on_backend("gpu", 1).fit_kernels == "xla"
+    for given in ("xla", "pallas"):
+        fixed = dataclasses.replace(cfg, fit_kernels=given)
+        assert fixed.on_backend("gpu", 1) is fixed and fixed.on_backend("cpu", 8) is fixed
+    with pytest.raises(config.ConfigError, match="--fit-kernels"):
+        dataclasses.replace(cfg, fit_kernels="triton").validate_fields()
+
+
 def test_robot_checks_need_the_robot_and_fields_do_not():
     """A partition naming a joint the robot lacks passes the field checks and fails where the
     robot is built; a size-K beyond the agents fails against a given robot, not a new one."""
