@@ -1,6 +1,7 @@
 """The benchmark scripts: the throughput comparison (compare.py: ratios only within one run,
 records keyed by the trainer settings they were measured at), the collection and kernel
-profiles, cost growth and the semivalue kernels, and the CPU path of each end to end."""
+profiles, cost growth, the semivalue kernels, the fits' steps, physics fidelity and scaling,
+and the CPU path of each end to end."""
 
 import importlib
 import json
@@ -312,3 +313,37 @@ def test_fit_steps_cpu_path(tmp_path, monkeypatch):
         assert r["speedup"] == pytest.approx(r["xla_ms"] / r["pallas_ms"])
         assert r["kernels"]["xla"]["kernels_per_step"] > 0
         assert r["kernels"]["pallas"]["busy_ms"] > 0
+
+
+def test_physics_fidelity_cpu_path(tmp_path, monkeypatch):
+    """physics_fidelity.py, CI-sized (HalfCheetah, 10 control steps, the model's own solver
+    4 / 50): one record in which MJX follows MuJoCo C, one step from C's states and free-running
+    for 10 steps, as closely as in the recorded 200-step rows (|dq| 1.2e-5 and 7.7e-6 there;
+    the 1-iteration solver's are 0.15 and 0.09)."""
+    pf = importlib.import_module("physics_fidelity")
+    out = tmp_path / "pf.json"
+    argv = ["--steps", "10", "--settings", "4:50", "--envs", "halfcheetah", "--out", str(out)]
+    monkeypatch.setattr(sys, "argv", ["physics_fidelity.py", *argv])
+    pf.main()
+    (r,) = json.loads(out.read_text())
+    assert (r["env"], r["iterations"], r["ls_iterations"], r["steps"]) == ("halfcheetah", 4, 50, 10)
+    assert 0 <= r["one_step_qpos_err_median"] <= r["one_step_qpos_err_max"] < 1e-4
+    assert 0 <= r["free_run_qpos_err"]["10"] < 1e-3
+    assert abs(r["forward_velocity_mean_c"] - r["forward_velocity_mean_mjx"]) < 1e-2
+
+
+def test_scaling_cpu_path(tmp_path, monkeypatch):
+    """scaling.py, CI-sized, on the one CPU device (several devices: tests/test_parallel.py):
+    one weak-scaling record whose efficiency is 1 by definition and whose rate is its own
+    timing of the trainer's finite chunk."""
+    sc = importlib.import_module("scaling")
+    out = tmp_path / "sc.json"
+    argv = ["--devices", "1,2", "--credit", "shared", "--n-envs-per-device", "4",
+            "--rollout-length", "4", "--iterations", "1", "--model-minibatch-size", "8",
+            "--repeats", "1", "--out", str(out)]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", ["scaling.py", *argv])
+    sc.main()
+    (rec,) = json.loads(out.read_text())  # 2 devices are not visible here: skipped
+    assert (rec["devices"], rec["n_envs"], rec["scaling"]) == (1, 4, "weak")
+    assert rec["efficiency"] == 1.0 and rec["finite"]
+    assert rec["steps_per_sec"] == pytest.approx(16 / rec["seconds_per_iteration"])

@@ -229,7 +229,7 @@ def test_run_figure_record_as_names_the_study_its_runs_join(tmp_path, monkeypatc
         os.makedirs(out)
         with open(os.path.join(out, "metrics.jsonl"), "w") as f:
             f.write(json.dumps({"env_steps": 1024, "episode_return": float(cfg.seed)}) + "\n")
-        return {"status": "completed", "compile_s": 0.0}
+        return {"status": "completed", "compile_s": 0.0, "config": cfg.on_backend("cpu", 1)}
 
     monkeypatch.setattr(run_figure, "run", fake_run)
     path = str(tmp_path / "solver_ant.json")
@@ -245,6 +245,7 @@ def test_run_figure_record_as_names_the_study_its_runs_join(tmp_path, monkeypatc
     assert cards == {results["card"]} == {f"cpu: {hardware.cpu_model()}"}  # JAX on the CPU here
     assert [r["label"] for r in results["runs"]] == ["MAPPO 4/4", "MAPPO 4/4 base 2"]
     assert [r["config"]["solver_iterations"] for r in results["runs"]] == [4, 4]
+    assert [r["config"]["fit_kernels"] for r in results["runs"]] == ["xla", "xla"]  # as it ran
     assert [r["metrics"][0]["episode_return"] for r in results["runs"]] == [0.0, 2.0]
     monkeypatch.setattr(sys, "argv", base)
     with pytest.raises(SystemExit, match="--record-as overall-solver-proxy"):
