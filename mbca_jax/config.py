@@ -552,7 +552,7 @@ def _check_credit(c: TrainConfig) -> None:
             "--credit-chunk",
             f"num_envs * rollout_length = {batch} is not divisible by {c.credit_chunk}",
         )
-    if c.model_minibatch_size > batch:
+    if c.credit == "model" and c.model_minibatch_size > batch:  # MAPPO and Q fit no f_s, f_r
         raise ConfigError(
             "--model-minibatch-size",
             f"{c.model_minibatch_size} exceeds the batch of {batch} transitions per iteration",

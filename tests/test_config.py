@@ -96,6 +96,16 @@ def test_auto_fit_kernels_are_pallas_on_one_gpu_only():
         dataclasses.replace(cfg, fit_kernels="triton").validate_fields()
 
 
+def test_model_minibatches_are_checked_only_where_f_s_and_f_r_are_fit():
+    """MAPPO and Q-Shapley fit no f_s, f_r (Q takes the critic's minibatches), so a batch
+    smaller than --model-minibatch-size (default 64) is refused for MB credit alone."""
+    small = TrainConfig(num_envs=4, rollout_length=4, num_minibatches=1)  # 16 transitions
+    for credit in ("shared", "q"):
+        dataclasses.replace(small, credit=credit).validate_fields()
+    with pytest.raises(ConfigError, match="--model-minibatch-size: 64 exceeds the batch of 16"):
+        dataclasses.replace(small, credit="model").validate_fields()
+
+
 def test_robot_checks_need_the_robot_and_fields_do_not():
     """A partition naming a joint the robot lacks passes the field checks and fails where the
     robot is built; a size-K beyond the agents fails against a given robot, not a new one."""
