@@ -32,6 +32,7 @@ CREDIT_GRANDS = ("model", "observed")
 CREDIT_BOOTSTRAPS = ("value", "none")
 ADV_NORM_SCOPES = ("agent", "team")
 FIT_KERNELS = ("auto", "xla", "pallas")  # how the actors' and critic's optimizer steps run
+PALLAS_ROWS = 16  # the Pallas fit kernels' PPO minibatches: a multiple of this many transitions
 _SEMIVALUE_RE = re.compile(r"^(shapley|banzhaf|loo|size-(\d+))$")
 _NUMBER = r"\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*"
 _P_VECTOR_RE = re.compile(rf"^{_NUMBER}(,{_NUMBER})*$")  # a user's own p: "0.5,0,0,0,0,0.5"
@@ -175,6 +176,11 @@ class TrainConfig:
         b = self.steps_per_iteration
         return _largest_divisor_at_most(b, min(32, max(4, b // 64)))
 
+    @property
+    def ppo_minibatch_size(self) -> int:
+        """Transitions per PPO (and critic) minibatch."""
+        return self.steps_per_iteration // self.ppo_minibatches
+
     def coalition_values_per_state(self, n_agents: int) -> int:
         """Coalitions valued per state by the credit pass: 2^n exact, 2·n·M sampled, 0 shared."""
         if self.credit == "shared":
@@ -231,7 +237,7 @@ class TrainConfig:
                 "1.13x faster than 2048; at 16384 envs, 32768 ran MB-Shapley at 0.74x raw "
                 "stepping on an H200, 2048 at 0.57x on an H100)"
             )
-        ppo_mb = self.steps_per_iteration // self.ppo_minibatches
+        ppo_mb = self.ppo_minibatch_size
         good = _largest_divisor_at_most(
             self.steps_per_iteration, max(32, self.steps_per_iteration // 2048)
         )
@@ -268,8 +274,8 @@ class TrainConfig:
         stay as they are."""
         if self.fit_kernels != "auto":
             return self
-        rows = self.steps_per_iteration // self.ppo_minibatches
-        pallas = backend == "gpu" and device_count == 1 and rows % 16 == 0
+        fits = self.ppo_minibatch_size % PALLAS_ROWS == 0
+        pallas = backend == "gpu" and device_count == 1 and fits
         return dataclasses.replace(self, fit_kernels="pallas" if pallas else "xla")
 
     def env_options(self) -> dict[str, Any]:
@@ -460,11 +466,11 @@ def _check_ppo(c: TrainConfig) -> None:
         )
     _hidden_sizes({"--actor-hidden": c.actor_hidden, "--critic-hidden": c.critic_hidden})
     _one_of("--fit-kernels", c.fit_kernels, FIT_KERNELS)
-    if c.fit_kernels == "pallas" and (batch // c.ppo_minibatches) % 16:
+    if c.fit_kernels == "pallas" and c.ppo_minibatch_size % PALLAS_ROWS:
         raise ConfigError(
             "--fit-kernels",
-            f"pallas needs PPO minibatches of a multiple of 16 transitions, got "
-            f"{batch // c.ppo_minibatches} ({batch} / {c.ppo_minibatches} minibatches)",
+            f"pallas needs PPO minibatches of a multiple of {PALLAS_ROWS} transitions, got "
+            f"{c.ppo_minibatch_size} ({batch} / {c.ppo_minibatches} minibatches)",
         )
 
 
