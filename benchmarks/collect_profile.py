@@ -43,32 +43,24 @@ def stage_fns(tr: Trainer, ts: TrainState) -> dict[str, Callable]:
     mask = jnp.asarray(env.action_mask, jnp.float32)
     length = cfg.rollout_length
 
-    def policy_action(state, eps):
+    def policy_action(state, k):
         obs = rollout.observe(ts.obs_stats, state.obs, cfg.obs_norm)
         mean = nets.actor_apply(ts.actor, obs)
-        return mean, mean + jnp.exp(log_std) * eps
+        return mean, mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape)
 
     def raw_body(state, k):
         shape = (state.reward.shape[0], env.n_agents, env.act_dim)
         return v_step(state, jax.random.uniform(k, shape, minval=-1.0, maxval=1.0)), None
 
-    def policy_body(state, eps):
-        return v_step(state, policy_action(state, eps)[1]), None
+    def policy_body(state, k):
+        return v_step(state, policy_action(state, k)[1]), None
 
-    def logp_body(state, eps):
-        mean, action = policy_action(state, eps)
+    def logp_body(state, k):
+        mean, action = policy_action(state, k)
         return v_step(state, action), ppo.gaussian_log_prob(mean, log_std, action, mask)
 
     def scanned(body):
         return lambda state, key: jax.lax.scan(body, state, jax.random.split(key, length))
-
-    def sampled(body):  # the Gaussian noise of every step drawn first, as `rollout.collect` does
-        def run(state, key):
-            shape = (state.reward.shape[0], env.n_agents, env.act_dim)
-            noise = jax.vmap(lambda k: jax.random.normal(k, shape))(jax.random.split(key, length))
-            return jax.lax.scan(body, state, noise)
-
-        return run
 
     def collect(state, key):
         return rollout.collect(
@@ -76,12 +68,8 @@ def stage_fns(tr: Trainer, ts: TrainState) -> dict[str, Callable]:
             length=length, obs_norm=cfg.obs_norm, fixed_std=cfg.fixed_std,
         )  # fmt: skip
 
-    return {
-        "raw": scanned(raw_body),
-        "policy": sampled(policy_body),
-        "log-prob": sampled(logp_body),
-        "collect": collect,
-    }
+    bodies = {"raw": raw_body, "policy": policy_body, "log-prob": logp_body}
+    return {**{k: scanned(b) for k, b in bodies.items()}, "collect": collect}
 
 
 def profile(cfg: TrainConfig, repeats: int, rounds: int) -> dict[str, float]:

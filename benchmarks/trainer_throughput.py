@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import re
 import time
 from typing import Any
 
@@ -73,35 +72,14 @@ def base_config(
     )
 
 
-OPTIONS = ("pallas", "overlap", "parts")  # a method name's "+" suffixes, in any order
-
-
-def method_options(method: str) -> dict[str, object]:
-    """The trainer options a method name's suffixes set, each one's default where absent:
-    "+pallas" `fit_kernels` pallas (else xla), "+overlap" `critic_overlap` on (else off),
-    "+partsP" `collect_parts` P (else 1); ValueError for another suffix."""
-    opts: dict[str, object] = {"fit_kernels": "xla", "critic_overlap": "off", "collect_parts": 1}
-    for opt in method.split("+")[1:]:
-        if opt == "pallas":
-            opts["fit_kernels"] = "pallas"
-        elif opt == "overlap":
-            opts["critic_overlap"] = "on"
-        elif re.fullmatch(r"parts[1-9]\d*", opt):
-            opts["collect_parts"] = int(opt.removeprefix("parts"))
-        else:
-            raise ValueError(
-                f"method {method!r}: expected shared, model-M or q-M (M coalitions per agent, "
-                "0 = exact), optionally with suffixes +pallas, +overlap, +partsP"
-            )
-    return opts
+PALLAS = "+pallas"  # a method name's suffix: --fit-kernels pallas
 
 
 def parse_method(method: str) -> tuple[str, int]:
     """(credit, samples) of a method name: "shared" -> ("shared", 1), "model-M" / "q-M" ->
-    (credit, M) with M >= 0 (0: exact), each optionally with `method_options`' suffixes;
-    ValueError naming the accepted forms otherwise."""
-    method_options(method)
-    method = method.split("+")[0]
+    (credit, M) with M >= 0 (0: exact), each optionally with the suffix "+pallas"
+    (`--fit-kernels pallas`); ValueError naming the accepted forms otherwise."""
+    method = method.removesuffix(PALLAS)
     if method == "shared":
         return "shared", 1
     credit, _, m = method.partition("-")
@@ -109,7 +87,7 @@ def parse_method(method: str) -> tuple[str, int]:
         return credit, int(m)
     raise ValueError(
         f"method {method!r}: expected shared, model-M or q-M (M coalitions per agent, 0 = exact),"
-        " optionally with suffixes +pallas, +overlap, +partsP"
+        f" optionally ending in {PALLAS}"
     )
 
 
@@ -124,11 +102,10 @@ def check_methods(ap: argparse.ArgumentParser, methods: str) -> None:
 
 
 def method_config(base: TrainConfig, method: str) -> TrainConfig:
-    """`base` with the credit method `method` ("shared", "model-M", "q-M") and the trainer
-    options of its suffixes (`method_options`: the actors' and critic's steps as Pallas
-    kernels, the critic's fit beside collection, collection in parts on their own streams)."""
+    """`base` with the credit method `method` ("shared", "model-M", "q-M", each with an optional
+    "+pallas": the actors' and critic's steps as Pallas kernels)."""
     credit, samples = parse_method(method)
-    base = dataclasses.replace(base, **method_options(method))
+    base = dataclasses.replace(base, fit_kernels="pallas" if method.endswith(PALLAS) else "xla")
     if credit == "shared":
         return dataclasses.replace(base, credit="shared")
     return dataclasses.replace(base, credit=credit, samples=samples)

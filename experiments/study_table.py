@@ -46,9 +46,8 @@ from mbca_jax.envs import solver_defaults  # noqa: E402
 CREDIT_FIELDS = frozenset(FIELD_GROUPS["credit"]) | {"adv_norm_scope"}
 # Not settings of the learning problem: the base seed, logging, checkpoints, the step cap
 # (runs stop at their rollout multiple), the seed count, and how the fits' optimizer steps are
-# compiled and scheduled (`fit_kernels`: the same arithmetic in another summation order;
-# `critic_overlap`, `collect_parts`: the same computations in another order of the program; a
-# record made before a field existed reads as its default).
+# compiled (`fit_kernels`: the same arithmetic in another summation order; a record made
+# before the field existed reads as its default).
 IGNORED_FIELDS = frozenset(
     {
         "seed",
@@ -58,8 +57,6 @@ IGNORED_FIELDS = frozenset(
         "keep_checkpoints",
         "iterations_per_chunk",
         "fit_kernels",
-        "critic_overlap",
-        "collect_parts",
     }
 )
 

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import optax
 
 from mbca_jax import credit as credit_lib
-from mbca_jax import credit_modes, fused_actor_step, fused_critic_step, ppo, rollout, streams
+from mbca_jax import credit_modes, fused_actor_step, fused_critic_step, ppo, rollout
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
 from mbca_jax.config import TrainConfig
@@ -157,7 +157,6 @@ def collect(setup: Setup, ts: TrainState, key: Array) -> tuple[tuple[EnvState, A
     return rollout.collect(
         setup.env, ts.actor, ts.obs_stats, ts.env, ts.full_episode, key,
         length=cfg.rollout_length, obs_norm=cfg.obs_norm, fixed_std=cfg.fixed_std,
-        parts=cfg.collect_parts,
     )  # fmt: skip
 
 
@@ -314,45 +313,35 @@ def _critic_loss(setup: Setup, ts: TrainState, critic: Any, mb: dict) -> tuple[A
     return loss, {"critic_loss": loss}
 
 
-def _critic_epochs(
-    setup: Setup, ts: TrainState, key: Array, s: Array, ret: Array
-) -> tuple[tuple[Any, Any], dict]:
-    """The critic's regression on λ-returns `ret` (B,) of states `s` (B, S): its new params and
-    optimizer state, and the fit's info."""
+def update_critic(setup: Setup, ts: TrainState, key: Array, d: Derived) -> tuple[TrainState, dict]:
+    """Critic regression on λ-returns (Alg. 1 lines 17-18)."""
     cfg = setup.cfg
     if cfg.fit_kernels == "pallas":  # the same loss on the critic's own inputs and units
+        s = _critic_input(cfg, ts, d.s)
+        ret = d.ret
         if cfg.value_norm:
             ret = (ret - ts.return_stats.mean) / norm.std(ts.return_stats)
-        return fused_critic_step.critic_epochs(
-            key, _critic_input(cfg, ts, s), ret, ts.critic, ts.critic_opt,
-            num_epochs=cfg.critic_epochs, num_minibatches=cfg.ppo_minibatches,
-            lr=cfg.critic_lr, max_grad_norm=cfg.max_grad_norm,
+        (critic, critic_opt), info = fused_critic_step.critic_epochs(
+            key, s, ret, ts.critic, ts.critic_opt, num_epochs=cfg.critic_epochs,
+            num_minibatches=cfg.ppo_minibatches, lr=cfg.critic_lr,
+            max_grad_norm=cfg.max_grad_norm,
         )  # fmt: skip
+        return ts.replace(critic=critic, critic_opt=critic_opt), info
     update = functools.partial(_fit, setup.critic_tx, functools.partial(_critic_loss, setup, ts))
-    return ppo.minibatch_epochs(
+    (critic, critic_opt), info = ppo.minibatch_epochs(
         key,
-        {"s": s, "ret": ret},
+        {"s": d.s, "ret": d.ret},
         cfg.critic_epochs,
         cfg.ppo_minibatches,
         update,
         (ts.critic, ts.critic_opt),
     )
-
-
-def update_critic(setup: Setup, ts: TrainState, key: Array, d: Derived) -> tuple[TrainState, dict]:
-    """Critic regression on λ-returns (Alg. 1 lines 17-18)."""
-    (critic, critic_opt), info = _critic_epochs(setup, ts, key, d.s, d.ret)
     return ts.replace(critic=critic, critic_opt=critic_opt), info
 
 
 # -- one iteration -----------------------------------------------------------------------------
-def _critic_metrics(critic: Any, info: dict) -> dict:
-    """The critic fit's metrics: its info and a finiteness flag."""
-    return {**info, "finite_critic": _finite((critic, info))}
-
-
-def _metrics(setup, ts, batch, adv, credit_abs, model_info, actor_info) -> dict:
-    """One iteration's metrics (scalars) but the critic's, with a finiteness flag per phase."""
+def _metrics(setup, ts, batch, adv, credit_abs, model_info, actor_info, critic_info) -> dict:
+    """One iteration's metrics (scalars), with a finiteness flag per phase."""
     env, act_mask = setup.env, setup.act_mask
     done = (batch.done & batch.full_episode).astype(jnp.float32)
     a_real = jnp.abs(jnp.clip(batch.action, -1.0, 1.0)) * act_mask
@@ -373,29 +362,14 @@ def _metrics(setup, ts, batch, adv, credit_abs, model_info, actor_info) -> dict:
         "credit_abs_mean": credit_abs,
         "policy_std": jnp.mean(jnp.exp(ts.actor.log_std)),
         **{k: model_info.get(k, nan) for k in ("model_loss_state", "model_loss_reward", "q_loss")},
+        **critic_info,
         **actor_info,
         "finite_collect": _finite((batch.reward, batch.state)),
         "finite_model fit": _finite((ts.model, model_info)),
         "finite_credit": _finite(adv),
         "finite_actor": _finite((ts.actor, actor_info)),
+        "finite_critic": _finite((ts.critic, critic_info)),
     }
-
-
-def _learn(
-    setup: Setup, ts: TrainState, batch: Batch, keys: tuple[Array, ...]
-) -> tuple[TrainState, Derived, dict]:
-    """Alg. 1 lines 4-16 on a collected batch: prepare, model fit, credit, the actors' PPO;
-    the state, the batch's derived data and the metrics but the critic's."""
-    k_model, k_credit, k_ppo = keys
-    ts, d = prepare(setup, ts, batch)
-    ts, model_info = fit_model(setup, ts, k_model, d)
-    adv, credit_abs = credit(setup, ts, k_credit, d)
-    ts, actor_info = update_actors(setup, ts, k_ppo, batch, adv)
-    ts = ts.replace(
-        obs_stats=norm.update_stats(ts.obs_stats, _flat(batch.raw_obs), axes=(0,)),
-        iteration=ts.iteration + 1,
-    )
-    return ts, d, _metrics(setup, ts, batch, adv, credit_abs, model_info, actor_info)
 
 
 def iteration(setup: Setup, ts: TrainState) -> tuple[TrainState, dict]:
@@ -403,73 +377,23 @@ def iteration(setup: Setup, ts: TrainState) -> tuple[TrainState, dict]:
     key, k_collect, k_model, k_credit, k_ppo, k_critic = jax.random.split(ts.key, 6)
     (env_state, full_episode), batch = collect(setup, ts, k_collect)
     ts = ts.replace(env=env_state, full_episode=full_episode, key=key)
-    ts, d, metrics = _learn(setup, ts, batch, (k_model, k_credit, k_ppo))
+    ts, d = prepare(setup, ts, batch)
+    ts, model_info = fit_model(setup, ts, k_model, d)
+    adv, credit_abs = credit(setup, ts, k_credit, d)
+    ts, actor_info = update_actors(setup, ts, k_ppo, batch, adv)
     ts, critic_info = update_critic(setup, ts, k_critic, d)
-    return ts, {**metrics, **_critic_metrics(ts.critic, critic_info)}
-
-
-class PendingCritic(NamedTuple):
-    """An iteration's critic fit, left to the next iteration (`critic_overlap`)."""
-
-    key: Array
-    s: Array  # (B, S) the batch's states
-    ret: Array  # (B,) their λ-returns
-    valid: Array  # () bool: False before a chunk's first iteration
-
-
-def _overlapped_iteration(
-    setup: Setup, ts: TrainState, pending: PendingCritic
-) -> tuple[tuple[TrainState, PendingCritic], tuple[dict, dict]]:
-    """`iteration` with the previous iteration's critic fit beside this one's collection, on a
-    GPU stream of its own (`streams.beside`): collect reads the actors and the envs, the fit the
-    critic and the normalisers, so neither waits for the other, and prepare, the first to read
-    the critic, sees the fitted one as in `iteration`. This iteration's fit is left pending."""
-    key, k_collect, k_model, k_credit, k_ppo, k_critic = jax.random.split(ts.key, 6)
-    fit = streams.beside(
-        lambda ts, p: _critic_epochs(setup, ts, p.key, p.s, p.ret),
-        stream=setup.cfg.collect_parts + 1,  # collection's groups take streams 1..parts
-    )
-    (critic, critic_opt), critic_info = fit(ts, pending)
-    (env_state, full_episode), batch = collect(setup, ts, k_collect)
-    keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(pending.valid, a, b), new, old)
     ts = ts.replace(
-        env=env_state,
-        full_episode=full_episode,
-        key=key,
-        critic=keep(critic, ts.critic),
-        critic_opt=keep(critic_opt, ts.critic_opt),
+        obs_stats=norm.update_stats(ts.obs_stats, _flat(batch.raw_obs), axes=(0,)),
+        iteration=ts.iteration + 1,
     )
-    ts, d, metrics = _learn(setup, ts, batch, (k_model, k_credit, k_ppo))
-    pending = PendingCritic(k_critic, d.s, d.ret, jnp.bool_(True))
-    return (ts, pending), (metrics, _critic_metrics(critic, critic_info))
+    metrics = _metrics(setup, ts, batch, adv, credit_abs, model_info, actor_info, critic_info)
+    return ts, metrics
 
 
 def chunk(setup: Setup, ts: TrainState) -> tuple[TrainState, dict]:
-    """`iterations_per_chunk` iterations of one seed in one lax.scan. With `critic_overlap`
-    "on", each iteration's critic fit runs beside the next one's collection
-    (`_overlapped_iteration`) and the last one's after the scan: the same state and metrics
-    as `iteration`'s, the first iteration computing one fit it discards."""
-    cfg = setup.cfg
-    if cfg.critic_overlap != "on":
-        step = lambda c, _: iteration(setup, c)
-        return jax.lax.scan(step, ts, None, length=cfg.iterations_per_chunk)
-    b = cfg.steps_per_iteration
-    none = PendingCritic(
-        key=jnp.zeros_like(ts.key),
-        s=jnp.zeros((b, setup.env.state_dim), jnp.float32),
-        ret=jnp.zeros((b,), jnp.float32),
-        valid=jnp.bool_(False),
-    )
-    step = lambda c, _: _overlapped_iteration(setup, *c)
-    (ts, pending), (metrics, critic_seq) = jax.lax.scan(
-        step, (ts, none), None, length=cfg.iterations_per_chunk
-    )
-    (critic, critic_opt), info = _critic_epochs(setup, ts, pending.key, pending.s, pending.ret)
-    ts = ts.replace(critic=critic, critic_opt=critic_opt)
-    # Iteration i's critic metrics came out of iteration i + 1 (the first one's were discarded).
-    last = _critic_metrics(critic, info)
-    critic_seq = jax.tree.map(lambda seq, x: jnp.concatenate([seq[1:], x[None]]), critic_seq, last)
-    return ts, {**metrics, **critic_seq}
+    """`iterations_per_chunk` iterations of one seed in one lax.scan."""
+    step = lambda c, _: iteration(setup, c)
+    return jax.lax.scan(step, ts, None, length=setup.cfg.iterations_per_chunk)
 
 
 # -- bound to one configuration ----------------------------------------------------------------

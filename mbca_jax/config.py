@@ -33,7 +33,6 @@ CREDIT_BOOTSTRAPS = ("value", "none")
 ADV_NORM_SCOPES = ("agent", "team")
 FIT_KERNELS = ("auto", "xla", "pallas")  # how the actors' and critic's optimizer steps run
 PALLAS_ROWS = 16  # the Pallas fit kernels' PPO minibatches: a multiple of this many transitions
-CRITIC_OVERLAPS = ("auto", "off", "on")  # the critic's fit beside the next collection or not
 _SEMIVALUE_RE = re.compile(r"^(shapley|banzhaf|loo|size-(\d+))$")
 _NUMBER = r"\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*"
 _P_VECTOR_RE = re.compile(rf"^{_NUMBER}(,{_NUMBER})*$")  # a user's own p: "0.5,0,0,0,0,0.5"
@@ -119,8 +118,6 @@ class TrainConfig:
     value_norm: bool = False  # critic regresses λ-returns normalised by their running stats
     actor_warmup_iterations: int = 0  # first iterations fit only model and critic
     fit_kernels: str = "auto"  # auto | xla | pallas (actors' and critic's steps as 3 kernels each)
-    critic_overlap: str = "auto"  # auto | off | on (critic fit beside the next collection)
-    collect_parts: int = 1  # envs stepped in this many groups, each on its own GPU stream
     # Models (f_s, f_r, Q)
     model_lr: float = 1e-3
     model_epochs: int = (
@@ -270,21 +267,16 @@ class TrainConfig:
         )
 
     def on_backend(self, backend: str, device_count: int) -> TrainConfig:
-        """The config with its machine-dependent fields as they run where JAX's default
-        backend is `backend` with `device_count` devices visible; other values stay as they
-        are. `fit_kernels` "auto" becomes pallas on a single GPU where the PPO minibatches are
-        a multiple of 16 transitions (the kernels' row blocks), xla otherwise (several
-        devices: GSPMD does not partition the kernels); `critic_overlap` "auto" becomes on on
-        a single GPU (a second stream is what it is for), off otherwise."""
-        one_gpu = backend == "gpu" and device_count == 1
-        kernels, overlap = self.fit_kernels, self.critic_overlap
-        if kernels == "auto":
-            kernels = "pallas" if one_gpu and self.ppo_minibatch_size % PALLAS_ROWS == 0 else "xla"
-        if overlap == "auto":
-            overlap = "on" if one_gpu else "off"
-        if (kernels, overlap) == (self.fit_kernels, self.critic_overlap):
+        """The config with `fit_kernels` as it runs where JAX's default backend is `backend`
+        with `device_count` devices visible: "auto" becomes pallas on a single GPU where the
+        PPO minibatches are a multiple of 16 transitions (the kernels' row blocks), xla
+        otherwise (several devices: GSPMD does not partition the kernels); xla and pallas
+        stay as they are."""
+        if self.fit_kernels != "auto":
             return self
-        return dataclasses.replace(self, fit_kernels=kernels, critic_overlap=overlap)
+        fits = self.ppo_minibatch_size % PALLAS_ROWS == 0
+        pallas = backend == "gpu" and device_count == 1 and fits
+        return dataclasses.replace(self, fit_kernels="pallas" if pallas else "xla")
 
     def env_options(self) -> dict[str, Any]:
         from mbca_jax.envs import task_spec
@@ -378,11 +370,11 @@ FIELD_GROUPS: dict[str, tuple[str, ...]] = {
         "gamma", "gae_lambda", "clip_eps", "ppo_epochs", "num_minibatches", "entropy_coef",
         "actor_lr", "critic_lr", "critic_epochs", "max_grad_norm", "init_log_std", "fixed_std",
         "obs_norm", "adv_norm", "adv_norm_scope", "value_norm", "actor_warmup_iterations",
-        "fit_kernels", "critic_overlap", "actor_hidden", "critic_hidden",
+        "fit_kernels", "actor_hidden", "critic_hidden",
     ),
     "run": (
-        "seeds", "seed", "num_envs", "collect_parts", "rollout_length", "total_steps",
-        "iterations_per_chunk", "out", "checkpoint_every", "keep_checkpoints",
+        "seeds", "seed", "num_envs", "rollout_length", "total_steps", "iterations_per_chunk",
+        "out", "checkpoint_every", "keep_checkpoints",
     ),
 }  # fmt: skip
 
@@ -474,12 +466,6 @@ def _check_ppo(c: TrainConfig) -> None:
         )
     _hidden_sizes({"--actor-hidden": c.actor_hidden, "--critic-hidden": c.critic_hidden})
     _one_of("--fit-kernels", c.fit_kernels, FIT_KERNELS)
-    _one_of("--critic-overlap", c.critic_overlap, CRITIC_OVERLAPS)
-    if c.collect_parts < 1 or c.num_envs % c.collect_parts:
-        raise ConfigError(
-            "--collect-parts",
-            f"must be >= 1 and divide --num-envs {c.num_envs}, got {c.collect_parts}",
-        )
     if c.fit_kernels == "pallas" and c.ppo_minibatch_size % PALLAS_ROWS:
         raise ConfigError(
             "--fit-kernels",
@@ -764,14 +750,6 @@ _HELP = {
     "steps on an H100; one device only; on a CPU in Pallas' interpret mode, slow) or auto "
     "(pallas where one GPU is visible and PPO minibatches are a multiple of 16 transitions, "
     "else xla)",
-    "critic_overlap": "on: each iteration's critic fit runs during the next iteration's "
-    "collection, on a second GPU stream (mbca_jax/streams.py): the same arithmetic and "
-    "results, the fit's time hidden beside the physics' small kernels (off a GPU, the same "
-    "computation one after the other); off: after the actors' update, as in the paper's "
-    "Algorithm 1; auto: on where one GPU is visible, else off",
-    "collect_parts": "collection steps the envs in this many equal groups, each on a GPU "
-    "stream of its own (mbca_jax/streams.py), so their small physics kernels run side by side; "
-    "the same batch for every value (off a GPU, the groups one after the other)",
     "model_lr": "dynamics/reward/Q model Adam learning rate (paper: 1e-3)",
     "model_epochs": "f_s/f_r fitting epochs per iteration (the Q critic takes the critic's "
     "--critic-epochs x --num-minibatches)",

@@ -12,7 +12,6 @@ all act through `observe` and `networks.actor_apply` here.
 
 from __future__ import annotations
 
-import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -21,7 +20,7 @@ import numpy as np
 
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
-from mbca_jax import ppo, streams
+from mbca_jax import ppo
 from mbca_jax.envs import EnvState, MultiAgentEnv
 
 Array = jax.Array
@@ -80,30 +79,19 @@ def collect(
     length: int,
     obs_norm: bool,
     fixed_std: bool,
-    parts: int = 1,
 ) -> tuple[tuple[EnvState, Array], Batch]:
     """`length` steps of the batched envs `env_state` (E,) with actions sampled from the
     Gaussian policies (paper Alg. 1 line 4). `full_episode` (E,) marks envs whose current
-    episode began at a reset. Returns the final (env state, full_episode) and the Batch.
-
-    With `parts` P > 1 the envs are stepped in P groups of E / P, group i as an async
-    computation on GPU stream i + 1 (`streams.beside`): the envs are independent, so the
-    groups' small kernels run side by side. The sampling noise is drawn for all E envs at
-    once either way, so the Batch is the same for every P."""
+    episode began at a reset. Returns the final (env state, full_episode) and the Batch."""
     act_mask = jnp.asarray(env.action_mask, jnp.float32)
     v_step = jax.vmap(env.step)
     log_std = nets.actor_log_std(actor, fixed_std)
-    num_envs = full_episode.shape[0]
-    if parts < 1 or num_envs % parts:
-        raise ValueError(f"parts must be >= 1 and divide the {num_envs} envs, got {parts}")
-    a_shape = (num_envs, env.n_agents, env.act_dim)
-    noise = jax.vmap(lambda k: jax.random.normal(k, a_shape))(jax.random.split(key, length))
 
-    def step(carry: tuple[EnvState, Array], eps: Array):
+    def step(carry: tuple[EnvState, Array], k: Array):
         state, full = carry
         obs = observe(obs_stats, state.obs, obs_norm)
         mean = nets.actor_apply(actor, obs)
-        action = mean + jnp.exp(log_std) * eps
+        action = mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape)
         logp = ppo.gaussian_log_prob(mean, log_std, action, act_mask)
         new = v_step(state, action)
         tr = Batch(
@@ -123,22 +111,7 @@ def collect(
         )
         return (new, full | new.done), tr
 
-    run = lambda env_state, full, eps: jax.lax.scan(step, (env_state, full), eps)
-    if parts == 1:
-        return run(env_state, full_episode, noise)
-    m = num_envs // parts
-    group = lambda i, x: x[i * m : (i + 1) * m]
-    outs = [
-        streams.beside(run, i + 1)(
-            jax.tree.map(functools.partial(group, i), env_state),
-            group(i, full_episode),
-            noise[:, i * m : (i + 1) * m],
-        )
-        for i in range(parts)
-    ]
-    carry = jax.tree.map(lambda *xs: jnp.concatenate(xs), *[o[0] for o in outs])
-    batch = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1), *[o[1] for o in outs])
-    return carry, batch
+    return jax.lax.scan(step, (env_state, full_episode), jax.random.split(key, length))
 
 
 def rollout(cfg: Any, env: MultiAgentEnv, actor, obs_stats, steps: int, key: Array) -> Rollout:

@@ -259,7 +259,6 @@ def _header(cfg: TrainConfig, env, out: str, num_devices: int) -> str:
         f"; out={out}"
         + (f"; {num_devices} devices" if num_devices > 1 else "")
         + ("; fit kernels: pallas" if cfg.fit_kernels == "pallas" else "")
-        + ("; critic fit beside collection" if cfg.critic_overlap == "on" else "")
     )
 
 

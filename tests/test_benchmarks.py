@@ -105,14 +105,7 @@ def test_a_bad_method_name_is_refused_before_anything_runs(capsys):
     base = compare.tt.base_config("ant", 64)
     assert compare.tt.method_config(base, "model-1+pallas").fit_kernels == "pallas"
     assert compare.tt.method_config(base, "model-1").fit_kernels == "xla"
-    both = compare.tt.method_config(base, "shared+pallas+overlap")
-    assert (both.credit, both.fit_kernels, both.critic_overlap) == ("shared", "pallas", "on")
-    assert compare.tt.method_config(base, "model-1+overlap").fit_kernels == "xla"
-    assert compare.tt.method_config(base, "model-1+pallas").critic_overlap == "off"
-    four = compare.tt.method_config(base, "model-1+parts4+pallas")
-    assert (four.collect_parts, four.fit_kernels, four.samples) == (4, "pallas", 1)
-    assert compare.tt.method_config(base, "model-1").collect_parts == 1
-    for bad in ("model", "model-x", "mappo", "q-1-2", "model-1+triton", "model-1+parts0"):
+    for bad in ("model", "model-x", "mappo", "q-1-2", "model-1+triton"):
         with pytest.raises(ValueError, match="expected shared, model-M or q-M"):
             compare.tt.parse_method(bad)
     with pytest.raises(SystemExit):

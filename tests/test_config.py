@@ -90,26 +90,10 @@ def test_auto_fit_kernels_are_pallas_on_one_gpu_only():
     odd.validate_fields()
     assert odd.on_backend("gpu", 1).fit_kernels == "xla"
     for given in ("xla", "pallas"):
-        fixed = dataclasses.replace(cfg, fit_kernels=given, critic_overlap="off")
+        fixed = dataclasses.replace(cfg, fit_kernels=given)
         assert fixed.on_backend("gpu", 1) is fixed and fixed.on_backend("cpu", 8) is fixed
     with pytest.raises(config.ConfigError, match="--fit-kernels"):
         dataclasses.replace(cfg, fit_kernels="triton").validate_fields()
-
-
-def test_auto_critic_overlap_is_on_on_one_gpu_only():
-    """--critic-overlap auto (the default): the critic's fit beside the next collection where
-    one GPU is visible (a second stream to run it on), off on a CPU or several devices; on and
-    off as given; anything else is refused."""
-    cfg = TrainConfig()
-    assert cfg.critic_overlap == "auto"
-    assert cfg.on_backend("gpu", 1).critic_overlap == "on"
-    assert cfg.on_backend("gpu", 4).critic_overlap == "off"
-    assert cfg.on_backend("cpu", 1).critic_overlap == "off"
-    for given in ("on", "off"):
-        fixed = dataclasses.replace(cfg, fit_kernels="xla", critic_overlap=given)
-        assert fixed.on_backend("gpu", 1) is fixed and fixed.on_backend("cpu", 2) is fixed
-    with pytest.raises(config.ConfigError, match="--critic-overlap"):
-        dataclasses.replace(cfg, critic_overlap="yes").validate_fields()
 
 
 def test_model_minibatches_are_checked_only_where_f_s_and_f_r_are_fit():

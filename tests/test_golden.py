@@ -63,16 +63,6 @@ def test_pallas_fit_kernels_keep_the_recorded_outputs():
     _assert_matches(outputs(cfg), _reference("model"), "model, pallas fit kernels")
 
 
-def test_streams_keep_the_recorded_outputs():
-    """--critic-overlap on (each iteration's critic fit during the next one's collection, the
-    last after the chunk's scan; its metrics moved back to their iteration) with
-    --collect-parts 2 (the envs stepped in two groups, the sampling noise drawn for all): the
-    recorded outputs of the paper's order in one scan, to the same tolerances (on a CPU the
-    streams are ignored; the program's order and data flow are what is tested)."""
-    cfg = dataclasses.replace(case_config("model"), critic_overlap="on", collect_parts=2)
-    _assert_matches(outputs(cfg), _reference("model"), "model, critic overlap, 2 parts")
-
-
 def _assert_matches(got: dict, ref: dict, label: str) -> None:
     assert len(got["records"]) == len(ref["records"])
     for i, (g, r) in enumerate(zip(got["records"], ref["records"], strict=True)):

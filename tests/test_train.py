@@ -188,10 +188,9 @@ def test_run_writes_config_metrics_checkpoints_and_actors(full_run):
     assert result["status"] == "completed"
     with open(os.path.join(out, "config.json")) as f:
         saved = TrainConfig.from_json(json.load(f))
-    # --fit-kernels and --critic-overlap auto (the defaults) are saved as what ran on a CPU
-    assert RUN_CFG.fit_kernels == RUN_CFG.critic_overlap == "auto"
-    ran = dataclasses.replace(RUN_CFG, fit_kernels="xla", critic_overlap="off")
-    assert saved == ran == result["config"]
+    # --fit-kernels auto (the default) is saved as what ran: XLA's steps on a CPU
+    assert RUN_CFG.fit_kernels == "auto"
+    assert saved == dataclasses.replace(RUN_CFG, fit_kernels="xla") == result["config"]
     recs = _records(out)
     assert [r["iteration"] for r in recs] == [2, 4]
     assert [r["env_steps"] for r in recs] == [64, 128]
