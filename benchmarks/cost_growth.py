@@ -8,10 +8,22 @@ all 2^n coalitions), with `shared` (MAPPO, no credit) as the floor. Writes JSON 
         --reuse benchmarks/results/trainer_throughput_cpu.json                         # CPU
 
 Coalition values per state: 2·n·M sampled, 2^n exact (Ant 2x4: 4, 4x2: 16, 8x1: 256).
-`--reuse FILE` takes points that FILE already holds (compare.py's Ant 8x1 records: same card,
-env, partition, env count, method, rollout length, iterations per chunk and model minibatch
-size) instead of measuring them again; `--deadline-s` skips points that would not finish in
-time, as in compare.py.
+`--fit-kernels pallas` times every method with the actors' and critic's steps as Pallas kernels
+(method names "model-1+pallas", ...). `--reuse FILE` takes points that FILE already holds
+(compare.py's Ant 8x1 records: same card, env, partition, env count, method, rollout length,
+iterations per chunk and model minibatch size) instead of measuring them again; a point --out
+already holds for this card is not measured again either; `--deadline-s` skips points that
+would not finish in time, as in compare.py.
+
+Against the env count, from one compare.py run (raw stepping and the trainer back to back):
+
+    python benchmarks/compare.py --envs ant --n-envs 1024,4096,16384,65536 --no-brax \
+        --no-brax-default --methods shared+pallas,model-1+pallas \
+        --out benchmarks/results/trainer_throughput_envcounts_gpu.json
+    python benchmarks/cost_growth.py --env-counts benchmarks/results/trainer_throughput_envcounts_gpu.json
+
+prints env-steps/s and × raw per env count and method, and plots both (`--env-counts`' PNG:
+`cost_growth_env_counts[_cpu].png` beside --out).
 """
 
 from __future__ import annotations
@@ -35,7 +47,7 @@ import trainer_throughput as tt  # noqa: E402
 from mbca_jax.hardware import card_name  # noqa: E402
 
 PARTITIONS = ("2x4", "4x2", "8x1")
-METHODS = ("shared", "model-1", "model-3", "model-5", "model-0")
+METHODS = ("shared", "model-1", "model-3", "model-5", "model-0")  # without tt.PALLAS
 MATCH = ("card", "env", "partition", "n_envs", "method", "rollout_length")
 MATCH_CFG = ("seeds", "iterations_per_chunk", "model_minibatch_size", "ppo_minibatches")
 
@@ -51,15 +63,8 @@ def reusable(records: list[dict[str, Any]], want: dict[str, Any]) -> dict[str, A
     return hits[-1] if hits else None
 
 
-def point(
-    env: str,
-    partition: str,
-    n_envs: int,
-    method: str,
-    args: argparse.Namespace,
-    old: list[dict[str, Any]],
-) -> dict[str, Any]:
-    """One point: reused from `old` when it holds it, else measured."""
+def config(env: str, partition: str, n_envs: int, method: str, args: argparse.Namespace):
+    """The TrainConfig a point times."""
     base = tt.base_config(
         env,
         n_envs,
@@ -69,7 +74,19 @@ def point(
         args.model_minibatch_size,
         num_minibatches=args.num_minibatches,
     )
-    cfg = tt.method_config(base, method)
+    return tt.method_config(base, method)
+
+
+def point(
+    env: str,
+    partition: str,
+    n_envs: int,
+    method: str,
+    args: argparse.Namespace,
+    old: list[dict[str, Any]],
+) -> dict[str, Any]:
+    """One point: reused from `old` when it holds it, else measured."""
+    cfg = config(env, partition, n_envs, method, args)
     n_agents = cfg.make_env().n_agents
     want = tt.record(cfg, method, {})
     hit = reusable(old, want)
@@ -86,6 +103,8 @@ def point(
 
 
 def label(method: str) -> str:
+    """The legend's name of a method ("+pallas" dropped: one plot holds one kind of step)."""
+    method = method.removesuffix(tt.PALLAS)
     return {"shared": "shared (no credit)", "model-0": "exact"}.get(method, f"M = {method[6:]}")
 
 
@@ -105,7 +124,9 @@ def plot(records: list[dict[str, Any]], path: str, title: str) -> None:
     ok = [r for r in records if r.get("seconds_per_iteration")]
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
     for method in METHODS:
-        pts = sorted((r["n_agents"], ms(r)) for r in ok if r["method"] == method)
+        pts = sorted(
+            (r["n_agents"], ms(r)) for r in ok if r["method"].removesuffix(tt.PALLAS) == method
+        )
         if pts:
             ax1.plot(*zip(*pts, strict=True), marker="o", label=label(method))
     ax1.set(xscale="log", xlabel="agents (Ant 2x4, 4x2, 8x1)", ylabel="ms per iteration")
@@ -115,7 +136,8 @@ def plot(records: list[dict[str, Any]], path: str, title: str) -> None:
     for part in PARTITIONS:
         mine = [r for r in ok if r["partition"] == part]
         rs = sorted(
-            (r for r in mine if r["method"] != "shared"), key=lambda r: r["coalitions_per_state"]
+            (r for r in mine if not r["method"].startswith("shared")),
+            key=lambda r: r["coalitions_per_state"],
         )
         if not rs:
             continue
@@ -123,10 +145,10 @@ def plot(records: list[dict[str, Any]], path: str, title: str) -> None:
         (line,) = ax2.plot(xs, [ms(r) for r in rs], marker="o", label=part)
         color = line.get_color()
         for r in rs:
-            if r["method"] == "model-0":
+            if r["method"].removesuffix(tt.PALLAS) == "model-0":
                 ax2.plot(r["coalitions_per_state"], ms(r), "s", ms=11, mfc="none", color=color)
         for r in mine:
-            if r["method"] == "shared":
+            if r["method"].startswith("shared"):
                 ax2.axhline(ms(r), ls=":", color=color)
     ax2.set(xscale="log", xlabel="coalition values per state (2nM sampled; boxed: exact, 2^n)")
     ax2.set(ylabel="ms per iteration (dotted: shared)")
@@ -135,6 +157,66 @@ def plot(records: list[dict[str, Any]], path: str, title: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def env_count_run(records: list[dict[str, Any]], env: str) -> list[dict[str, Any]]:
+    """The records of `env` made in the last compare.py run (file order) that measured raw
+    stepping at two env counts or more; ValueError when no run did."""
+    for card, run in reversed(compare.runs(records)):
+        mine = [r for r in records if (r["card"], r.get("run"), r["env"]) == (card, run, env)]
+        if run and len({r["n_envs"] for r in mine if r["method"] == "raw"}) >= 2:
+            compare.fill_derived(records, card, run)
+            return mine
+    raise ValueError(f"no compare.py run of {env} with raw stepping at two env counts or more")
+
+
+def env_count_table(records: list[dict[str, Any]], env: str, png: str) -> str:
+    """Markdown table of env-steps/s (and × raw) against the env count for each method of
+    `env_count_run`'s run, and its plot at `png` (env-steps/s and × raw, log env count)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    mine = [r for r in env_count_run(records, env) if r.get("steps_per_sec")]
+    counts = sorted({r["n_envs"] for r in mine})
+    methods = list(
+        dict.fromkeys(r["method"] for r in sorted(mine, key=lambda r: r["method"] != "raw"))
+    )
+    at = {(r["method"], r["n_envs"]): r for r in mine}
+    head = f"{mine[0]['card']}, {env}, run {mine[0]['run']}: env-steps/s (× raw)"
+    lines = [head, "", "| method | " + " | ".join(f"{n:,} envs" for n in counts) + " |"]
+    lines.append("|---|" + "---|" * len(counts))
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for m in methods:
+        cells = []
+        for n in counts:
+            r = at.get((m, n))
+            if r is None:
+                cells.append("–")
+                continue
+            ratio = r.get("ratio_to_raw") if m != "raw" else None
+            cells.append(f"{r['steps_per_sec']:,.0f}" + (f" ({ratio:.2f})" if ratio else ""))
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+        pts = [(n, at[m, n]) for n in counts if (m, n) in at]
+        ax1.plot([n for n, _ in pts], [r["steps_per_sec"] for _, r in pts], marker="o", label=m)
+        if m != "raw":
+            rs = [(n, r["ratio_to_raw"]) for n, r in pts if r.get("ratio_to_raw")]
+            if rs:
+                ax2.plot(*zip(*rs, strict=True), marker="o", label=m)
+    for ax in (ax1, ax2):
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(counts, [f"{n:,}" for n in counts])
+        ax.set_xlabel("envs")
+        ax.legend()
+    ax1.set(yscale="log", ylabel="env-steps/s")
+    ax2.set(ylabel="× raw stepping (same run)")
+    ax2.axhline(0.85, ls=":", color="grey")
+    fig.suptitle(head, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+    return "\n".join(lines)
 
 
 def main() -> None:
@@ -146,6 +228,12 @@ def main() -> None:
     ap.add_argument("--env", default="ant")
     ap.add_argument("--partitions", default=",".join(PARTITIONS))
     ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument(
+        "--fit-kernels",
+        choices=("xla", "pallas"),
+        default="xla",
+        help="pallas: every method with the actors' and critic's steps as Pallas kernels",
+    )
     ap.add_argument("--n-envs", type=int, default=4096 if on_gpu else 16)
     ap.add_argument("--rollout-length", type=int, default=16)
     ap.add_argument("--iterations", type=int, default=4, help="iterations per timed chunk")
@@ -156,7 +244,21 @@ def main() -> None:
     ap.add_argument("--reuse", default=None, help="records to take matching points from")
     ap.add_argument("--deadline-s", type=float, default=0.0, help="0: no deadline")
     ap.add_argument("--out", default=os.path.join(HERE, "results", f"cost_growth{suffix}.json"))
+    ap.add_argument(
+        "--env-counts",
+        default=None,
+        metavar="JSON",
+        help="only table and plot compare.py's records in JSON against the env count",
+    )
     args = ap.parse_args()
+    if args.env_counts:
+        png = os.path.join(os.path.dirname(args.out), f"cost_growth_env_counts{suffix}.png")
+        print(env_count_table(compare.load(args.env_counts), args.env, png))
+        print(f"wrote {png}")
+        return
+    tail = tt.PALLAS if args.fit_kernels == "pallas" else ""
+    methods = [m.removesuffix(tt.PALLAS) + tail for m in args.methods.split(",")]
+    tt.check_methods(ap, ",".join(methods))
     tt.use_compile_cache(tempfile.mkdtemp(prefix="mbca_cc_"))
     old = compare.load(args.reuse) if args.reuse else []
     records = compare.load(args.out)
@@ -164,7 +266,11 @@ def main() -> None:
     card = card_name()
     print(f"{card}, jax {jax.__version__}; {args.env}, {args.n_envs} envs", flush=True)
     for part in args.partitions.split(","):
-        for method in args.methods.split(","):
+        for method in methods:
+            want = tt.record(config(args.env, part, args.n_envs, method, args), method, {})
+            if reusable(records, want):  # same card: `want` names this one
+                print(f"{part} {method:8s} (already in {os.path.basename(args.out)})")
+                continue
             if not deadline.fits("trainer"):
                 print(f"{part} {method:8s} skipped (deadline): {deadline.left():.0f}s left")
                 continue
@@ -181,10 +287,17 @@ def main() -> None:
                 f"  {rec.get('error') or ''}{'(reused)' if rec['reused_from'] else ''}",
                 flush=True,
             )
-    mine = [r for r in records if r["card"] == card and r["n_envs"] == args.n_envs]
+    mine = [
+        r
+        for r in records
+        if r["card"] == card
+        and r["n_envs"] == args.n_envs
+        and r["method"].endswith(tt.PALLAS) == bool(tail)
+    ]
     png = os.path.splitext(args.out)[0] + ".png"
     steps = f"{args.n_envs} envs x {args.rollout_length} steps"
-    plot(mine, png, f"mbca_jax model credit, {args.env}, {steps} per iteration, {card}")
+    kind = ", Pallas fit kernels" if tail else ""
+    plot(mine, png, f"mbca_jax model credit, {args.env}, {steps} per iteration{kind}, {card}")
     print(f"wrote {args.out} and {png}")
 
 

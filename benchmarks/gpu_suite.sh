@@ -56,8 +56,9 @@
 #           (LABEL=... names the code's version in its records).
 #   figure1-16384 (8, ~7 min): figure1's compare.py run at 16384 envs, Brax PPO at 16384 too.
 #   cost-growth-figure1 (9, ~9 min): cost_growth.py (Ant 2x4/4x2/8x1 x shared, M = 1/3/5,
-#           exact) at figure 1's settings at 4096 envs, 8x1's shared and model-1 points reused
-#           from trainer_throughput.json where the card has them.
+#           exact) at figure 1's settings at 4096 envs with the Pallas fit kernels, 8x1's
+#           shared and model-1 points reused from trainer_throughput.json where the card has
+#           them.
 #   fit-kernels (10, ~8 min): fit_steps.py (both fits, both robots, traced), then compare.py at
 #           4096 envs: raw, Brax PPO, MB-Shapley M = 1 and MAPPO, each with XLA's steps and with
 #           --fit-kernels pallas (trainer_throughput_fit_kernels_gpu.json), then Ant's kernel
@@ -217,7 +218,7 @@ CMP="benchmarks/compare.py $PIN --skip-existing --out $TT"
         ;;
     cost-growth-figure1)  # ~9 min: cost_growth.py at figure 1's settings, Ant at 4096 envs
         # (8x1's shared and model-1 points taken from $TT where this card has them)
-        step 5 python3 benchmarks/cost_growth.py --n-envs 4096 --reuse "$TT" \
+        step 5 python3 benchmarks/cost_growth.py --n-envs 4096 --fit-kernels pallas --reuse "$TT" \
             --out "$OUT/cost_growth_figure1_gpu.json" --deadline-s "$(left 15)"
         ;;
     fit-kernels)  # ~8 min: --fit-kernels pallas against XLA's steps at figure 1's settings

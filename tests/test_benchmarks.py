@@ -267,6 +267,49 @@ def test_cost_growth_counts_coalitions_and_reuses_points(tmp_path, monkeypatch):
     assert {k: r["seconds_per_iteration"] for k, r in again.items()} == {
         k: r["seconds_per_iteration"] for k, r in recs.items()
     }
+    monkeypatch.setattr(sys, "argv", ["cost_growth.py", *argv, "--out", str(second)])
+    cg.main()
+    assert len(calls) == 6, "a point --out already holds was measured again"
+    monkeypatch.setattr(sys, "argv", ["cost_growth.py", *argv, "--fit-kernels", "pallas",
+                                      "--partitions", "8x1", "--out", str(second)])  # fmt: skip
+    cg.main()
+    assert len(calls) == 9 and all(c[0] == "8x1" for c in calls[6:])
+    pallas = [r for r in json.loads(second.read_text()) if r["method"].endswith("+pallas")]
+    assert sorted(r["method"] for r in pallas) == ["model-0+pallas", "model-1+pallas",
+                                                   "shared+pallas"]  # fmt: skip
+
+
+def test_cost_growth_env_counts_table_and_plot(tmp_path, monkeypatch):
+    """cost_growth.py --env-counts: from compare.py records, the last run with raw stepping
+    at two env counts or more, each method's env-steps/s and its ratio to that run's raw row
+    per env count, and the plot."""
+    cg = importlib.import_module("cost_growth")
+
+    def rec(run, n, method, rate):
+        return {"card": "c", "run": run, "env": "ant", "partition": "8x1", "n_envs": n,
+                "method": method, "steps_per_sec": rate}  # fmt: skip
+
+    records = [rec("old", 1024, "raw", 1.0), rec("old", 4096, "raw", 1.0)]
+    records += [
+        rec("new", 1024, "raw", 200.0),
+        rec("new", 4096, "raw", 400.0),
+        rec("new", 1024, "model-1+pallas", 150.0),
+        rec("new", 4096, "model-1+pallas", 340.0),
+        rec("late", 4096, "raw", 9.0),
+    ]  # fmt: skip; "late" has one env count
+    src = tmp_path / "tt.json"
+    src.write_text(json.dumps(records))
+    monkeypatch.setattr(sys, "argv", ["cost_growth.py", "--env-counts", str(src),
+                                      "--out", str(tmp_path / "cg.json")])  # fmt: skip
+    cg.main()
+    table = cg.env_count_table(json.loads(src.read_text()), "ant", str(tmp_path / "x.png"))
+    assert "run new" in table
+    assert "| raw | 200 | 400 |" in table
+    assert "| model-1+pallas | 150 (0.75) | 340 (0.85) |" in table
+    (png,) = tmp_path.glob("cost_growth_env_counts*.png")  # _cpu off the GPU
+    assert png.stat().st_size > 0
+    with pytest.raises(ValueError, match="two env counts"):
+        cg.env_count_table(records[-1:], "ant", str(tmp_path / "y.png"))
 
 
 def test_semivalue_kernels_cpu_path(tmp_path, monkeypatch):
