@@ -22,8 +22,8 @@ Against the env count, from one compare.py run (raw stepping and the trainer bac
         --out benchmarks/results/trainer_throughput_envcounts_gpu.json
     python benchmarks/cost_growth.py --env-counts benchmarks/results/trainer_throughput_envcounts_gpu.json
 
-prints env-steps/s and × raw per env count and method, and plots both (`--env-counts`' PNG:
-`cost_growth_env_counts[_cpu].png` beside --out).
+prints env-steps/s and × raw per env count and method, and plots both
+(`cost_growth_env_counts_gpu.png` beside --out; `_cpu` for a CPU's records).
 """
 
 from __future__ import annotations
@@ -204,6 +204,7 @@ def env_count_table(records: list[dict[str, Any]], env: str, png: str) -> str:
             rs = [(n, r["ratio_to_raw"]) for n, r in pts if r.get("ratio_to_raw")]
             if rs:
                 ax2.plot(*zip(*rs, strict=True), marker="o", label=m)
+    ax2.axhline(0.85, ls=":", color="grey", label="0.85 × raw")
     for ax in (ax1, ax2):
         ax.set_xscale("log", base=2)
         ax.set_xticks(counts, [f"{n:,}" for n in counts])
@@ -211,7 +212,6 @@ def env_count_table(records: list[dict[str, Any]], env: str, png: str) -> str:
         ax.legend()
     ax1.set(yscale="log", ylabel="env-steps/s")
     ax2.set(ylabel="× raw stepping (same run)")
-    ax2.axhline(0.85, ls=":", color="grey")
     fig.suptitle(head, fontsize=10)
     fig.tight_layout()
     fig.savefig(png, dpi=120)
@@ -252,8 +252,11 @@ def main() -> None:
     )
     args = ap.parse_args()
     if args.env_counts:
-        png = os.path.join(os.path.dirname(args.out), f"cost_growth_env_counts{suffix}.png")
-        print(env_count_table(compare.load(args.env_counts), args.env, png))
+        records = compare.load(args.env_counts)
+        card = env_count_run(records, args.env)[0]["card"]
+        kind = "_cpu" if card.startswith("cpu") else "_gpu"  # the records' device, not this one
+        png = os.path.join(os.path.dirname(args.out), f"cost_growth_env_counts{kind}.png")
+        print(env_count_table(records, args.env, png))
         print(f"wrote {png}")
         return
     tail = tt.PALLAS if args.fit_kernels == "pallas" else ""
