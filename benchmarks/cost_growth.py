@@ -23,7 +23,7 @@ Against the env count, from one compare.py run (raw stepping and the trainer bac
     python benchmarks/cost_growth.py --env-counts benchmarks/results/trainer_throughput_envcounts_gpu.json
 
 prints env-steps/s and × raw per env count and method, and plots both
-(`cost_growth_env_counts_gpu.png` beside --out; `_cpu` for a CPU's records).
+(`cost_growth_env_counts_<env>_gpu.png` beside --out; `_cpu` for a CPU's records).
 """
 
 from __future__ import annotations
@@ -255,7 +255,8 @@ def main() -> None:
         records = compare.load(args.env_counts)
         card = env_count_run(records, args.env)[0]["card"]
         kind = "_cpu" if card.startswith("cpu") else "_gpu"  # the records' device, not this one
-        png = os.path.join(os.path.dirname(args.out), f"cost_growth_env_counts{kind}.png")
+        name = f"cost_growth_env_counts_{args.env}{kind}.png"
+        png = os.path.join(os.path.dirname(args.out), name)
         print(env_count_table(records, args.env, png))
         print(f"wrote {png}")
         return

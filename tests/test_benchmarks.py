@@ -306,7 +306,7 @@ def test_cost_growth_env_counts_table_and_plot(tmp_path, monkeypatch):
     assert "run new" in table
     assert "| raw | 200 | 400 |" in table
     assert "| model-1+pallas | 150 (0.75) | 340 (0.85) |" in table
-    (png,) = tmp_path.glob("cost_growth_env_counts*.png")  # _cpu off the GPU
+    (png,) = tmp_path.glob("cost_growth_env_counts_ant*.png")  # _gpu: card "c" is no CPU
     assert png.stat().st_size > 0
     with pytest.raises(ValueError, match="two env counts"):
         cg.env_count_table(records[-1:], "ant", str(tmp_path / "y.png"))
