@@ -31,6 +31,7 @@ from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
 from mbca_jax.config import TrainConfig
 from mbca_jax.envs import EnvState, MultiAgentEnv
+from mbca_jax.fused_fit import B1, B2, EPS
 from mbca_jax.rollout import Batch
 from mbca_jax.train_state import Derived, TrainState
 
@@ -70,9 +71,8 @@ class Setup(NamedTuple):
 
 def make_setup(cfg: TrainConfig, env: MultiAgentEnv) -> Setup:
     """The setup of a validated `cfg` on its robot `env`."""
-    clipped_adam = lambda lr: optax.chain(
-        optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr)
-    )
+    adam = lambda lr: optax.adam(lr, b1=B1, b2=B2, eps=EPS)  # the fused steps' constants too
+    clipped_adam = lambda lr: optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), adam(lr))
     return Setup(
         cfg=cfg,
         env=env,
@@ -80,7 +80,7 @@ def make_setup(cfg: TrainConfig, env: MultiAgentEnv) -> Setup:
         mode=credit_modes.make(cfg, env),
         actor_tx=clipped_adam(cfg.actor_lr),
         critic_tx=clipped_adam(cfg.critic_lr),
-        model_tx=optax.adam(cfg.model_lr),
+        model_tx=adam(cfg.model_lr),
     )
 
 

@@ -29,7 +29,7 @@ from jax.experimental.pallas import triton as plgpu
 
 Array = jax.Array
 
-B1, B2, EPS = 0.9, 0.999, 1e-8  # optax.adam's defaults (algorithm.make_setup uses them)
+B1, B2, EPS = 0.9, 0.999, 1e-8  # Adam's constants, every optimizer's (algorithm.make_setup)
 
 
 def padded(d: int) -> int:
