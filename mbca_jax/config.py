@@ -210,7 +210,8 @@ class TrainConfig:
         if self.fit_kernels == "pallas" and backend not in (None, "gpu"):
             notes.append(
                 f"--fit-kernels pallas on {backend}: without a GPU its kernels run in Pallas' "
-                "interpret mode, many times slower than --fit-kernels xla (for tests)"
+                "interpret mode, many times slower than --fit-kernels xla (for tests; a run "
+                "resumes with XLA's steps by --resume OUT --fit-kernels xla)"
             )
         gb = 0.0 if n_agents is None else self.credit_layer_gb(n_agents)
         if gb > CREDIT_LAYER_GB_ADVICE:
@@ -811,7 +812,7 @@ def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentPar
         default=None,
         metavar="OUT",
         help="continue the run in OUT from its last checkpoint (its config.json is used; "
-        "--total-steps may extend it)",
+        "--total-steps may extend it, --fit-kernels change how its fits' steps run)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument(

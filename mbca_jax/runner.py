@@ -124,7 +124,12 @@ def _prepare_out(cfg: TrainConfig, out: str, resume: bool) -> None:
         os.remove(probe)
     except OSError as e:
         raise RunError(f"--out {out} is not writable ({e.strerror})") from None
-    with open(cfg_path, "w") as f:
+    write_run_config(cfg, out)
+
+
+def write_run_config(cfg: TrainConfig, out: str) -> None:
+    """OUT/config.json: `cfg` as it runs (`TrainConfig.resolved`)."""
+    with open(os.path.join(out, "config.json"), "w") as f:
         json.dump(cfg.resolved().to_json(), f, indent=1)
 
 
@@ -381,6 +386,7 @@ def run(
     t0 = time.time()
     if resume:
         ts, start_chunk = _restore(trainer, ckpt, out, metrics_path)
+        write_run_config(cfg, out)  # with what the resume changed (--total-steps, --fit-kernels)
         say(f"resuming {out} at chunk {start_chunk}/{cfg.num_chunks}")
     else:
         ts, start_chunk = trainer.init_seeds(jax.random.PRNGKey(cfg.seed)), 0

@@ -49,6 +49,11 @@ __all__ = [
 ]
 
 
+# What --resume OUT may change of OUT's config.json: how far it trains, and how the actors' and
+# critic's steps run (a GPU run resumed on a CPU: --fit-kernels xla, not Pallas' interpret mode).
+RESUME_OPTIONS = ("total_steps", "fit_kernels")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     from mbca_jax.cache import enable_compile_cache
@@ -63,14 +68,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         ns = parser.parse_args(argv)
         try:
             cfg = load_run_config(ns.resume)
-            if ns.total_steps is not None:
-                cfg = dataclasses.replace(cfg, total_steps=ns.total_steps)
+            changed = {k: getattr(ns, k) for k in RESUME_OPTIONS if getattr(ns, k) is not None}
+            cfg = dataclasses.replace(cfg, **changed)
         except (RunError, ConfigError) as e:
             parser.error(str(e))
         given = [
             f.name
             for f in dataclasses.fields(TrainConfig)
-            if getattr(ns, f.name) is not None and f.name not in ("total_steps", "out")
+            if getattr(ns, f.name) is not None and f.name not in (*RESUME_OPTIONS, "out")
         ]
         if given:
             parser.error(f"--resume uses the run's own config.json; drop {given}")

@@ -359,14 +359,23 @@ def test_cli_refuses_an_out_holding_a_run(full_run, tmp_path):
 
 def test_cli_resume_extends_total_steps(full_run, tmp_path):
     """--resume OUT --total-steps N continues the run in OUT to N steps; the records of the
-    chunks it already had stay as they were."""
+    chunks it already had stay as they were. --fit-kernels xla there resumes a run whose
+    config.json names the Pallas steps (a GPU run) with XLA's, and config.json records both
+    changes."""
     out_full, _ = full_run
     out = str(tmp_path / "extended")
     shutil.copytree(out_full, out)
+    cfg_path = os.path.join(out, "config.json")
+    saved = json.load(open(cfg_path))
+    assert saved["fit_kernels"] == "xla"  # auto, as it ran on the CPU
+    json.dump({**saved, "fit_kernels": "pallas"}, open(cfg_path, "w"))  # as a GPU run records
     steps = RUN_CFG.total_steps * 3 // 2  # 3 chunks
-    rc, stdout, err = _wait(_cli("--resume", out, "--total-steps", str(steps), "--quiet"), 300)
+    rc, stdout, err = _wait(
+        _cli("--resume", out, "--total-steps", str(steps), "--fit-kernels", "xla", "--quiet"), 300
+    )
     assert rc == 0, err
     assert "completed" in stdout
+    assert json.load(open(cfg_path)) == {**saved, "total_steps": steps}
     strip = lambda r: {k: v for k, v in r.items() if k not in TIMING_FIELDS}
     full, extended = _records(out_full), _records(out)
     assert [r["iteration"] for r in extended] == [2, 4, 6]
