@@ -63,9 +63,12 @@
 #           4096 envs: raw, Brax PPO, MB-Shapley M = 1 and MAPPO, each with XLA's steps and with
 #           --fit-kernels pallas (trainer_throughput_fit_kernels_gpu.json), then Ant's kernel
 #           profile with the kernels.
+#   envcounts-figure1 (11, ~9 min a robot): Ant's, then HalfCheetah's env-count sweep (1024 to
+#           65536 envs: raw, MAPPO and MB-Shapley with the Pallas fit kernels, one compare.py
+#           run per robot) and its table and plot (cost_growth.py --env-counts).
 set -uo pipefail
 export PYTHONUNBUFFERED=1
-USAGE="usage: bash benchmarks/gpu_suite.sh quick4096|all4096|envcounts|kernels-fidelity|ant-raw-fidelity|ant-vs-brax|brax-envcounts|figure1|figure1-16384|cost-growth-figure1|fit-kernels (or 0-10)"
+USAGE="usage: bash benchmarks/gpu_suite.sh quick4096|all4096|envcounts|kernels-fidelity|ant-raw-fidelity|ant-vs-brax|brax-envcounts|figure1|figure1-16384|cost-growth-figure1|fit-kernels|envcounts-figure1 (or 0-11)"
 case "${1:?$USAGE}" in  # the numbers are aliases of the names
 0) PART=quick4096 ;;
 1) PART=all4096 ;;
@@ -78,6 +81,7 @@ case "${1:?$USAGE}" in  # the numbers are aliases of the names
 8) PART=figure1-16384 ;;
 9) PART=cost-growth-figure1 ;;
 10) PART=fit-kernels ;;
+11) PART=envcounts-figure1 ;;
 *) PART=$1 ;;
 esac
 OUT=${OUT:-benchmarks/results}
@@ -230,6 +234,19 @@ CMP="benchmarks/compare.py $PIN --skip-existing --out $TT"
             --fit-kernels pallas --repeats 3 --label "fit kernels pallas" \
             --out "$OUT/kernel_profile_gpu.json"
         TT="$OUT/trainer_throughput_fit_kernels_gpu.json"
+        ;;
+    envcounts-figure1)  # ~9 min per robot: each robot's env-count sweep in one compare.py run
+        # (raw stepping, MAPPO and MB-Shapley with the kernels at figure 1's settings), a robot
+        # only when its whole sweep fits (else the next call, which skips what is measured)
+        EC="$OUT/trainer_throughput_envcounts_gpu.json"
+        for env in ant halfcheetah; do
+            if [ "$(left)" -lt 330 ]; then echo "skipped $env's sweep ($(left)s left)"; continue; fi
+            step 5 python3 benchmarks/compare.py --envs $env --n-envs 1024,4096,16384,65536 \
+                --methods shared+pallas,model-1+pallas --no-brax --no-brax-default --skip-existing \
+                --out "$EC" --deadline-s "$(left 15)"
+            python3 benchmarks/cost_growth.py --env $env --env-counts "$EC" --out "$EC"
+        done
+        TT="$EC"
         ;;
     *) echo "$USAGE" >&2; exit 2 ;;
     esac
