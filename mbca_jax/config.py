@@ -812,7 +812,7 @@ def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentPar
         default=None,
         metavar="OUT",
         help="continue the run in OUT from its last checkpoint (its config.json is used; "
-        "--total-steps may extend it, --fit-kernels change how its fits' steps run)",
+        "--total-steps may extend it, --fit-kernels may change how its fits' steps run)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument(
