@@ -44,6 +44,7 @@ sys.path.insert(0, os.path.dirname(HERE))
 import compare  # noqa: E402
 import trainer_throughput as tt  # noqa: E402
 
+from mbca_jax.config import TrainConfig  # noqa: E402
 from mbca_jax.hardware import card_name  # noqa: E402
 
 PARTITIONS = ("2x4", "4x2", "8x1")
@@ -63,7 +64,9 @@ def reusable(records: list[dict[str, Any]], want: dict[str, Any]) -> dict[str, A
     return hits[-1] if hits else None
 
 
-def config(env: str, partition: str, n_envs: int, method: str, args: argparse.Namespace):
+def config(
+    env: str, partition: str, n_envs: int, method: str, args: argparse.Namespace
+) -> TrainConfig:
     """The TrainConfig a point times."""
     base = tt.base_config(
         env,
@@ -78,17 +81,11 @@ def config(env: str, partition: str, n_envs: int, method: str, args: argparse.Na
 
 
 def point(
-    env: str,
-    partition: str,
-    n_envs: int,
-    method: str,
-    args: argparse.Namespace,
-    old: list[dict[str, Any]],
+    cfg: TrainConfig, want: dict[str, Any], args: argparse.Namespace, old: list[dict[str, Any]]
 ) -> dict[str, Any]:
-    """One point: reused from `old` when it holds it, else measured."""
-    cfg = config(env, partition, n_envs, method, args)
+    """One point of `cfg` (`want`: its record without measurements): reused from `old` when
+    it holds it, else measured."""
     n_agents = cfg.make_env().n_agents
-    want = tt.record(cfg, method, {})
     hit = reusable(old, want)
     if hit:
         rec = {**hit, "reused_from": os.path.basename(args.reuse)}
@@ -170,15 +167,16 @@ def env_count_run(records: list[dict[str, Any]], env: str) -> list[dict[str, Any
     raise ValueError(f"no compare.py run of {env} with raw stepping at two env counts or more")
 
 
-def env_count_table(records: list[dict[str, Any]], env: str, png: str) -> str:
+def env_count_table(run: list[dict[str, Any]], env: str, png: str) -> str:
     """Markdown table of env-steps/s (and × raw) against the env count for each method of
-    `env_count_run`'s run, and its plot at `png` (env-steps/s and × raw, log env count)."""
+    `run` (`env_count_run`'s records), and its plot at `png` (env-steps/s and × raw, log env
+    count)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    mine = [r for r in env_count_run(records, env) if r.get("steps_per_sec")]
+    mine = [r for r in run if r.get("steps_per_sec")]
     counts = sorted({r["n_envs"] for r in mine})
     methods = list(
         dict.fromkeys(r["method"] for r in sorted(mine, key=lambda r: r["method"] != "raw"))
@@ -252,17 +250,20 @@ def main() -> None:
     )
     args = ap.parse_args()
     if args.env_counts:
-        records = compare.load(args.env_counts)
-        card = env_count_run(records, args.env)[0]["card"]
-        kind = "_cpu" if card.startswith("cpu") else "_gpu"  # the records' device, not this one
+        run = env_count_run(compare.load(args.env_counts), args.env)
+        kind = "_cpu" if run[0]["card"].startswith("cpu") else "_gpu"  # the records' device
         name = f"cost_growth_env_counts_{args.env}{kind}.png"
-        png = os.path.join(os.path.dirname(args.out), name)
-        print(env_count_table(records, args.env, png))
+        png = os.path.join(os.path.dirname(os.path.abspath(args.out)), name)
+        os.makedirs(os.path.dirname(png), exist_ok=True)
+        print(env_count_table(run, args.env, png))
         print(f"wrote {png}")
         return
-    tail = tt.PALLAS if args.fit_kernels == "pallas" else ""
-    methods = [m.removesuffix(tt.PALLAS) + tail for m in args.methods.split(",")]
+    methods = [
+        m + tt.PALLAS if args.fit_kernels == "pallas" and not m.endswith(tt.PALLAS) else m
+        for m in args.methods.split(",")
+    ]
     tt.check_methods(ap, ",".join(methods))
+    pallas = all(m.endswith(tt.PALLAS) for m in methods)  # the plot's kind of step
     tt.use_compile_cache(tempfile.mkdtemp(prefix="mbca_cc_"))
     old = compare.load(args.reuse) if args.reuse else []
     records = compare.load(args.out)
@@ -271,7 +272,8 @@ def main() -> None:
     print(f"{card}, jax {jax.__version__}; {args.env}, {args.n_envs} envs", flush=True)
     for part in args.partitions.split(","):
         for method in methods:
-            want = tt.record(config(args.env, part, args.n_envs, method, args), method, {})
+            cfg = config(args.env, part, args.n_envs, method, args)
+            want = tt.record(cfg, method, {})
             if reusable(records, want):  # same card: `want` names this one
                 print(f"{part} {method:8s} (already in {os.path.basename(args.out)})")
                 continue
@@ -279,7 +281,7 @@ def main() -> None:
                 print(f"{part} {method:8s} skipped (deadline): {deadline.left():.0f}s left")
                 continue
             t = time.perf_counter()
-            rec = point(args.env, part, args.n_envs, method, args, old)
+            rec = point(cfg, want, args, old)
             if not rec["reused_from"]:
                 deadline.done("trainer", time.perf_counter() - t)
             compare.upsert(records, rec)
@@ -296,11 +298,11 @@ def main() -> None:
         for r in records
         if r["card"] == card
         and r["n_envs"] == args.n_envs
-        and r["method"].endswith(tt.PALLAS) == bool(tail)
+        and r["method"].endswith(tt.PALLAS) == pallas
     ]
     png = os.path.splitext(args.out)[0] + ".png"
     steps = f"{args.n_envs} envs x {args.rollout_length} steps"
-    kind = ", Pallas fit kernels" if tail else ""
+    kind = ", Pallas fit kernels" if pallas else ""
     plot(mine, png, f"mbca_jax model credit, {args.env}, {steps} per iteration{kind}, {card}")
     print(f"wrote {args.out} and {png}")
 

@@ -302,14 +302,15 @@ def test_cost_growth_env_counts_table_and_plot(tmp_path, monkeypatch):
     monkeypatch.setattr(sys, "argv", ["cost_growth.py", "--env-counts", str(src),
                                       "--out", str(tmp_path / "cg.json")])  # fmt: skip
     cg.main()
-    table = cg.env_count_table(json.loads(src.read_text()), "ant", str(tmp_path / "x.png"))
+    run = cg.env_count_run(json.loads(src.read_text()), "ant")
+    table = cg.env_count_table(run, "ant", str(tmp_path / "x.png"))
     assert "run new" in table
     assert "| raw | 200 | 400 |" in table
     assert "| model-1+pallas | 150 (0.75) | 340 (0.85) |" in table
     (png,) = tmp_path.glob("cost_growth_env_counts_ant*.png")  # _gpu: card "c" is no CPU
     assert png.stat().st_size > 0
     with pytest.raises(ValueError, match="two env counts"):
-        cg.env_count_table(records[-1:], "ant", str(tmp_path / "y.png"))
+        cg.env_count_run(records[-1:], "ant")
 
 
 def test_semivalue_kernels_cpu_path(tmp_path, monkeypatch):
