@@ -5,9 +5,9 @@
         --out experiments/results/study_proxy.json
 
 A row is one method: the runs (of any input file) with the same label up to a " base seed K"
-suffix, robot and settings, their seeds pooled; a base seed run again on another card is a
-replicate of the same seeds (other float rounding), not new seeds, so it starts a second row
-of that method. Settings are every TrainConfig field that is
+suffix, robot and settings, their seeds pooled; a base seed run again (on another card: other
+float rounding; on the same one: another run of the same program) is a replicate of the same
+seeds, not new seeds, so it starts a second row of that method. Settings are every TrainConfig field that is
 not the credit's (`CREDIT_FIELDS`) or bookkeeping (`IGNORED_FIELDS`); the column "settings"
 lists those that differ from both the scale's batch and step count and TrainConfig's defaults.
 Its MAPPO is the run of `credit=shared` with the same robot and settings, restricted to the base
@@ -129,16 +129,19 @@ def mann_whitney_greater(x: list[float], y: list[float], max_splits: int = 100_0
     return sum(hits) / len(hits)
 
 
-def _row_key(groups: dict, key: tuple, seed: int, card: str) -> tuple:
-    """The key of the row a run of `key` joins: the first whose base `seed` is unrun or ran on
-    the same `card` (a seed rerun on another card starts a replicate row)."""
-    replica = 0
-    while (row := groups.get((*key, replica))) is not None:
-        ran = row["by_base_seed"].get(seed)
-        if ran is None or ran["card"] == card:
+def _row_key(groups: dict, key: tuple, seed: int, card: str, file: str) -> tuple:
+    """The key of the row a run of `key` joins: of the rows whose base `seed` is unrun, one
+    with runs from the same `file`, else from the same `card`, else the first; a new one when
+    every row has run it (a seed run again, on any card, is a replicate row)."""
+    replicas = itertools.count()
+    free = []
+    for replica in replicas:
+        row = groups.get((*key, replica))
+        if row is None:
             break
-        replica += 1
-    return (*key, replica)
+        if seed not in row["by_base_seed"]:
+            free.append((file not in row["files"], card not in row["cards"], replica))
+    return (*key, min(free)[2] if free else replica)
 
 
 def load_rows(paths: list[str], scale: str) -> list[dict]:
@@ -169,7 +172,7 @@ def load_rows(paths: list[str], scale: str) -> list[dict]:
             card = run_card(run, result)
             key = (result["env"], label, settings(cfg))
             row = groups.setdefault(
-                _row_key(groups, key, cfg["seed"], card),
+                _row_key(groups, key, cfg["seed"], card, os.path.basename(path)),
                 {
                     "env": result["env"],
                     "method": label,
@@ -205,11 +208,18 @@ def pooled(row: dict, bases: list[int]) -> dict[str, list[float]]:
 
 def against_mappo(row: dict, rows: list[dict]) -> dict:
     """MAPPO's seeds on the row's robot, settings and base seeds, and the two p values; of
-    several such MAPPO rows, one that ran on a card of the row's comes first."""
+    several such MAPPO rows, one that ran on a card of the row's comes first, and of those one
+    from a file of the row's (a replicate's MAPPO is the one run beside it)."""
     if row["credit"] == "shared":
         return {"mappo": None, "p_final": None, "p_auc": None}
-    same_card_first = sorted(rows, key=lambda other: not set(other["cards"]) & set(row["cards"]))
-    for other in same_card_first:
+    nearest_first = sorted(
+        rows,
+        key=lambda other: (
+            not set(other["cards"]) & set(row["cards"]),
+            not set(other["files"]) & set(row["files"]),
+        ),
+    )
+    for other in nearest_first:
         if other["credit"] != "shared" or other["env"] != row["env"]:
             continue
         if other["settings"] != row["settings"]:

@@ -442,6 +442,20 @@ def test_study_table_pools_base_seeds_and_pairs_each_method_with_its_mappo(tmp_p
         (["cpu"], [1.0, 2.0, 3.0, 4.0], 30.5),
         (["NVIDIA H200"], [7.0, 8.0], 35.5),
     ]
+    # Rerun on the same card (another file) it is a replicate too, paired with its own file's
+    # MAPPO; pooling it would count base seed 0's seeds twice.
+    with open(tmp_path / "rerun.json", "w") as f:
+        json.dump({"figure": "overall", "env": "ant", "card": "cpu", "runs": again}, f)
+    replicas = [
+        r for r in study_table.load_rows([str(tmp_path / "rerun.json"), *paths], "cpu")
+        if r["method"] in ("MB s3", "MAPPO s3")
+    ]  # fmt: skip
+    assert [(r["method"], r["final"], r.get("mappo_final")) for r in replicas] == [
+        ("MAPPO s3", [35.0, 36.0], None),
+        ("MB s3", [7.0, 8.0], 35.5),
+        ("MAPPO s3", [30.0, 31.0], None),
+        ("MB s3", [1.0, 2.0, 3.0, 4.0], 30.5),
+    ]
     assert study_table.SCALES["proxy"][0] == {  # run_figure.py --scale proxy's, read from it
         "num_envs": 256, "rollout_length": 16, "total_steps": 500_000, "num_minibatches": 32
     }  # fmt: skip
