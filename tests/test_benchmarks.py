@@ -391,3 +391,20 @@ def test_scaling_cpu_path(tmp_path, monkeypatch):
     assert (rec["devices"], rec["n_envs"], rec["scaling"]) == (1, 4, "weak")
     assert rec["efficiency"] == 1.0 and rec["finite"]
     assert rec["steps_per_sec"] == pytest.approx(16 / rec["seconds_per_iteration"])
+
+
+def test_stream_probe_cpu_path(tmp_path, capsys):
+    probe = importlib.import_module("stream_probe")
+    out = str(tmp_path / "s.json")
+    cases = "chain;mm unrolled: seq;fit unrolled: par in scan, vmapped"
+    with pytest.raises(SystemExit):  # names are checked before anything compiles
+        probe.main(["--small", "--cases", "chain;nope", "--out", out])
+    assert "unknown --cases ['nope']" in capsys.readouterr().err and not os.path.exists(out)
+    probe.main(["--small", "--repeats", "1", "--cases", "mm unrolled: seq", "--out", out])
+    rec = probe.main(["--small", "--repeats", "1", "--cases", cases, "--out", out])
+    with open(out) as f:
+        stored = json.load(f)
+    assert len(stored) == 2 and stored[-1]["cases"] == rec["cases"]  # appended, not replaced
+    assert list(rec["cases"]) == cases.split(";")
+    for r in rec["cases"].values():
+        assert "error" not in r and r["ms"] > 0 and r["annotated"] is False  # off a GPU: none
