@@ -179,7 +179,14 @@ def main(argv: list[str] | None = None) -> dict:
         if unknown:
             p.error(f"unknown --cases {unknown}; choose from {sorted(cases)}")
         cases = {k: cases[k] for k in wanted}
-    rows = {}
+    rows: dict[str, dict] = {}
+    record = {
+        **records.stamp(card_name()),
+        "shape": dict(zip(("chain_len", "mm_len", "width", "fit_len"), shape, strict=True)),
+        "repeats": args.repeats,
+        "cases": rows,
+    }
+    kept = records.load(args.out) if args.out else []
     print(
         f"jax {jax.__version__}, {card_name()}; chain {shape[0]} steps, "
         f"{shape[1]} matmuls of {shape[2]}x{shape[2]}, {shape[3]} fit steps"
@@ -192,14 +199,12 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"{name:40s} {'-':>9s} {'-':>10s}  {r['error']}")
         else:
             print(f"{name:40s} {r['ms']:9.2f} {r['compile_s']:10.1f}  {r['annotated']}")
-    record = {
-        **records.stamp(card_name()),
-        "shape": dict(zip(("chain_len", "mm_len", "width", "fit_len"), shape, strict=True)),
-        "repeats": args.repeats,
-        "cases": rows,
-    }
-    if args.out:
-        records.save(args.out, records.load(args.out) + [record])
+        if args.out:  # after each case: a run cut short keeps what it measured
+            records.save(args.out, [*kept, record])
+    for name, r in rows.items():  # annotated against the same work in the program's order
+        seq = rows.get(name.replace(": par", ": seq"), {})
+        if ": par" in name and "ms" in r and "ms" in seq:
+            print(f"{name}: {r['ms'] / seq['ms']:.2f} x its seq (overlap reads below 1)")
     return record
 
 
