@@ -92,16 +92,26 @@ REQUIRED_FIELDS = (
 TIMING_FIELDS = ("steps_per_sec", "wall_time", "compile_s")
 
 
+# XLA's default optimisation level, for the LEARN runs (conftest.py compiles the tests' other
+# programs at level 0: quicker to compile, slower to run). Their outputs are then bit-identical
+# to the same trainer's outside the tests, where the learning margins were measured.
+FULL_OPT = {"xla_backend_optimization_level": 3}
+
+
 @functools.cache
 def _trained(env: str, credit: str):
     """(trainer, final TrainState, metrics of every chunk stacked to (chunks, seeds, K))."""
     base = LEARN if env == "halfcheetah" else TINY
     cfg = dataclasses.replace(base, **VARIANTS.get(credit, dict(credit=credit)))
     trainer = train.make_trainer(cfg)
-    ts = trainer.init_seeds(jax.random.PRNGKey(cfg.seed))
+    init_seeds, chunk = trainer.init_seeds, trainer.chunk
+    if base is LEARN:
+        init_seeds = jax.jit(trainer.init_seeds_fn, compiler_options=FULL_OPT)
+        chunk = jax.jit(trainer.chunk_fn, compiler_options=FULL_OPT)
+    ts = init_seeds(jax.random.PRNGKey(cfg.seed))
     chunks = []
     for _ in range(cfg.num_chunks):
-        ts, m = trainer.chunk(ts)
+        ts, m = chunk(ts)
         chunks.append(jax.device_get(m))
     metrics = {k: np.stack([c[k] for c in chunks]) for k in chunks[0]}
     return trainer, jax.device_get(ts), metrics
