@@ -1,18 +1,12 @@
-"""Test setup: XLA's CPU backend at its lowest optimisation level, and JAX's persistent
-compilation cache, so repeated compiles of the same jitted function (across test modules and
-runs) are read from disk."""
+"""Test setup: XLA's CPU backend at its lowest optimisation level (compile_flags.py), and JAX's
+persistent compilation cache, so repeated compiles of the same jitted function (across test
+modules and runs) are read from disk."""
 
 import os
 
-# Compiling dominates the suite: at --xla_backend_optimization_level=0 (XLA's default is 3) a
-# TINY trainer chunk compiles in ~20 s instead of ~35 s on a 2-core CPU, and runs slower. Set
-# before JAX creates its backend, so every test process and the subprocesses they start
-# inherit it. The learning runs, which execute far more than they compile, build their
-# programs at level 3 through `compiler_options` (test_train.FULL_OPT), so they are the same
-# programs as outside the tests. XLA_FLAGS that already name a level are left alone.
-OPT_FLAG = "--xla_backend_optimization_level"
-if OPT_FLAG not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {OPT_FLAG}=0".strip()
+from compile_flags import lowest_opt_level
+
+lowest_opt_level()  # before JAX creates its backend (compile_flags.py)
 
 from mbca_jax.cache import enable_compile_cache  # noqa: E402
 

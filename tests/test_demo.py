@@ -31,6 +31,7 @@ import sys
 
 import numpy as np
 import pytest
+from compile_flags import users_flags
 
 from mbca_jax.runs import read_metrics
 
@@ -46,8 +47,8 @@ def printed_returns(out: str) -> list[float]:
 
 def run_demo(seed: int, out: str, max_isa: str | None) -> None:
     """The README's command with `--seed seed --out out`, in a subprocess (XLA reads its flags
-    once per process) whose XLA compiles for `max_isa`."""
-    env = dict(os.environ)
+    once per process) whose XLA compiles for `max_isa` at its default optimisation level."""
+    env = {**os.environ, "XLA_FLAGS": users_flags(os.environ.get("XLA_FLAGS", ""))}
     if max_isa is not None:
         env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_cpu_max_isa={max_isa}".strip()
     args = [*README_COMMAND, "--seed", str(seed), "--out", out, "--quiet"]

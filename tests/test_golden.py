@@ -3,14 +3,17 @@ tests/golden/record.py): every credit mode and option beyond the paper, same con
 -> the same metrics.jsonl (timings aside) and the same final actors. A refactor of the trainer
 must keep these passing.
 
-The references were recorded on one CPU type; another rounds floats differently (XLA's CPU
-code generation), which a few training iterations with contacts amplify, so values are compared
-to a relative 2e-3 (absolute 1e-4) rather than bit for bit. The episode returns are compared to
-a relative 1e-2: they average the few episodes that finished in a chunk, so an episode that ends
-one step apart moves them in a jump (model_horizon3's second seed: -1.3909 on a 2-core AMD EPYC
-with AVX-512, family 26, against -1.3875 recorded; every other field of every case stayed within
-2e-3 there). A behavioural change (another key split, a term dropped or added) moves them far
-more, and moves the losses and actors too.
+The references are the programs the tests compile (XLA's optimisation level 0,
+compile_flags.py), recorded on one CPU type (a 2-core AMD EPYC, Zen 3). Another CPU rounds
+floats differently (XLA's CPU code generation), which a few training iterations with contacts
+amplify, so values are compared to a relative 2e-3 (absolute 1e-4) rather than bit for bit:
+compiled for AVX instead of AVX2 on that machine, every case stays inside (the actors move by
+at most 1.4e-5), while the same programs at XLA's default level 3 part from these by up to 7 %
+in two cases (model_default_mean, model_banzhaf_lambda_shared_trace), so the level is part of
+the reference. The episode returns are compared to a relative 1e-2: they average the few
+episodes that finished in a chunk, so an episode that ends one step apart moves them in a jump.
+A behavioural change (another key split, a term dropped or added) moves them far more, and
+moves the losses and actors too.
 """
 
 import dataclasses

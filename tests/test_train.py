@@ -26,6 +26,7 @@ import jax
 import numpy as np
 import optax
 import pytest
+from compile_flags import FULL_OPT
 
 from mbca_jax import credit_modes, runner, train
 from mbca_jax import networks as nets
@@ -92,12 +93,6 @@ REQUIRED_FIELDS = (
 TIMING_FIELDS = ("steps_per_sec", "wall_time", "compile_s")
 
 
-# XLA's default optimisation level, for the LEARN runs (conftest.py compiles the tests' other
-# programs at level 0: quicker to compile, slower to run). Their outputs are then bit-identical
-# to the same trainer's outside the tests, where the learning margins were measured.
-FULL_OPT = {"xla_backend_optimization_level": 3}
-
-
 @functools.cache
 def _trained(env: str, credit: str):
     """(trainer, final TrainState, metrics of every chunk stacked to (chunks, seeds, K))."""
@@ -105,7 +100,8 @@ def _trained(env: str, credit: str):
     cfg = dataclasses.replace(base, **VARIANTS.get(credit, dict(credit=credit)))
     trainer = train.make_trainer(cfg)
     init_seeds, chunk = trainer.init_seeds, trainer.chunk
-    if base is LEARN:
+    if base is LEARN:  # at XLA's default level: the programs the learning margins were measured
+        # on, outside the tests (the other tests' programs compile at level 0, compile_flags.py)
         init_seeds = jax.jit(trainer.init_seeds_fn, compiler_options=FULL_OPT)
         chunk = jax.jit(trainer.chunk_fn, compiler_options=FULL_OPT)
     ts = init_seeds(jax.random.PRNGKey(cfg.seed))

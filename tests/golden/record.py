@@ -4,7 +4,8 @@
 
 Each file holds one configuration (tests/test_train.py's TINY shapes, one credit mode or
 option), the non-timing fields of every metrics.jsonl record of `train.run` on it, and the
-final actor parameters of every seed. Record them from code whose behaviour is the reference:
+final actor parameters of every seed, from programs compiled at XLA's optimisation level 0 as
+the tests compile them (compile_flags.py). Record them from code whose behaviour is the reference:
 a change meant to keep behaviour (a refactor) must leave them matching; a change meant to alter
 it re-records them in the same commit and says why.
 """
@@ -24,6 +25,9 @@ from flax import serialization
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))  # tests/ (for test_train's TINY)
 
+from compile_flags import lowest_opt_level  # noqa: E402
+
+lowest_opt_level()  # the tests' programs (compile_flags.py), before JAX creates its backend
 from test_train import TIMING_FIELDS, TINY  # noqa: E402
 
 from mbca_jax import train  # noqa: E402
