@@ -7,9 +7,10 @@
 A row is one method: the runs (of any input file) with the same label up to a " base seed K"
 suffix, robot and settings, their seeds pooled; a base seed run again (on another card: other
 float rounding; on the same one: another run of the same program) is a replicate of the same
-seeds, not new seeds, so it starts a second row of that method. Settings are every TrainConfig field that is
-not the credit's (`CREDIT_FIELDS`) or bookkeeping (`IGNORED_FIELDS`); the column "settings"
-lists those that differ from both the scale's batch and step count and TrainConfig's defaults.
+seeds, not new seeds, so it starts a second row of that method. Settings are every
+TrainConfig field that is not the credit's (`CREDIT_FIELDS`) or bookkeeping (`IGNORED_FIELDS`);
+the column "settings" lists those that differ from both the scale's batch and step count and
+TrainConfig's defaults.
 Its MAPPO is the run of `credit=shared` with the same robot and settings, restricted to the base
 seeds the row has (so both sides ran on the same seeds); p is the one-sided Mann–Whitney
 probability that MAPPO's seeds rank at least as low as they do if the row's method were no better
@@ -133,9 +134,8 @@ def _row_key(groups: dict, key: tuple, seed: int, card: str, file: str) -> tuple
     """The key of the row a run of `key` joins: of the rows whose base `seed` is unrun, one
     with runs from the same `file`, else from the same `card`, else the first; a new one when
     every row has run it (a seed run again, on any card, is a replicate row)."""
-    replicas = itertools.count()
     free = []
-    for replica in replicas:
+    for replica in itertools.count():
         row = groups.get((*key, replica))
         if row is None:
             break
