@@ -136,16 +136,16 @@ def make_cases(
 
 def time_case(fn: Callable, args: tuple, repeats: int) -> dict:
     try:
-        f = jax.jit(fn)
         t = time.perf_counter()
-        jax.block_until_ready(f(*args))
+        f = jax.jit(fn).lower(*args).compile()  # compiled once: timed and its HLO read
         compile_s = time.perf_counter() - t
+        jax.block_until_ready(f(*args))  # warm-up
         times = []
         for _ in range(repeats):
             t = time.perf_counter()
             jax.block_until_ready(f(*args))
             times.append(time.perf_counter() - t)
-        hlo = f.lower(*args).compile().as_text() or ""
+        hlo = f.as_text() or ""
         return {
             "ms": 1e3 * sum(times) / len(times),
             "compile_s": compile_s,
