@@ -30,6 +30,7 @@ CREDIT_TRACES = ("grand", "shared")
 CREDIT_TERMINATIONS = ("observed", "model")
 CREDIT_GRANDS = ("model", "observed")
 CREDIT_BOOTSTRAPS = ("value", "none")
+CREDIT_CONTROLS = ("none", "ctrl-cost", "noise")  # control arms of --credit-on-gae's φ
 ADV_NORM_SCOPES = ("agent", "team")
 FIT_KERNELS = ("auto", "xla", "pallas")  # how the actors' and critic's optimizer steps run
 PALLAS_ROWS = 16  # the Pallas fit kernels' PPO minibatches: a multiple of this many transitions
@@ -88,6 +89,7 @@ class TrainConfig:
     credit_grand: str = "model"  # v(N): the model's (or Q's) value | the observed λ-return
     credit_bootstrap: str = "value"  # v(C) = f_r + γ V(s + f_s) | f_r alone ("none")
     credit_on_gae: float = 0.0  # β > 0: A_i = A^GAE + β (φ_i - mean_j φ_j) (0 = φ_i, the paper's)
+    credit_control: str = "none"  # a control arm for φ in --credit-on-gae: ctrl-cost | noise
     # Scale
     # The CPU defaults are the README's demo: 2 seeds x 64 envs x 16-step rollouts, 0.41 M steps
     # per seed, ~3 min on 2 CPU cores, in which MB-Shapley's printed HalfCheetah return rises
@@ -363,7 +365,7 @@ FIELD_GROUPS: dict[str, tuple[str, ...]] = {
     "credit": (
         "credit", "semivalue", "samples", "credit_chunk", "default_action", "credit_horizon",
         "credit_lambda", "credit_trace", "credit_termination", "credit_grand", "credit_bootstrap",
-        "credit_on_gae",
+        "credit_on_gae", "credit_control",
         "model_lr", "model_epochs", "model_minibatch_size", "dynamics_hidden", "reward_hidden",
         "q_hidden",
     ),
@@ -537,6 +539,12 @@ def _check_credit_options(c: TrainConfig) -> None:
             "is for --credit model|q with --credit-lambda 0 (a trace shared by every agent "
             f"cancels in φ_i - mean_j φ_j; got --credit {c.credit}, --credit-lambda "
             f"{c.credit_lambda})",
+        )
+    _one_of("--credit-control", c.credit_control, CREDIT_CONTROLS, "control ")
+    if c.credit_control != "none" and c.credit_on_gae <= 0:
+        raise ConfigError(
+            "--credit-control",
+            f"{c.credit_control} replaces the semivalue φ of --credit-on-gae B: give B > 0",
         )
 
 
@@ -713,6 +721,12 @@ _HELP = {
     "mean_j φ_j): the team keeps MAPPO's advantage and the semivalue only shares it out "
     "(the second term sums to 0 over the agents). 0 = the semivalue φ_i itself, the paper's "
     "(model and q credit, --credit-lambda 0)",
+    "credit_control": "a control arm for --credit-on-gae B (what the learned model's credit "
+    "adds): ctrl-cost replaces the semivalue φ_i by the agent's own control cost "
+    "c_i = -w Σ a_i² (the task's weight w, the applied actions; no model is fitted), so "
+    "A_i = A^GAE + B (c_i - mean_j c_j), a model-free shaping; noise keeps the model's φ but "
+    "permutes it across the batch's states (each agent's φ of another state: its size, no "
+    "information about this state). none = φ itself",
     "credit_chunk": "evaluate coalition values this many states at a time (0 = all; bounds memory)",
     "seeds": "independent seeds trained together (vmapped) in one program",
     "seed": "base random seed",

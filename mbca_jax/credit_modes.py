@@ -16,7 +16,9 @@ The options beyond the paper are pieces composed onto a mode, each a small funct
 `observed_grand` (v(N) := the observed λ-return), `with_trace` (the λ-trace added to v(N)),
 `on_gae` (MAPPO's advantage plus the semivalue's deviation from the team mean),
 the model's `horizon` and `termination` rules (in `model_game`). With no option set, `make`
-composes the paper's method and nothing else.
+composes the paper's method and nothing else. Control arms for what the model's φ adds inside
+`on_gae`: `ctrl_cost_advantage` (each agent's own control cost, no model) and
+`permuted_across_states` (φ of other states).
 """
 
 from __future__ import annotations
@@ -50,6 +52,8 @@ __all__ = [
     "with_trace",
     "on_gae",
     "shared_advantage",
+    "ctrl_cost_advantage",
+    "permuted_across_states",
     "model_stats",
 ]
 
@@ -211,6 +215,30 @@ def on_gae(advantage: AdvantageFn, beta: float) -> AdvantageFn:
     return mixed
 
 
+def ctrl_cost_advantage(ctrl_cost_weight: float) -> AdvantageFn:
+    """Each agent's own control cost c_i = -w Σ_k a_ik² (B, N) of the applied actions `d.a_env`
+    (B, N, A; clipped, unused slots zero) and the task's weight w: the additive per-agent term of
+    the reward, with no model. The control arm of `on_gae` (`--credit-control ctrl-cost`)."""
+
+    def advantage(ts: TrainState, key: Array, d: Derived, value: ValueFn) -> Array:
+        return -ctrl_cost_weight * jnp.sum(jnp.square(d.a_env), axis=-1)
+
+    return advantage
+
+
+def permuted_across_states(advantage: AdvantageFn) -> AdvantageFn:
+    """`advantage` (B, N) with its rows permuted at random (a fresh permutation per call): every
+    agent gets its credit of another state of the batch, the same values and size, but no
+    information about the state it acted in (`--credit-control noise`). The inner advantage
+    sees the same key as without the permutation."""
+
+    def permuted(ts: TrainState, key: Array, d: Derived, value: ValueFn) -> Array:
+        phi = advantage(ts, key, d, value)
+        return phi[jax.random.permutation(jax.random.fold_in(key, 1), phi.shape[0])]
+
+    return permuted
+
+
 def shared_advantage(n: int) -> AdvantageFn:
     """MAPPO: the shared GAE advantage (B,) broadcast to every agent (B, N)."""
     return lambda ts, key, d, value: jnp.broadcast_to(d.gae_adv[:, None], (d.gae_adv.shape[0], n))
@@ -222,6 +250,9 @@ def make(cfg: Any, env: Any) -> CreditMode:
     n = env.n_agents
     if cfg.credit == "shared":
         return CreditMode(init=lambda key: {}, fit_loss=None, advantage=shared_advantage(n))
+    if cfg.credit_control == "ctrl-cost":  # model-free: nothing to fit
+        advantage = on_gae(ctrl_cost_advantage(env.task.ctrl_cost_weight), cfg.credit_on_gae)
+        return CreditMode(init=lambda key: {}, fit_loss=None, advantage=advantage)
     p = semivalue_p(cfg.semivalue, n)
     if cfg.credit == "model":
         init, fit_loss = _model_init(cfg, env), _model_loss
@@ -232,6 +263,8 @@ def make(cfg: Any, env: Any) -> CreditMode:
     if cfg.credit_grand == "observed":
         game = observed_grand(game)
     advantage = semivalue_advantage(game, p, cfg.samples, cfg.credit_chunk)
+    if cfg.credit_control == "noise":
+        advantage = permuted_across_states(advantage)
     if cfg.credit_lambda > 0:
         advantage = with_trace(advantage, p[n - 1] if cfg.credit_trace == "grand" else 1.0)
     if cfg.credit_on_gae > 0:

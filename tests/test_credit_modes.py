@@ -153,3 +153,40 @@ def test_the_papers_model_credit_is_the_plain_composition():
     want = credit_lib.semivalue_credit(fn, jax.random.PRNGKey(3), d.s, d.a_env, extra, p, 0)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
     assert float(jnp.std(want)) > 1e-3  # a game in which the agents' credits differ
+
+
+def test_ctrl_cost_advantage_is_each_agents_own_control_cost():
+    """c_i = -w Σ_k a_ik², against a loop over states, agents and action slots; inside
+    `on_gae` it gives A^GAE + β (c_i - mean_j c_j)."""
+    d = _derived()
+    w = 0.5
+    got = np.asarray(credit_modes.ctrl_cost_advantage(w)(None, None, d, None))
+    a = np.asarray(d.a_env, np.float64)
+    want = np.zeros((B, N))
+    for b in range(B):
+        for i in range(N):
+            for k in range(A):
+                want[b, i] -= w * a[b, i, k] ** 2
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    mixed = np.asarray(
+        credit_modes.on_gae(credit_modes.ctrl_cost_advantage(w), 2.0)(None, None, d, None)
+    )
+    gae = np.asarray(d.gae_adv, np.float64)[:, None]
+    np.testing.assert_allclose(mixed, gae + 2.0 * (want - want.mean(1, keepdims=True)), rtol=1e-5)
+
+
+def test_permuted_across_states_gives_every_agent_another_states_credit():
+    """The rows of the inner advantage (same key) permuted: each state's row is some state's
+    row, every row used once, not in place for this batch and key; a fresh key permutes anew."""
+    d = _derived()
+    base = lambda ts, key, d, value: jax.random.normal(key, (B, N))
+    key = jax.random.PRNGKey(7)
+    inner = np.asarray(base(None, key, d, None))
+    got = np.asarray(credit_modes.permuted_across_states(base)(None, key, d, None))
+    rows = [int(np.flatnonzero((inner == got[b]).all(1))[0]) for b in range(B)]
+    assert sorted(rows) == list(range(B)) and rows != list(range(B))
+    np.testing.assert_array_equal(got, inner[rows])
+    other = np.asarray(
+        credit_modes.permuted_across_states(base)(None, jax.random.PRNGKey(8), d, None)
+    )
+    assert not np.array_equal(np.sort(other, 0), np.sort(got, 0))  # another inner draw

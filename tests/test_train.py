@@ -38,6 +38,7 @@ CREDITS = ("model", "q", "shared")
 VARIANTS = {
     "loo-observed-grand": dict(credit="model", semivalue="loo", credit_grand="observed"),
     "model-team-adv-norm": dict(credit="model", adv_norm_scope="team"),
+    "ctrl-cost-control": dict(credit="model", credit_on_gae=1.0, credit_control="ctrl-cost"),
 }
 
 # Plumbing: the smallest networks and batches the checks need; episodes of 10 steps finish;
@@ -749,6 +750,52 @@ def test_credit_on_gae_adds_the_semivalues_deviation_from_the_team_mean_to_gae()
         dict(credit_on_gae=1.0, credit_lambda=0.9),
     ):
         with pytest.raises(ConfigError, match="--credit-on-gae"):
+            dataclasses.replace(cfg, **bad).validate()
+
+
+def test_credit_controls_replace_the_semivalue_inside_credit_on_gae():
+    """--credit-control: ctrl-cost gives A_i = A^GAE + β (c_i - mean_j c_j), c_i = -w Σ a_i²
+    over agent i's applied actions (summed by hand here; the agents' costs add up to the env's
+    own control cost) and fits no model; noise gives the share-out's advantage with the states
+    permuted (same data and key: every row is one of its rows, each used once). Misuse is
+    refused."""
+    beta = 1.0
+    cfg = dataclasses.replace(
+        TINY, credit="model", adv_norm=False, credit_on_gae=beta, credit_bootstrap="none"
+    )
+    share = train.make_trainer(cfg)
+    ts = jax.jit(share.init)(jax.random.PRNGKey(3))
+    ts, d = jax.jit(share.phases["prepare"])(ts, _random_batch(share, ts, 8, live=True))
+    key = jax.random.PRNGKey(5)
+    shared_out = np.asarray(jax.jit(share.phases["credit"])(ts, key, d)[0], np.float64)
+
+    ctrl = train.make_trainer(dataclasses.replace(cfg, credit_control="ctrl-cost"))
+    assert ctrl.init(jax.random.PRNGKey(0)).model == {}  # no learned model
+    got = np.asarray(jax.jit(ctrl.phases["credit"])(ts, key, d)[0], np.float64)
+    env, a = ctrl.env, np.asarray(d.a_env, np.float64)
+    w = env.task.ctrl_cost_weight
+    c = np.zeros(a.shape[:2])
+    for b in range(a.shape[0]):
+        for i in range(env.n_agents):
+            for k in np.flatnonzero(np.asarray(env.action_mask)[i]):
+                c[b, i] -= w * a[b, i, k] ** 2
+    np.testing.assert_allclose(-c.sum(1), np.asarray(env.ctrl_cost(d.a_env)), rtol=1e-5)
+    gae = np.asarray(d.gae_adv, np.float64)[:, None]
+    np.testing.assert_allclose(
+        got, gae + beta * (c - c.mean(1, keepdims=True)), rtol=1e-4, atol=1e-6
+    )
+    assert np.abs(c - c.mean(1, keepdims=True)).max() > 1e-3
+
+    noise = train.make_trainer(dataclasses.replace(cfg, credit_control="noise"))
+    got = np.asarray(jax.jit(noise.phases["credit"])(ts, key, d)[0], np.float64)
+    dev, got_dev = shared_out - gae, got - gae[np.arange(len(gae))]
+    # got = A^GAE + β (φ_perm - mean φ_perm): its deviation from A^GAE is a permutation of
+    # the share-out's deviation rows
+    rows = [int(np.argmin(np.abs(dev - r).sum(1))) for r in got_dev]
+    np.testing.assert_allclose(got_dev, dev[rows], rtol=1e-4, atol=1e-5)
+    assert sorted(rows) == list(range(len(rows))) and rows != list(range(len(rows)))
+    for bad in (dict(credit_control="oracles"), dict(credit_control="noise", credit_on_gae=0.0)):
+        with pytest.raises(ConfigError, match="--credit-control"):
             dataclasses.replace(cfg, **bad).validate()
 
 

@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# One device call: the control arms of the credit share-out on one robot, every arm a process of
+# its own on the one GPU at the same time (their learning does not depend on the others; the
+# card's idle time between small kernels is shared out). Arms (ARMS, space-separated):
+#   mappo      MAPPO
+#   share      MB-Shapley's semivalue shared out on MAPPO's advantage (--credit-on-gae B)
+#   ctrl-cost  the same share-out of each agent's own control cost (--credit-control ctrl-cost)
+#   noise      the share-out with φ permuted across states (--credit-control noise)
+# As the device command, from the repo root (carry .whl, after bash ../shared/device/wheels.sh):
+#   ENV=ant bash experiments/gpu_controls.sh
+# Results: $OUT/controls_<env>_<arm>.json (run_figure.py files, figure "controls").
+set -uo pipefail
+export PYTHONUNBUFFERED=1
+OUT=${OUT:-experiments/results}
+ENV=${ENV:-ant}
+ARMS=${ARMS:-mappo share ctrl-cost noise}
+SEEDS=${SEEDS:-8}
+BASE_SEED=${BASE_SEED:-1000}
+BETA=${BETA:-1.0}
+SHARE=${SHARE:-credit_on_gae=$BETA credit_bootstrap=none}  # Ant's share-out: the reward part
+SET=${SET:-solver_iterations=4 ls_iterations=4}
+NUM_ENVS=${NUM_ENVS:-1024}
+TOTAL_STEPS=${TOTAL_STEPS:-10485760}
+CHUNK=${CHUNK:-10}  # iterations per log point
+MODEL_MB=${MODEL_MB:-8192}
+TRAIN_S=${TRAIN_S:-}
+TAG=${TAG:-}
+mkdir -p "$OUT"
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+n=$(echo $ARMS | wc -w)
+export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $n, 3))")
+arm_fields() {
+    case $1 in
+        mappo) echo "MAPPO|" ;;
+        share) echo "MB-Shapley|$SHARE" ;;
+        ctrl-cost) echo "MB-Shapley|$SHARE credit_control=ctrl-cost" ;;
+        noise) echo "MB-Shapley|$SHARE credit_control=noise" ;;
+        *) echo "unknown arm $1" >&2; exit 2 ;;
+    esac
+}
+for arm in $ARMS; do
+    IFS='|' read -r method fields <<< "$(arm_fields $arm)"
+    python3 experiments/run_figure.py --figure overall --record-as controls --env "$ENV" \
+        --methods "$method" --seeds "$SEEDS" --num-envs "$NUM_ENVS" --total-steps "$TOTAL_STEPS" \
+        --model-minibatch-size "$MODEL_MB" --iterations-per-chunk "$CHUNK" \
+        $(for kv in $SET $fields seed=$BASE_SEED; do echo --set "$kv"; done) \
+        ${TRAIN_S:+--time-budget-s "$TRAIN_S"} \
+        --label-suffix " $arm$TAG base seed $BASE_SEED" \
+        --out "$OUT/controls_${ENV}_${arm}${TAG// /_}.json" > "$OUT/controls_${ENV}_${arm}.log" 2>&1 &
+done
+wait
+for arm in $ARMS; do echo "== $arm"; grep -v "warp\|settotalmass" "$OUT/controls_${ENV}_${arm}.log" | tail -4; done
