@@ -96,10 +96,43 @@ def summarise(run: dict, figure: str, env: str, card: str) -> dict:
         "mean_forward_reward": forward_reward(run["metrics"], tail),
         "steps_per_sec": float(np.median([m["steps_per_sec"] for m in run["metrics"]])),
         "card": card,
+        # the seeds' own finals (to recompute a p value), the base seed they come from, and
+        # the credit's control arm (`--credit-control`) where it has one
+        "base_seed": cfg.get("seed", 0),
+        "final_returns": [float(v) for v in final],
+        "control": None if cfg.get("credit_control", "none") == "none" else cfg["credit_control"],
+        "ctrl_cost_per_step": ctrl_cost_per_step(run["metrics"], tail, env),
+        "steps_per_episode": steps_per_episode(run["metrics"], tail, cfg),
     }
 
 
 FWD = "mean_forward_reward"
+
+
+def ctrl_cost_per_step(metrics: list[dict], tail: int, env: str) -> float | None:
+    """The control cost per env step over the last `tail` log points: forward reward +
+    healthy reward − reward (the reward's own split, `MultiAgentEnv.forward_reward`); None
+    where a point lacks the forward reward."""
+    from mbca_jax.envs import task_spec
+
+    last = metrics[-tail:]
+    if not logged(last, FWD):
+        return None
+    healthy = task_spec(env).healthy_reward
+    cost = [m[FWD] + healthy - m["mean_reward"] for m in last]
+    return float(np.mean(cost))
+
+
+def steps_per_episode(metrics: list[dict], tail: int, cfg: dict) -> float | None:
+    """Env steps per ended episode over the last `tail` log points: each point's env steps of
+    all seeds (its chunk) over the whole episodes ended in it; in steady state, the mean episode
+    length. None where no episode ended or the config lacks the batch."""
+    need = ("num_envs", "rollout_length", "iterations_per_chunk", "seeds")
+    last = metrics[-tail:]
+    if any(k not in cfg for k in need) or not all(m.get("episodes") for m in last):
+        return None
+    per_point = cfg["num_envs"] * cfg["rollout_length"] * cfg["iterations_per_chunk"] * cfg["seeds"]
+    return float(per_point * len(last) / sum(m["episodes"] for m in last))
 
 
 def logged(metrics: list[dict], key: str) -> bool:

@@ -504,3 +504,65 @@ def test_study_table_pools_base_seeds_and_pairs_each_method_with_its_mappo(tmp_p
         assert "no such file" in capsys.readouterr().err
     finally:
         sys.argv = argv
+
+
+_spec_ct = importlib.util.spec_from_file_location(
+    "controls_table", os.path.join(_ROOT, "experiments", "controls_table.py")
+)
+controls_table = importlib.util.module_from_spec(_spec_ct)
+_spec_ct.loader.exec_module(controls_table)
+
+
+def test_controls_table_tests_each_arm_against_mappo_and_the_ctrl_cost_control(tmp_path, capsys):
+    """Arms pool their base seeds; p is study_table's Mann–Whitney on the base seeds both ran,
+    against MAPPO and against the ctrl-cost control of the same robot and settings; the summary
+    columns: control cost = forward + healthy − reward (Ant's healthy reward 1), env steps per
+    ended episode = a point's env steps of all seeds over its episodes."""
+
+    def run(label, credit, seed, finals, control="none", fwd=3.0, reward=3.5):
+        r = _run(label, credit, [finals] * 10)
+        for m in r["metrics"]:
+            m.update(mean_forward_reward=fwd, mean_reward=reward, episodes=4)
+        r["config"].update(
+            seed=seed, credit_control=control, num_envs=16, rollout_length=8,
+            iterations_per_chunk=5, seeds=2,
+        )  # fmt: skip
+        return r
+
+    runs = [
+        run("MAPPO base seed 1000", "shared", 1000, [10.0, 11.0]),
+        run("MAPPO base seed 1002", "shared", 1002, [12.0, 13.0]),
+        run("share base seed 1000", "model", 1000, [20.0, 21.0], fwd=2.0, reward=2.75),
+        run("share base seed 1002", "model", 1002, [22.0, 23.0], fwd=2.0, reward=2.75),
+        run("ctrl base seed 1000", "model", 1000, [15.0, 16.0], control="ctrl-cost"),
+        run("ctrl base seed 1002", "model", 1002, [17.0, 30.0], control="ctrl-cost"),
+        run("noise base seed 1000", "model", 1000, [5.0, 6.0], control="noise"),
+    ]
+    path = tmp_path / "controls_ant.json"
+    path.write_text(json.dumps({"figure": "controls", "env": "ant", "card": "c", "runs": runs}))
+    rows = {r["method"]: r for r in controls_table.rows(controls_table.arms([str(path)]))}
+    assert sorted(rows) == ["MAPPO", "ctrl", "noise", "share"]
+    share, ctrl, noise = rows["share"], rows["ctrl"], rows["noise"]
+    assert share["final_returns"] == [20.0, 21.0, 22.0, 23.0] and share["base_seeds"] == [
+        1000,
+        1002,
+    ]
+    mw = study_table.mann_whitney_greater
+    assert share["p_vs_mappo"] == pytest.approx(mw([20, 21, 22, 23], [10, 11, 12, 13]))
+    assert share["p_vs_ctrl_cost"] == pytest.approx(mw([20, 21, 22, 23], [15, 16, 17, 30]))
+    assert noise["p_vs_mappo"] == pytest.approx(mw([5, 6], [10, 11]))  # base seed 1000 only
+    assert ctrl["control"] == "ctrl-cost" and ctrl["p_vs_ctrl_cost"] is None
+    assert rows["MAPPO"]["p_vs_mappo"] is None
+    assert share["ctrl_cost_per_step"] == pytest.approx(2.0 + 1.0 - 2.75)
+    assert share["steps_per_episode"] == pytest.approx(16 * 8 * 5 * 2 / 4)
+    summary = plot_figures.summarise(runs[4], "controls", "ant", "c")
+    assert summary["control"] == "ctrl-cost" and summary["base_seed"] == 1000
+    assert summary["final_returns"] == [15.0, 16.0]
+    assert plot_figures.summarise(runs[0], "controls", "ant", "c")["control"] is None
+    import subprocess
+
+    out = subprocess.run(
+        [sys.executable, os.path.join(_ROOT, "experiments", "controls_table.py"), str(path)],
+        capture_output=True, text=True, check=True,
+    ).stdout  # fmt: skip
+    assert "| share | c | 4 | 21.5 ± 1.1 | 2.00 | 0.250 | 320 |" in out
