@@ -47,6 +47,8 @@ import jax.numpy as jnp
 import numpy as np
 import records as results
 
+from mbca_jax import xla_flags
+
 # Brax's published PPO settings (notebooks/training.ipynb, `train_fn` table).
 PUBLISHED: dict[str, dict[str, Any]] = {
     "halfcheetah": dict(
@@ -328,6 +330,7 @@ def meta() -> dict[str, Any]:
 
 
 def main() -> None:
+    xla_flags.for_this_process()  # before the first JAX computation
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )

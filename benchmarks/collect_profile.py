@@ -26,7 +26,11 @@ import jax.numpy as jnp
 import records
 
 from mbca_jax import networks as nets
-from mbca_jax import ppo, rollout
+from mbca_jax import (
+    ppo,
+    rollout,
+    xla_flags,  # noqa: E402
+)
 from mbca_jax.config import TrainConfig
 from mbca_jax.hardware import card_name
 from mbca_jax.train import Trainer, make_trainer
@@ -97,6 +101,7 @@ def profile(cfg: TrainConfig, repeats: int, rounds: int) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> dict:
+    xla_flags.for_this_process()  # before the first JAX computation
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )

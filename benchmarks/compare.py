@@ -62,6 +62,7 @@ import env_throughput  # noqa: E402
 import trainer_throughput as tt  # noqa: E402
 from records import load, save  # noqa: E402
 
+from mbca_jax import xla_flags  # noqa: E402
 from mbca_jax.config import TrainConfig  # noqa: E402
 from mbca_jax.envs import DEFAULT_PARTITION, solver_defaults  # noqa: E402
 from mbca_jax.hardware import card_name  # noqa: E402
@@ -374,6 +375,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main() -> None:
+    xla_flags.for_this_process()  # before the first JAX computation
     args = parse_args()
     if args.table:
         records = load(args.table)

@@ -44,6 +44,7 @@ sys.path.insert(0, os.path.dirname(HERE))
 import compare  # noqa: E402
 import trainer_throughput as tt  # noqa: E402
 
+from mbca_jax import xla_flags  # noqa: E402
 from mbca_jax.config import TrainConfig  # noqa: E402
 from mbca_jax.hardware import card_name  # noqa: E402
 
@@ -218,6 +219,7 @@ def env_count_table(run: list[dict[str, Any]], env: str, png: str) -> str:
 
 
 def main() -> None:
+    xla_flags.for_this_process()  # before the first JAX computation
     on_gpu = jax.devices()[0].platform == "gpu"
     suffix = "" if on_gpu else f"_{jax.devices()[0].platform}"
     ap = argparse.ArgumentParser(

@@ -22,6 +22,7 @@ import jax
 import mujoco
 import records
 
+from mbca_jax import xla_flags  # noqa: E402
 from mbca_jax.envs import DEFAULT_PARTITION, make
 
 
@@ -94,6 +95,7 @@ def measure(name: str, n_envs: int, steps: int, iterations: int, ls_iterations: 
 
 
 def main() -> None:
+    xla_flags.for_this_process()  # before the first JAX computation
     device = jax.devices()[0]
     on_gpu = device.platform == "gpu"
     ap = argparse.ArgumentParser(

@@ -37,7 +37,12 @@ import kernel_profile as kp  # noqa: E402
 from records import load, save, stamp  # noqa: E402
 from semivalue_kernels import timeit  # noqa: E402
 
-from mbca_jax import algorithm, envs, ppo  # noqa: E402
+from mbca_jax import (  # noqa: E402
+    algorithm,
+    envs,
+    ppo,
+    xla_flags,  # noqa: E402
+)
 from mbca_jax import fused_actor_step as fas  # noqa: E402
 from mbca_jax import fused_critic_step as fcs  # noqa: E402
 from mbca_jax import networks as nets  # noqa: E402
@@ -156,6 +161,7 @@ def line(r: dict) -> str:
 
 
 def main() -> None:
+    xla_flags.for_this_process()  # before the first JAX computation
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--envs", default="halfcheetah,ant")
     ap.add_argument("--fits", default=",".join(FITS))

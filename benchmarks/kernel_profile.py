@@ -39,6 +39,7 @@ import jax
 import phase_profile
 import records
 
+from mbca_jax import xla_flags  # noqa: E402
 from mbca_jax.config import TrainConfig
 from mbca_jax.hardware import card_name
 from mbca_jax.train import make_trainer
@@ -254,6 +255,7 @@ def table(phases: dict[str, dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
+    xla_flags.for_this_process()  # before the first JAX computation
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )

@@ -19,6 +19,7 @@ import env_throughput
 import jax
 import records
 
+from mbca_jax import xla_flags  # noqa: E402
 from mbca_jax.config import TrainConfig
 from mbca_jax.hardware import card_name
 from mbca_jax.train import Trainer, make_trainer
@@ -128,6 +129,7 @@ def config_fields(args: argparse.Namespace, cfg: TrainConfig) -> dict:
 
 
 def main() -> None:
+    xla_flags.for_this_process()  # before the first JAX computation
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )

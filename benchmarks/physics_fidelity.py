@@ -22,6 +22,7 @@ import mujoco
 import numpy as np
 import records
 
+from mbca_jax import xla_flags  # noqa: E402
 from mbca_jax.envs import load_model, make
 
 
@@ -99,6 +100,7 @@ def measure(name: str, iterations: int, ls_iterations: int, steps: int, seed: in
 
 
 def main() -> None:
+    xla_flags.for_this_process()  # before the first JAX computation
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )

@@ -31,6 +31,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from records import load, save  # noqa: E402
 
 from mbca_jax import semivalues as sv  # noqa: E402
+from mbca_jax import xla_flags  # noqa: E402
 from mbca_jax.hardware import card_name, cpu_model  # noqa: E402
 
 STATE_DIM = {6: 17, 8: 27}
@@ -109,6 +110,7 @@ def device_name() -> str:
 
 
 def main() -> None:
+    xla_flags.for_this_process()  # before the first JAX computation
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--states", type=int, default=None, help="batch of states (default 65536)")
     ap.add_argument("--n", default="6,8", help="agent counts, comma separated (6 and/or 8)")

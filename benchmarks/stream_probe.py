@@ -31,6 +31,7 @@ from jax.experimental import pallas as pl
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import records  # noqa: E402
 
+from mbca_jax import xla_flags  # noqa: E402
 from mbca_jax.hardware import card_name  # noqa: E402
 
 
@@ -156,6 +157,7 @@ def time_case(fn: Callable, args: tuple, repeats: int) -> dict:
 
 
 def main(argv: list[str] | None = None) -> dict:
+    xla_flags.for_this_process()  # before the first JAX computation
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--small", action="store_true", help="tiny shapes (a CPU check)")
     p.add_argument("--chain-len", type=int, default=2000, help="steps of the elementwise scan")

@@ -26,6 +26,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from mbca_jax import xla_flags  # noqa: E402
 from mbca_jax.cache import enable_compile_cache
 from mbca_jax.config import TrainConfig
 from mbca_jax.envs import DEFAULT_PARTITION
@@ -221,6 +222,7 @@ def fmt(rec: dict[str, Any]) -> str:
 
 
 def main() -> None:
+    xla_flags.for_this_process()  # before the first JAX computation
     import env_throughput
     import records as results
 

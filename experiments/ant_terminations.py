@@ -22,7 +22,10 @@ import jax
 import mujoco
 import numpy as np
 
-from mbca_jax import envs
+from mbca_jax import (
+    envs,
+    xla_flags,  # noqa: E402
+)
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "benchmarks"))
 from trainer_throughput import card_name  # noqa: E402
@@ -97,6 +100,7 @@ def row(sim, iterations, ls_iterations, n_envs, steps, below, above, z, t0) -> d
 
 
 def main() -> None:
+    xla_flags.for_this_process()  # before the first JAX computation
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )

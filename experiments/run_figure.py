@@ -38,6 +38,7 @@ import jax
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from scales import SCALES, scale_sizes  # noqa: E402
 
+from mbca_jax import xla_flags  # noqa: E402
 from mbca_jax.config import ConfigError, TrainConfig  # noqa: E402
 from mbca_jax.hardware import card_name  # noqa: E402
 from mbca_jax.train import run  # noqa: E402
@@ -131,6 +132,7 @@ def load_results(path: str, figure: str, env: str) -> dict:
 
 
 def main() -> None:
+    xla_flags.for_this_process()  # before the first JAX computation
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )

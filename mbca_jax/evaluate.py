@@ -22,7 +22,7 @@ from flax import serialization
 
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
-from mbca_jax import rollout
+from mbca_jax import rollout, xla_flags
 from mbca_jax.cache import enable_compile_cache
 from mbca_jax.config import OneLineParser, TrainConfig
 
@@ -71,6 +71,7 @@ def evaluate(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    xla_flags.for_this_process()
     enable_compile_cache()
     ap = OneLineParser(
         prog="python -m mbca_jax.evaluate",

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from mbca_jax import xla_flags
 from mbca_jax.cache import enable_compile_cache
 from mbca_jax.runs import OneLineParser, ViewError, check_out
 
@@ -335,6 +336,7 @@ def build_parser() -> OneLineParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    xla_flags.for_this_process()
     enable_compile_cache()
     p = build_parser()
     a = p.parse_args(argv)

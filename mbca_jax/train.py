@@ -24,7 +24,7 @@ import dataclasses
 import sys
 from collections.abc import Sequence
 
-from mbca_jax import parallel
+from mbca_jax import parallel, xla_flags
 from mbca_jax.algorithm import PHASES, Setup, Trainer, make_setup, make_trainer
 from mbca_jax.config import ConfigError, TrainConfig, parse_args
 from mbca_jax.rollout import Batch
@@ -59,6 +59,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from mbca_jax.cache import enable_compile_cache
     from mbca_jax.config import build_parser
 
+    xla_flags.for_this_process()
     enable_compile_cache()
 
     parser = build_parser()

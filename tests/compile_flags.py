@@ -7,7 +7,7 @@ must be set before JAX creates its backend; the subprocesses the tests start inh
 XLA_FLAGS that already name a level are left alone.
 """
 
-import os
+from mbca_jax.xla_flags import add_flag
 
 OPT_FLAG = "--xla_backend_optimization_level"
 # XLA's default level, for programs that execute far more than they compile (test_train's
@@ -16,8 +16,7 @@ FULL_OPT = {"xla_backend_optimization_level": 3}
 
 
 def lowest_opt_level() -> None:
-    if OPT_FLAG not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {OPT_FLAG}=0".strip()
+    add_flag(OPT_FLAG, "0")
 
 
 def users_flags(flags: str) -> str:

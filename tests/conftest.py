@@ -1,4 +1,5 @@
-"""Test setup: XLA's CPU backend at its lowest optimisation level (compile_flags.py), and JAX's
+"""Test setup: XLA's CPU backend at its lowest optimisation level (compile_flags.py) with the
+flags the package's programs set (mbca_jax/xla_flags.py), and JAX's
 persistent compilation cache, so repeated compiles of the same jitted function (across test
 modules and runs) are read from disk."""
 
@@ -6,7 +7,10 @@ import os
 
 from compile_flags import lowest_opt_level
 
+from mbca_jax import xla_flags
+
 lowest_opt_level()  # before JAX creates its backend (compile_flags.py)
+xla_flags.for_this_process()  # the flags the package's programs run with
 
 from mbca_jax.cache import enable_compile_cache  # noqa: E402
 

@@ -697,6 +697,10 @@ def test_shared_functions_compiled_once():
 
 
 _MANY_ENVS = """
+import os
+from mbca_jax import xla_flags
+assert "XLA_FLAGS" not in os.environ  # importing the package sets nothing
+xla_flags.for_this_process()  # what every command line of the package does first
 import jax, jax.numpy as jnp
 from mbca_jax import envs
 env = envs.make("ant")
@@ -708,8 +712,9 @@ print("ok", bool(jnp.isfinite(s.reward).all()))
 
 def test_ant_steps_512_envs_on_cpu_without_deadlock():
     """XLA:CPU's concurrency-optimised scheduler deadlocks on this step at >= ~384 envs (all
-    threads parked, nothing returns); importing mbca_jax turns it off (mbca_jax/__init__.py).
-    In a fresh process because XLA reads its flags once."""
+    threads parked, nothing returns); the package's programs turn it off for their process
+    (mbca_jax/xla_flags.py), importing the package does not. In a fresh process because XLA
+    reads its flags once."""
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "MBCA_JAX_KEEP_XLA_FLAGS")}
     env["JAX_PLATFORMS"] = "cpu"
     try:
