@@ -821,6 +821,17 @@ def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentPar
         elif d is not None:  # (--out says its default in words)
             kw["help"] += f" (default: {d})"
         p.add_argument(flag, **kw)
+    from mbca_jax import config_file
+
+    names = ", ".join(config_file.shipped())
+    p.add_argument(
+        "--config",
+        default=None,
+        metavar="FILE",
+        help="a run file: TOML or JSON of these fields (flat or in [environment], [credit], "
+        "[ppo], [run] tables; a run's own config.json is one), or a shipped config's name: "
+        f"{names} (mbca_jax/configs/); flags given beside it override its values",
+    )
     p.add_argument(
         "--resume",
         default=None,
@@ -854,9 +865,12 @@ def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentPar
 def parse_args(
     argv: Sequence[str] | None = None, *, validate: bool = True
 ) -> tuple[TrainConfig, argparse.Namespace]:
-    """Parses flags into a validated TrainConfig (exits with status 2 on a bad value). With
+    """Parses flags (over `--config FILE`'s fields) into a validated TrainConfig (exits with
+    status 2 on a bad value). With
     `validate=False` the config is returned as given (the trainer's CLI validates it once,
     with `checked_env`, and trains on the robot that builds)."""
+    from mbca_jax import config_file
+
     parser = build_parser()
     ns = parser.parse_args(argv)
     given = {
@@ -865,6 +879,8 @@ def parse_args(
         if getattr(ns, f.name) is not None
     }
     try:
+        if ns.config is not None:  # the file's fields, the flags given over them
+            given = {**config_file.load_fields(ns.config), **given}
         cfg = TrainConfig(**given)
         if validate:
             cfg.validate()

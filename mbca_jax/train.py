@@ -78,6 +78,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             for f in dataclasses.fields(TrainConfig)
             if getattr(ns, f.name) is not None and f.name not in (*RESUME_OPTIONS, "out")
         ]
+        if ns.config is not None:
+            given.append("config")
         if given:
             parser.error(f"--resume uses the run's own config.json; drop {given}")
         out, resume = ns.resume, True

@@ -390,6 +390,22 @@ def test_cli_resume_extends_total_steps(full_run, tmp_path):
     assert sorted(os.listdir(os.path.join(out, "checkpoints")))[-1] == "2"
 
 
+def test_cli_config_file_a_runs_config_json_trains_the_same_run_again(full_run, tmp_path):
+    """--config OUT/config.json --out NEW: a run's own config.json is a run file (its --out
+    overridden by the flag), and the run it describes gives the same records."""
+    out_full, _ = full_run
+    out = str(tmp_path / "again")
+    cfg_file = os.path.join(out_full, "config.json")
+    rc, stdout, err = _wait(_cli("--config", cfg_file, "--out", out, "--quiet"), 300)
+    assert rc == 0, err
+    strip = lambda r: {k: v for k, v in r.items() if k not in TIMING_FIELDS}
+    assert [strip(r) for r in _records(out)] == [strip(r) for r in _records(out_full)]
+    assert {**json.load(open(os.path.join(out, "config.json"))), "out": None} == {
+        **json.load(open(cfg_file)),
+        "out": None,
+    }
+
+
 # ------------------------------------------------------------------ progress and TensorBoard
 
 
