@@ -593,7 +593,8 @@ def _check_credit(c: TrainConfig) -> None:
 
 
 def _check_robot(c: TrainConfig, env: Any) -> None:
-    """What depends on the robot: the semivalue's size against its number of agents."""
+    """What depends on the robot: the semivalue's size against its number of agents, and the
+    arrays' sizes against int32 indexing (`sizes.check_int32`)."""
     n = env.n_agents
     kind, arg = parse_semivalue(c.semivalue)
     if kind == "p":
@@ -609,6 +610,9 @@ def _check_robot(c: TrainConfig, env: Any) -> None:
         raise ConfigError(
             "--samples", f"exact enumeration (0) of 2^{n} coalitions is too costly; use M >= 1"
         )
+    from mbca_jax.sizes import check_int32
+
+    check_int32(c, n, env.obs_dim)
 
 
 # The run group first: the other groups' checks read its batch size.

@@ -102,7 +102,9 @@ def _typed(path: str, name: str, value: Any) -> Any:
             return value
         raise bad("true or false")
     if isinstance(default, tuple):
-        if isinstance(value, list) and all(isinstance(x, int) and not isinstance(x, bool) for x in value):
+        if isinstance(value, list) and all(
+            isinstance(x, int) and not isinstance(x, bool) for x in value
+        ):
             return tuple(value)
         raise bad("a list of integers")
     if isinstance(default, int):

@@ -18,7 +18,7 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from mbca_jax import parallel
+from mbca_jax import parallel, sizes
 from mbca_jax.algorithm import PHASES, Trainer, make_trainer
 from mbca_jax.checkpoint import Checkpointer
 from mbca_jax.config import ConfigError, TrainConfig, parse_semivalue
@@ -376,6 +376,10 @@ def run(
         except ConfigError as e:
             raise RunError(str(e)) from None
     num_devices = _num_devices(cfg, devices)
+    try:  # before anything is written, allocated or compiled
+        sizes.check_memory(cfg, env, num_devices)
+    except ConfigError as e:
+        raise RunError(str(e)) from None
     cfg = cfg.on_backend(jax.default_backend(), jax.device_count())  # what config.json records
     _prepare_out(cfg, out, resume)
     trainer = make_trainer(cfg, env)

@@ -326,6 +326,13 @@ BAD_VALUES = [
     # 16 x 50 = 800 transitions: 800 // 64 = 12 minibatches do not divide them
     (("--rollout-length", "50", "--num-envs", "16"), "--model-minibatch-size"),
     (("--default-action", "ones"), "--default-action"),
+    # sizes that cannot run: an array beyond int32, a chunk beyond the host's memory (9 M
+    # envs' physics states), refused before anything is allocated
+    (("--rollout-length", "100000000"), "--rollout-length"),
+    (
+        ("--env", "ant", "--credit", "shared", "--num-envs", "9000000", "--rollout-length", "1"),
+        "--num-envs",
+    ),
 ]
 
 
