@@ -235,7 +235,9 @@ def _restore(
         ckpt.close()
         raise RunError(f"--resume {out}: no checkpoint to resume from")
     try:  # into the abstract state: nothing is compiled before the checkpoint is checked
-        ts = ckpt.restore(last, jax.eval_shape(trainer.init_seeds, jax.random.PRNGKey(cfg.seed)))
+        key = jax.random.PRNGKey(cfg.seed)
+        fresh = lambda: trainer.init_seeds(key)  # noqa: E731  (fields the checkpoint lacks)
+        ts = ckpt.restore(last, jax.eval_shape(trainer.init_seeds, key), fresh)
     except (ValueError, KeyError, TypeError) as e:
         ckpt.close()  # orbax's background threads, before the process exits
         raise RunError(
