@@ -4,7 +4,8 @@ earned, against MAPPO and against the model-free control-cost shaping.
     python experiments/controls_table.py experiments/results/controls_ant_*.json \
         [--out experiments/results/controls_ant.json]
 
-An arm is a run_figure.py run (labels up to a " base seed K" suffix pooled); its control is
+An arm is a run_figure.py run (labels up to a " base seed K" suffix pooled), read up to the env
+steps that every arm of its robot and settings reached; its control is
 `--credit-control` (ctrl-cost, noise) or none. Columns: final return (plot_figures.py's mean of
 the last 10 % of log points per seed; mean ± std over seeds), forward reward, control cost and
 env steps per ended episode over the same points, and the one-sided Mann–Whitney p of the arm
@@ -25,26 +26,44 @@ from plot_figures import BASE_SEED, run_card, summarise  # noqa: E402
 from study_table import DEFAULTS, mann_whitney_greater, settings  # noqa: E402
 
 
-def arms(paths: list[str]) -> list[dict]:
-    """One arm per robot, settings and label, its base seeds pooled (per-seed finals, and the
-    seed-weighted means of the other columns)."""
-    out: dict[tuple, dict] = {}
+def _runs(paths: list[str]) -> list[tuple[dict, dict]]:
+    """(file, run) of every run, each run's log points cut at the env steps that every run of
+    its robot and settings reached (a run stopped early is compared where it stopped)."""
+    pairs = []
     for path in paths:
         with open(path) as f:
             result = json.load(f)
-        for run in result.get("runs", []):
-            cfg = {**DEFAULTS, "env": result["env"], **run["config"]}
-            s = summarise(run, result["figure"], result["env"], run_card(run, result))
-            key = (result["env"], settings(cfg), BASE_SEED.sub("", run["label"]))
-            arm = out.setdefault(
-                key,
-                {"env": key[0], "settings": key[1], "method": key[2], "credit": cfg["credit"],
-                 "control": s["control"], "cards": [], "by_base_seed": {}, "summaries": []},
-            )  # fmt: skip
-            if s["card"] not in arm["cards"]:
-                arm["cards"].append(s["card"])
-            arm["by_base_seed"][s["base_seed"]] = s["final_returns"]
-            arm["summaries"].append(s)
+        pairs += [(result, run) for run in result.get("runs", []) if run.get("metrics")]
+    group = lambda res, run: (
+        res["env"],
+        settings({**DEFAULTS, "env": res["env"], **run["config"]}),
+    )
+    reached: dict[tuple, int] = {}
+    for res, run in pairs:
+        key = group(res, run)
+        reached[key] = min(reached.get(key, run["metrics"][-1]["env_steps"]),
+                           run["metrics"][-1]["env_steps"])  # fmt: skip
+    cut = lambda res, run: [m for m in run["metrics"] if m["env_steps"] <= reached[group(res, run)]]
+    return [(res, {**run, "metrics": cut(res, run)}) for res, run in pairs]
+
+
+def arms(paths: list[str]) -> list[dict]:
+    """One arm per robot, settings and label, its base seeds pooled (per-seed finals, and the
+    seed-weighted means of the other columns), at the env steps all arms reached."""
+    out: dict[tuple, dict] = {}
+    for result, run in _runs(paths):
+        cfg = {**DEFAULTS, "env": result["env"], **run["config"]}
+        s = summarise(run, result["figure"], result["env"], run_card(run, result))
+        key = (result["env"], settings(cfg), BASE_SEED.sub("", run["label"]))
+        arm = out.setdefault(
+            key,
+            {"env": key[0], "settings": key[1], "method": key[2], "credit": cfg["credit"],
+             "control": s["control"], "cards": [], "by_base_seed": {}, "summaries": []},
+        )  # fmt: skip
+        if s["card"] not in arm["cards"]:
+            arm["cards"].append(s["card"])
+        arm["by_base_seed"][s["base_seed"]] = s["final_returns"]
+        arm["summaries"].append(s)
     return list(out.values())
 
 
@@ -80,6 +99,7 @@ def rows(all_arms: list[dict]) -> list[dict]:
                 "method": arm["method"],
                 "control": arm["control"],
                 "cards": arm["cards"],
+                "env_steps": min(s["env_steps"] for s in arm["summaries"]),
                 "base_seeds": sorted(arm["by_base_seed"]),
                 "final_returns": finals,
                 "final_mean": float(np.mean(finals)),
@@ -101,17 +121,18 @@ def _f(x: float | None, spec: str) -> str:
 
 def table(rs: list[dict], env: str) -> str:
     head = (
-        f"| {env} | card | seeds | final return | forward / step | ctrl cost / step "
+        f"| {env} | card | seeds | env steps | final return | forward / step | ctrl cost / step "
         "| steps / episode | mean abs a | p vs MAPPO | p vs ctrl-cost |\n"
-        "|---|---|---|---|---|---|---|---|---|---|\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     order = lambda r: (r["control"] is not None, r["p_vs_mappo"] is not None, r["method"])
     lines = [
         f"| {r['method']} | {', '.join(r['cards'])} | {len(r['final_returns'])} "
+        f"| {r['env_steps']:,} "
         f"| {r['final_mean']:.1f} ± {r['final_std']:.1f} | {_f(r['forward_per_step'], '.2f')} "
         f"| {_f(r['ctrl_cost_per_step'], '.3f')} | {_f(r['steps_per_episode'], '.0f')} "
-        f"| {_f(r['mean_abs_action'], '.3f')} | {_f(r['p_vs_mappo'], '.3f')} "
-        f"| {_f(r['p_vs_ctrl_cost'], '.3f')} |"
+        f"| {_f(r['mean_abs_action'], '.3f')} | {_f(r['p_vs_mappo'], '.4f')} "
+        f"| {_f(r['p_vs_ctrl_cost'], '.4f')} |"
         for r in sorted((r for r in rs if r["env"] == env), key=order)
     ]
     return head + "\n".join(lines) + "\n"

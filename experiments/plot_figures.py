@@ -72,7 +72,8 @@ def seed_scores(metrics: list[dict]) -> tuple[np.ndarray, np.ndarray]:
     return np.nanmean(vals[-tail_points(len(vals)) :], axis=0), np.nanmean(vals, axis=0)
 
 
-def summarise(run: dict, figure: str, env: str, card: str) -> dict:
+def summarise(run: dict, figure: str, env: str, card: str, file: str | None = None) -> dict:
+    """One run's summary record; `file` (the results file's name) is part of its key."""
     steps = [m["env_steps"] for m in run["metrics"]]
     tail = tail_points(len(steps))
     final, auc = seed_scores(run["metrics"])
@@ -96,6 +97,7 @@ def summarise(run: dict, figure: str, env: str, card: str) -> dict:
         "mean_forward_reward": forward_reward(run["metrics"], tail),
         "steps_per_sec": float(np.median([m["steps_per_sec"] for m in run["metrics"]])),
         "card": card,
+        "file": file,
         # the seeds' own finals (to recompute a p value), the base seed they come from, and
         # the credit's control arm (`--credit-control`) where it has one
         "base_seed": cfg.get("seed", 0),
@@ -152,7 +154,13 @@ REFERENCE = "Brax PPO (single agent, full observation)"
 def is_reference(data: object) -> bool:
     """Whether a loaded JSON is brax_ppo.py's output (a list of records) rather than a
     run_figure.py result (a dict)."""
-    return isinstance(data, list)
+    return isinstance(data, list) and all(isinstance(r, dict) and "eval_curve" in r for r in data)
+
+
+def is_results(data: object) -> bool:
+    """Whether a loaded JSON is a run_figure.py result: runs with their configs and metrics."""
+    runs = data.get("runs") if isinstance(data, dict) else None
+    return isinstance(runs, list) and all("config" in r and "metrics" in r for r in runs)
 
 
 def reference_curves(records: list[dict], env: str, physics: str = "mbca"):
@@ -272,7 +280,7 @@ def plot(result: dict, path: str, reference: list[dict] | None = None) -> None:
     figure = result["figure"]
     runs = pool_base_seeds(result["runs"])
     has_fwd = any(logged(r["metrics"], FWD) for r in runs)
-    ncols = (4 if has_fwd else 3) if figure.startswith("overall") else 1
+    ncols = (4 if has_fwd else 3) if figure.startswith(("overall", "controls")) else 1
     # Many lines: the legend goes below the panels, in columns, and the figure grows for it.
     below = len(runs) > 6
     legend_rows = -(-len(runs) // min(ncols, 3)) if below else 0
@@ -341,10 +349,19 @@ def fmt(x: float | None, spec: str) -> str:
 def merge_records(summary: list[dict], rows: list[dict]) -> list[dict]:
     """`summary` with each record of `rows` in place of the one of its run, the others appended.
 
-    A run is (figure, env, method, card, env_steps). Replacing in place keeps the file's order, so
-    re-plotting an unchanged results file rewrites summary.json byte for byte.
+    A run is (file, figure, env, method, card, env_steps): two results files may hold a method
+    of the same name, figure and robot (another study at another scale), and both records stay.
+    Replacing in place keeps the file's order, so re-plotting an unchanged results file rewrites
+    summary.json byte for byte.
     """
-    key = lambda r: (r["figure"], r["env"], r["method"], r["card"], r["env_steps"])  # noqa: E731
+    key = lambda r: (  # noqa: E731
+        r.get("file"),
+        r["figure"],
+        r["env"],
+        r["method"],
+        r["card"],
+        r["env_steps"],
+    )
     new = {key(r): r for r in rows}
     merged = [new.pop(key(r), r) for r in summary]
     return merged + [r for r in rows if key(r) in new]
@@ -359,6 +376,9 @@ def main() -> None:
     ap.add_argument(
         "--reference", default=None, help="brax_ppo.py output drawn in each figure's return panel"
     )
+    ap.add_argument(
+        "--no-plots", action="store_true", help="only the summary records and tables, no PNGs"
+    )
     args = ap.parse_args()
     summary = json.load(open(args.summary)) if os.path.exists(args.summary) else []
     reference = json.load(open(args.reference)) if args.reference else None
@@ -369,11 +389,16 @@ def main() -> None:
         if is_reference(result):
             rows = reference_rows(result)
             png = None
+        elif not is_results(result):
+            print(f"{path}: not a run_figure.py or brax_ppo.py output; left out")
+            continue
         else:
             png = os.path.splitext(path)[0] + ".png"
-            plot(result, png, reference)
+            if not args.no_plots:
+                plot(result, png, reference)
+            name = os.path.basename(path)
             rows = [
-                summarise(r, result["figure"], result["env"], run_card(r, result))
+                summarise(r, result["figure"], result["env"], run_card(r, result), name)
                 for r in result["runs"]
             ]
         summary = merge_records(summary, rows)

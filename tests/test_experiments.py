@@ -538,6 +538,8 @@ def test_controls_table_tests_each_arm_against_mappo_and_the_ctrl_cost_control(t
         run("ctrl base seed 1002", "model", 1002, [17.0, 30.0], control="ctrl-cost"),
         run("noise base seed 1000", "model", 1000, [5.0, 6.0], control="noise"),
     ]
+    longer = dict(runs[0]["metrics"][-1], env_steps=11_000, episode_return_per_seed=[99.0, 99.0])
+    runs[0]["metrics"].append(longer)  # logged past the others: read where they stopped
     path = tmp_path / "controls_ant.json"
     path.write_text(json.dumps({"figure": "controls", "env": "ant", "card": "c", "runs": runs}))
     rows = {r["method"]: r for r in controls_table.rows(controls_table.arms([str(path)]))}
@@ -553,9 +555,12 @@ def test_controls_table_tests_each_arm_against_mappo_and_the_ctrl_cost_control(t
     assert noise["p_vs_mappo"] == pytest.approx(mw([5, 6], [10, 11]))  # base seed 1000 only
     assert ctrl["control"] == "ctrl-cost" and ctrl["p_vs_ctrl_cost"] is None
     assert rows["MAPPO"]["p_vs_mappo"] is None
+    assert rows["MAPPO"]["final_returns"] == [10.0, 11.0, 12.0, 13.0]
+    assert rows["MAPPO"]["env_steps"] == share["env_steps"] == 10_000
     assert share["ctrl_cost_per_step"] == pytest.approx(2.0 + 1.0 - 2.75)
     assert share["steps_per_episode"] == pytest.approx(16 * 8 * 5 * 2 / 4)
     summary = plot_figures.summarise(runs[4], "controls", "ant", "c")
+    runs[0]["metrics"].pop()
     assert summary["control"] == "ctrl-cost" and summary["base_seed"] == 1000
     assert summary["final_returns"] == [15.0, 16.0]
     assert plot_figures.summarise(runs[0], "controls", "ant", "c")["control"] is None
@@ -565,4 +570,4 @@ def test_controls_table_tests_each_arm_against_mappo_and_the_ctrl_cost_control(t
         [sys.executable, os.path.join(_ROOT, "experiments", "controls_table.py"), str(path)],
         capture_output=True, text=True, check=True,
     ).stdout  # fmt: skip
-    assert "| share | c | 4 | 21.5 ± 1.1 | 2.00 | 0.250 | 320 |" in out
+    assert "| share | c | 4 | 10,000 | 21.5 ± 1.1 | 2.00 | 0.250 | 320 |" in out
