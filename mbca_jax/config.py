@@ -22,6 +22,7 @@ __all__ = [
     "build_parser",
     "parse_semivalue",
     "semivalue_p",
+    "flag_table",
 ]
 
 CREDITS = ("model", "q", "shared")
@@ -864,6 +865,24 @@ def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentPar
         help="also write TensorBoard event files to OUT/tensorboard (tensorboard --logdir OUT)",
     )
     return p
+
+
+def flag_table() -> str:
+    """Every flag of `python -m mbca_jax.train` as a markdown table (flag, default, what it
+    does): the text of --help, for docs/GUIDE.md (`experiments/readme_tables.py` writes it)."""
+    rows = ["| flag | default | what it does |", "|---|---|---|"]
+    for action in build_parser()._actions:
+        if not action.option_strings or action.dest == "help":
+            continue
+        flag = " / ".join(f"`{o}`" for o in action.option_strings)
+        field = next((f for f in dataclasses.fields(TrainConfig) if f.name == action.dest), None)
+        default = "" if field is None else getattr(TrainConfig(), field.name)
+        if isinstance(default, tuple):
+            default = ",".join(map(str, default))
+        text = (action.help or "").replace("|", "\\|").replace("\n", " ")
+        text = re.sub(r" \(default: [^)]*\)$", "", text)
+        rows.append(f"| {flag} | {'' if default is None else f'`{default}`'} | {text} |")
+    return "\n".join(rows) + "\n"
 
 
 def parse_args(

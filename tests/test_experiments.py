@@ -571,3 +571,22 @@ def test_controls_table_tests_each_arm_against_mappo_and_the_ctrl_cost_control(t
         capture_output=True, text=True, check=True,
     ).stdout  # fmt: skip
     assert "| share | c | 4 | 10,000 | 21.5 ± 1.1 | 2.00 | 0.250 | 320 |" in out
+
+
+def test_the_readme_and_results_tables_are_what_readme_tables_writes():
+    """README.md's and RESULTS.md's generated tables equal what experiments/readme_tables.py
+    writes from the results files (run it after new results)."""
+    spec = importlib.util.spec_from_file_location(
+        "readme_tables", os.path.join(_ROOT, "experiments", "readme_tables.py")
+    )
+    readme_tables = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(readme_tables)
+    assert readme_tables.differing() == []
+    # and the check can fail: a table changed by hand differs
+    text = readme_tables.results_table()
+    assert (
+        readme_tables._replace(
+            "<!-- results-table:begin -->\nx\n<!-- results-table:end -->", "results-table", text
+        )
+        != text
+    )

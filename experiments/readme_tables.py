@@ -1,0 +1,164 @@
+"""The generated tables of README.md, experiments/RESULTS.md and docs/GUIDE.md (results from
+the results files, the flags from the trainer's --help), written between their markers (`<!-- NAME:begin -->` ... `<!-- NAME:end -->`), never by hand.
+
+    python experiments/readme_tables.py           # rewrite the tables
+    python experiments/readme_tables.py --check   # exit 1 naming each table that differs
+
+A CI test runs the check (tests/test_experiments.py), so a table and its JSON cannot part.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+RESULTS = os.path.join(HERE, "results")
+sys.path.insert(0, HERE)
+import controls_table  # noqa: E402
+from plot_figures import seed_scores  # noqa: E402
+
+# Paper figure 1's runs: (file, label) per robot, label for the table.
+FIGURE1 = {
+    "halfcheetah": "overall_mb32_halfcheetah_h200.json",
+    "ant": "overall_solver4_ant_h200.json",
+}
+FIGURE1_ROWS = [
+    ("MAPPO", {"halfcheetah": "MAPPO mb32", "ant": "MAPPO mb32 solver 4/4 1024 envs"}),
+    ("MB-Shapley (the paper's method)", {"halfcheetah": "MB-Shapley mb32",
+                                         "ant": "MB-Shapley mb32 solver 4/4 1024 envs"}),
+    ("MB-Banzhaf", {"halfcheetah": "MB-Banzhaf mb32", "ant": "MB-Banzhaf mb32 solver 4/4 1024 envs"}),
+    ("MB-Loo", {"halfcheetah": "MB-Loo mb32", "ant": "MB-Loo mb32 solver 4/4 1024 envs"}),
+    ("Q-Shapley", {"halfcheetah": "Q-Shapley mb32 q-normalised",
+                   "ant": "Q-Shapley mb32 solver 4/4 1024 envs"}),
+]  # fmt: skip
+CONTROLS = {
+    "halfcheetah": "controls_halfcheetah_h100.json",
+    "ant": "controls_ant_h200.json",
+}
+CONTROL_ROWS = [
+    ("MAPPO", {"halfcheetah": "MAPPO", "ant": "MAPPO"}),
+    ("MB-Shapley shared out on MAPPO's advantage (full value / reward part)",
+     {"halfcheetah": "MB-Shapley full value on GAE", "ant": "MB-Shapley reward part on GAE"}),
+    ("each agent's control cost shared out, no model", {"halfcheetah": "ctrl-cost shaping on GAE",
+                                                        "ant": "ctrl-cost shaping on GAE"}),
+    ("MB-Shapley's φ permuted across states", {"ant": "MB-Shapley permuted on GAE"}),
+]  # fmt: skip
+ROBOTS = ("halfcheetah", "ant")
+
+
+def _load(name: str) -> dict:
+    with open(os.path.join(RESULTS, name)) as f:
+        return json.load(f)
+
+
+def _figure1_cell(result: dict, label: str) -> str:
+    run = next(r for r in result["runs"] if r["label"] == label)
+    final, _ = seed_scores(run["metrics"])
+    return f"{np.mean(final):.0f} ± {np.std(final):.0f}"
+
+
+def results_table() -> str:
+    """README's table: paper figure 1's methods, then the controls on unseen seeds."""
+    fig = {env: _load(name) for env, name in FIGURE1.items()}
+    ctl = {env: controls_table.rows(controls_table.arms([os.path.join(RESULTS, name)]))
+           for env, name in CONTROLS.items()}  # fmt: skip
+    steps = {env: f"{ctl[env][0]['env_steps'] / 1e6:.2f} M" for env in ROBOTS}
+    cards = {env: fig[env]["card"] for env in ROBOTS}
+    lines = [
+        "| final return ± std over seeds | HalfCheetah 6x1 | Ant 8x1 |",
+        "|---|---|---|",
+        f"| *paper figure 1: 5 seeds, base seed 0* | 2 / 4 solver, 4096 envs, 10 M steps, "
+        f"{cards['halfcheetah']} | 4 / 4 solver, 1024 envs, 10.5 M steps, {cards['ant']} |",
+    ]
+    for name, labels in FIGURE1_ROWS:
+        cells = [_figure1_cell(fig[env], labels[env]) for env in ROBOTS]
+        lines.append(f"| {name} | {' | '.join(cells)} |")
+    lines.append(
+        f"| *controls: 8 seeds, base seed 1000 (p above MAPPO)* | 2 / 4, 4096 envs, "
+        f"{steps['halfcheetah']} steps, {ctl['halfcheetah'][0]['cards'][0]} | 4 / 4, 1024 envs, "
+        f"{steps['ant']} steps, {ctl['ant'][0]['cards'][0]} |"
+    )
+    for name, labels in CONTROL_ROWS:
+        cells = []
+        for env in ROBOTS:
+            row = next((r for r in ctl[env] if r["method"] == labels.get(env)), None)
+            if row is None:
+                cells.append("")
+                continue
+            p = "" if row["p_vs_mappo"] is None else f" (p {row['p_vs_mappo']:.2g})"
+            cells.append(f"{row['final_mean']:.0f} ± {row['final_std']:.0f}{p}")
+        lines.append(f"| {name} | {' | '.join(cells)} |")
+    return "\n".join(lines) + "\n"
+
+
+def controls_tables() -> str:
+    """RESULTS.md's controls section: controls_table.py's table per robot."""
+    paths = [os.path.join(RESULTS, CONTROLS[env]) for env in ROBOTS]
+    rs = controls_table.rows(controls_table.arms(paths))
+    return "\n".join(controls_table.table(rs, env) for env in ROBOTS)
+
+
+def flags_table() -> str:
+    """docs/GUIDE.md's flag table: the trainer's --help as a table."""
+    from mbca_jax.config import flag_table
+
+    return flag_table()
+
+
+TABLES = {  # marker name -> (file, writer)
+    "results-table": ("README.md", results_table),
+    "flags-table": (os.path.join("docs", "GUIDE.md"), flags_table),
+    "controls-table": (os.path.join("experiments", "RESULTS.md"), controls_tables),
+}
+
+
+def _replace(text: str, name: str, table: str) -> str:
+    pattern = re.compile(rf"(<!-- {name}:begin -->\n).*?(<!-- {name}:end -->)", re.S)
+    if not pattern.search(text):
+        raise SystemExit(f"no <!-- {name}:begin/end --> markers")
+    return pattern.sub(lambda m: m.group(1) + table + m.group(2), text)
+
+
+def differing(root: str = ROOT) -> list[str]:
+    """The tables whose text in their file is not what this script writes."""
+    out = []
+    for name, (path, write) in TABLES.items():
+        with open(os.path.join(root, path)) as f:
+            text = f.read()
+        if _replace(text, name, write()) != text:
+            out.append(f"{path}: {name}")
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--check", action="store_true", help="exit 1 if a table differs")
+    args = ap.parse_args()
+    if args.check:
+        bad = differing()
+        if bad:
+            raise SystemExit(
+                "tables differ from their results (run readme_tables.py): " + ", ".join(bad)
+            )
+        print("every table matches its results")
+        return
+    for name, (path, write) in TABLES.items():
+        full = os.path.join(ROOT, path)
+        with open(full) as f:
+            text = f.read()
+        with open(full, "w") as f:
+            f.write(_replace(text, name, write()))
+        print(f"wrote {path}: {name}")
+
+
+if __name__ == "__main__":
+    main()
