@@ -98,6 +98,11 @@ def _flat(x: Array) -> Array:
     return x.reshape(-1, *x.shape[2:])
 
 
+def _flat_any(x: Array) -> Array:
+    """(T, E, ...) -> (T*E, ...), also for zero-size arrays (MJX data has some)."""
+    return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
+
+
 def _critic_input(cfg: TrainConfig, ts: TrainState, s: Array) -> Array:
     """What the critic sees of states s (..., S): normalised by their running statistics."""
     return norm.normalize(ts.state_stats, s) if cfg.obs_norm else s
@@ -157,6 +162,7 @@ def collect(setup: Setup, ts: TrainState, key: Array) -> tuple[tuple[EnvState, A
     return rollout.collect(
         setup.env, ts.actor, ts.obs_stats, ts.env, ts.full_episode, key,
         length=cfg.rollout_length, obs_norm=cfg.obs_norm, fixed_std=cfg.fixed_std,
+        keep_state=cfg.credit_control == "oracle",
     )  # fmt: skip
 
 
@@ -222,6 +228,7 @@ def prepare(setup: Setup, ts: TrainState, batch: Batch) -> tuple[TrainState, Der
         not_terminal=1.0 - _flat(batch.terminated).astype(jnp.float32),
         a_default=_default_actions(cfg, batch, act_mask),
         horizon=_horizon(cfg, applied, batch),
+        env_state=None if batch.env_state is None else jax.tree.map(_flat_any, batch.env_state),
     )
     return ts, d
 

@@ -31,7 +31,7 @@ CREDIT_TRACES = ("grand", "shared")
 CREDIT_TERMINATIONS = ("observed", "model")
 CREDIT_GRANDS = ("model", "observed")
 CREDIT_BOOTSTRAPS = ("value", "none")
-CREDIT_CONTROLS = ("none", "ctrl-cost", "noise")  # control arms of --credit-on-gae's φ
+CREDIT_CONTROLS = ("none", "ctrl-cost", "noise", "oracle")  # control arms of --credit-on-gae's φ
 ADV_NORM_SCOPES = ("agent", "team")
 FIT_KERNELS = ("auto", "xla", "pallas")  # how the actors' and critic's optimizer steps run
 PALLAS_ROWS = 16  # the Pallas fit kernels' PPO minibatches: a multiple of this many transitions
@@ -90,7 +90,7 @@ class TrainConfig:
     credit_grand: str = "model"  # v(N): the model's (or Q's) value | the observed λ-return
     credit_bootstrap: str = "value"  # v(C) = f_r + γ V(s + f_s) | f_r alone ("none")
     credit_on_gae: float = 0.0  # β > 0: A_i = A^GAE + β (φ_i - mean_j φ_j) (0 = φ_i, the paper's)
-    credit_control: str = "none"  # a control arm for φ in --credit-on-gae: ctrl-cost | noise
+    credit_control: str = "none"  # control arm for φ in --credit-on-gae: ctrl-cost|noise|oracle
     # Scale
     # The CPU defaults are the README's demo: 2 seeds x 64 envs x 16-step rollouts, 0.41 M steps
     # per seed, ~3 min on 2 CPU cores, in which MB-Shapley's printed HalfCheetah return rises
@@ -731,7 +731,9 @@ _HELP = {
     "c_i = -w Σ a_i² (the task's weight w, the applied actions; no model is fitted), so "
     "A_i = A^GAE + B (c_i - mean_j c_j), a model-free shaping; noise keeps the model's φ but "
     "permutes it across the batch's states (each agent's φ of another state: its size, no "
-    "information about this state). none = φ itself",
+    "information about this state); oracle values every coalition by the simulator's own step "
+    "from the recorded state, v(C) = r(s, ã) (+ γ V(s'(ã)) with --credit-bootstrap value): what a "
+    "perfect model would give, at one env step per coalition and state. none = φ itself",
     "credit_chunk": "evaluate coalition values this many states at a time (0 = all; bounds memory)",
     "seeds": "independent seeds trained together (vmapped) in one program",
     "seed": "base random seed",
@@ -863,6 +865,13 @@ def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentPar
         "--tensorboard",
         action="store_true",
         help="also write TensorBoard event files to OUT/tensorboard (tensorboard --logdir OUT)",
+    )
+    p.add_argument(
+        "--wandb",
+        default=None,
+        metavar="PROJECT",
+        help="also log the run to Weights & Biases project PROJECT (files under OUT/wandb; "
+        "WANDB_MODE=offline keeps them on disk); needs the wandb extra: pip install -e '.[wandb]'",
     )
     return p
 

@@ -17,8 +17,8 @@ The options beyond the paper are pieces composed onto a mode, each a small funct
 `on_gae` (MAPPO's advantage plus the semivalue's deviation from the team mean),
 the model's `horizon` and `termination` rules (in `model_game`). With no option set, `make`
 composes the paper's method and nothing else. Control arms for what the model's φ adds inside
-`on_gae`: `ctrl_cost_advantage` (each agent's own control cost, no model) and
-`permuted_across_states` (φ of other states).
+`on_gae`: `ctrl_cost_advantage` (each agent's own control cost, no model),
+`permuted_across_states` (φ of other states) and `oracle_game` (the simulator's own v(C)).
 """
 
 from __future__ import annotations
@@ -47,6 +47,7 @@ __all__ = [
     "make",
     "model_game",
     "q_game",
+    "oracle_game",
     "observed_grand",
     "semivalue_advantage",
     "with_trace",
@@ -170,6 +171,31 @@ def q_game() -> Game:
     return Game(values, _extra)
 
 
+def oracle_game(env: Any, gamma: float, bootstrap: bool) -> Game:
+    """v(C) = r(s, ã), the simulator's own reward for one step from the recorded env state with
+    coalition C's actions ã (the others at the default), plus γ (1 - term) V(s'(ã)) with the
+    bootstrap: what a perfect model would give (`--credit-control oracle`; no learned model).
+    The K coalitions of a batch of states step one after another (lax.map), each vmapped
+    over the states."""
+    v_step = jax.vmap(env.step)
+
+    def values(ts: TrainState, value: ValueFn) -> CoalitionValueFn:
+        def fn(s: Array, a: Array, x: dict, masks: Array) -> Array:
+            def one(mask: Array) -> Array:  # (b, N) -> (b,)
+                a_tilde = credit_lib.mask_actions(a, mask[None], x["default"])[0]
+                new = v_step(x["env_state"], a_tilde)
+                if not bootstrap:
+                    return new.reward
+                live = 1.0 - new.terminated.astype(jnp.float32)
+                return new.reward + gamma * live * value(new.next_global_obs)
+
+            return jax.lax.map(one, masks)
+
+        return fn
+
+    return Game(values, lambda d: {**_extra(d), "env_state": d.env_state})
+
+
 def observed_grand(game: Game) -> Game:
     """The same game with v(N) := the observed λ-return `d.ret` (beyond the paper;
     `credit.with_observed_grand`)."""
@@ -244,6 +270,11 @@ def shared_advantage(n: int) -> AdvantageFn:
     return lambda ts, key, d, value: jnp.broadcast_to(d.gae_adv[:, None], (d.gae_adv.shape[0], n))
 
 
+def p_of(cfg: Any, n: int) -> Array:
+    """The size distribution p (n,) of `cfg`'s semivalue."""
+    return semivalue_p(cfg.semivalue, n)
+
+
 def make(cfg: Any, env: Any) -> CreditMode:
     """The credit mode of `cfg` (validated) on `env`, with its options composed: the one
     place the trainer reads `credit`."""
@@ -253,7 +284,11 @@ def make(cfg: Any, env: Any) -> CreditMode:
     if cfg.credit_control == "ctrl-cost":  # model-free: nothing to fit
         advantage = on_gae(ctrl_cost_advantage(env.task.ctrl_cost_weight), cfg.credit_on_gae)
         return CreditMode(init=lambda key: {}, fit_loss=None, advantage=advantage)
-    p = semivalue_p(cfg.semivalue, n)
+    if cfg.credit_control == "oracle":  # the simulator values the coalitions: nothing to fit
+        game = oracle_game(env, cfg.gamma, cfg.credit_bootstrap != "none")
+        advantage = semivalue_advantage(game, p_of(cfg, n), cfg.samples, cfg.credit_chunk)
+        return CreditMode(lambda key: {}, None, on_gae(advantage, cfg.credit_on_gae))
+    p = p_of(cfg, n)
     if cfg.credit == "model":
         init, fit_loss = _model_init(cfg, env), _model_loss
         gamma = 0.0 if cfg.credit_bootstrap == "none" else cfg.gamma  # none: v(C) = f_r

@@ -44,6 +44,7 @@ class Batch(NamedTuple):
     done: Array  # (T, E)
     episode_return: Array  # (T, E) return of the finished episode where done
     full_episode: Array  # (T, E) bool: that episode ran its whole course (counts in statistics)
+    env_state: EnvState | None = None  # (T, E) each step's env before it (`keep_state`), else None
 
 
 class Rollout(NamedTuple):
@@ -79,10 +80,12 @@ def collect(
     length: int,
     obs_norm: bool,
     fixed_std: bool,
+    keep_state: bool = False,
 ) -> tuple[tuple[EnvState, Array], Batch]:
     """`length` steps of the batched envs `env_state` (E,) with actions sampled from the
     Gaussian policies (paper Alg. 1 line 4). `full_episode` (E,) marks envs whose current
-    episode began at a reset. Returns the final (env state, full_episode) and the Batch."""
+    episode began at a reset. Returns the final (env state, full_episode) and the Batch (with
+    `keep_state`, each step's env state before it: what the simulator's own credit steps from)."""
     act_mask = jnp.asarray(env.action_mask, jnp.float32)
     v_step = jax.vmap(env.step)
     log_std = nets.actor_log_std(actor, fixed_std)
@@ -108,6 +111,7 @@ def collect(
             done=new.done,
             episode_return=new.episode_return,
             full_episode=full,
+            env_state=state if keep_state else None,
         )
         return (new, full | new.done), tr
 

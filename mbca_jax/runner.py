@@ -18,7 +18,7 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from mbca_jax import parallel, sizes
+from mbca_jax import parallel, sizes, tracking
 from mbca_jax.algorithm import PHASES, Trainer, make_trainer
 from mbca_jax.checkpoint import Checkpointer
 from mbca_jax.config import ConfigError, TrainConfig, parse_semivalue
@@ -180,26 +180,16 @@ class _ProgressBar:
             self.stream.flush()
 
 
-def _tensorboard_writer(out: str, start_chunk: int, cfg: TrainConfig):
-    """A tensorboardX writer on OUT/tensorboard; a resumed run purges the events it redoes."""
-    from tensorboardX import SummaryWriter
-
-    purge = start_chunk * cfg.iterations_per_chunk * cfg.steps_per_iteration or None
-    return SummaryWriter(os.path.join(out, "tensorboard"), purge_step=purge)
-
-
-def _tensorboard_write(writer, rec: dict) -> None:
-    """Every numeric field of a metrics record as a scalar at x = env steps (per seed too)."""
-    step = rec["env_steps"]
-    for k, v in rec.items():
-        if k in ("env_steps", "iteration"):
-            continue
-        if isinstance(v, int | float) and np.isfinite(v):
-            writer.add_scalar(k, v, step)
-    for i, v in enumerate(rec.get("episode_return_per_seed") or []):
-        if v is not None:
-            writer.add_scalar(f"episode_return_per_seed/{i}", v, step)
-    writer.flush()
+def _trackers(cfg: TrainConfig, out: str, start_chunk: int, tensorboard: bool,
+              wandb: str | None, resume: bool) -> tuple:  # fmt: skip
+    """The run's trackers: TensorBoard (a resumed run purges the events it redoes), W&B."""
+    out_trackers: list = []
+    if tensorboard:
+        purge = start_chunk * cfg.iterations_per_chunk * cfg.steps_per_iteration or None
+        out_trackers.append(tracking.TensorBoard(out, purge))
+    if wandb is not None:
+        out_trackers.append(tracking.WandB(out, wandb, cfg.resolved().to_json(), resume))
+    return tuple(out_trackers)
 
 
 class _StopFlag:
@@ -286,7 +276,7 @@ class _Loop(NamedTuple):
     out: str
     ckpt: Checkpointer
     metrics: Any  # the open metrics.jsonl
-    writer: Any  # a TensorBoard writer, or None
+    trackers: tuple  # tracking.TensorBoard / WandB: each chunk's record goes to each
     bar: _ProgressBar | None
     say: Callable[[str], None]  # progress (silent with quiet)
     log: Callable[[str], None]  # errors and interruptions (always)
@@ -328,8 +318,8 @@ def _train_chunks(
                 rec["compile_s"] = compile_s
             io.metrics.write(json.dumps(rec) + "\n")
             io.metrics.flush()
-            if io.writer is not None:
-                _tensorboard_write(io.writer, rec)
+            for tracker in io.trackers:
+                tracker.write(rec)
             if (c + 1) % cfg.checkpoint_every == 0 or c == cfg.num_chunks - 1 or stop.signal:
                 io.ckpt.save(c, ts)
             eta = (time.time() - run_t0) / (c + 1 - start_chunk) * (cfg.num_chunks - c - 1)
@@ -353,11 +343,13 @@ def run(
     quiet: bool = False,
     log: Callable[[str], None] | None = None,
     tensorboard: bool = False,
+    wandb: str | None = None,
     devices: int | None = None,
     env: Any = None,
 ) -> dict:
     """Trains `cfg`, writing OUT/config.json, metrics.jsonl, checkpoints/ and actors.msgpack
-    (and OUT/tensorboard/ event files with `tensorboard`).
+    (and OUT/tensorboard/ event files with `tensorboard`, a Weights & Biases run in project
+    `wandb` under OUT/wandb with `wandb`).
 
     Returns a summary dict (out, final record, status, compile_s, and the config as it ran:
     `fit_kernels="auto"` decided, `TrainConfig.on_backend`). With `resume`, continues
@@ -380,7 +372,9 @@ def run(
     num_devices = _num_devices(cfg, devices)
     try:  # before anything is written, allocated or compiled
         sizes.check_memory(cfg, env, num_devices)
-    except ConfigError as e:
+        if wandb is not None:
+            tracking.check_wandb()
+    except (ConfigError, ImportError) as e:
         raise RunError(str(e)) from None
     cfg = cfg.on_backend(jax.default_backend(), jax.device_count())  # what config.json records
     _prepare_out(cfg, out, resume)
@@ -403,13 +397,13 @@ def run(
     compiled = trainer.chunk.lower(ts).compile()
     compile_s = time.time() - tc
     say(f"compiled one chunk ({cfg.iterations_per_chunk} iterations) in {compile_s:.1f} s")
-    writer = _tensorboard_writer(out, start_chunk, cfg) if tensorboard else None
+    trackers = _trackers(cfg, out, start_chunk, tensorboard, wandb, resume)
     with open(metrics_path, "a") as mf:
-        io = _Loop(out, ckpt, mf, writer, bar, say, log)
+        io = _Loop(out, ckpt, mf, trackers, bar, say, log)
         ts, rec, status = _train_chunks(cfg, compiled, ts, start_chunk, (t0, compile_s), io)
     ckpt.close()
-    if writer is not None:
-        writer.close()
+    for tracker in trackers:
+        tracker.close()
     if bar is not None:
         bar.close()
     save_actors(out, ts)

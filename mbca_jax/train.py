@@ -93,7 +93,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         result = run(
             cfg, out, resume=resume, quiet=ns.quiet, tensorboard=ns.tensorboard,
-            devices=ns.devices, env=env,
+            wandb=ns.wandb, devices=ns.devices, env=env,
         )  # fmt: skip
     except RunError as e:
         parser.error(str(e))

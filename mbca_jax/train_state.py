@@ -49,3 +49,4 @@ class Derived(NamedTuple):
     not_terminal: jax.Array  # (B,) 1 - terminated
     a_default: jax.Array | None  # (B, N, A) actions of agents outside a coalition; None: zeros
     horizon: tuple[jax.Array, jax.Array, jax.Array] | None  # (B, H-1, N, A), (B, H), (B, H)
+    env_state: Any = None  # (B,) EnvState before each step (--credit-control oracle), else None

@@ -590,3 +590,25 @@ def test_the_readme_and_results_tables_are_what_readme_tables_writes():
         )
         != text
     )
+
+
+def test_summary_records_of_two_files_with_the_same_method_both_stay(tmp_path, monkeypatch):
+    """Two results files holding a method of the same name, figure, robot, card and steps (two
+    studies at one scale) give two records, each keyed by its file, not one overwriting the
+    other; re-plotting either replaces only its own."""
+    summary = tmp_path / "summary.json"
+    paths = []
+    for name, finals in (("study_a.json", [1.0, 2.0]), ("study_b.json", [5.0, 6.0])):
+        path = tmp_path / name
+        run = _run("MAPPO", "shared", [finals] * 3)
+        path.write_text(json.dumps({"figure": "overall", "env": "ant", "card": "c", "runs": [run]}))
+        paths.append(str(path))
+    for p in (*paths, paths[0]):
+        monkeypatch.setattr(sys, "argv", ["plot_figures", p, "--summary", str(summary), "--no-plots"])
+        plot_figures.main()
+    rows = json.loads(summary.read_text())
+    assert [(r["file"], r["final_return_mean"]) for r in rows] == [
+        ("study_a.json", 1.5),
+        ("study_b.json", 5.5),
+    ]
+    assert not (tmp_path / "study_a.png").exists()  # --no-plots

@@ -413,7 +413,7 @@ def test_cli_config_file_a_runs_config_json_trains_the_same_run_again(full_run, 
     }
 
 
-# ------------------------------------------------------------------ progress and TensorBoard
+# ------------------------------------------------------------------ progress, TensorBoard, W&B
 
 
 def _tfrecords(path):
@@ -453,6 +453,81 @@ def test_tensorboard_events_hold_the_metrics(tmp_path, capsys):
         "steps_per_sec",
         "episode_return_per_seed/1",
     } <= set(scalars)
+
+
+def _wandb_records(run_dir: str) -> tuple[dict, list[dict]]:
+    """The config and the history rows (one per `log` call) of an offline W&B run, read from
+    its .wandb file: a 7-byte header, then 32 KiB blocks of records (crc32, length, type; types
+    1 whole, 2-4 first/middle/last part), each a wandb_internal_pb2.Record."""
+    import struct
+
+    from wandb.proto import wandb_internal_pb2
+
+    (name,) = [f for f in os.listdir(run_dir) if f.endswith(".wandb")]
+    data = open(os.path.join(run_dir, name), "rb").read()
+    pos, block, raw, part = 7, 32768, [], b""
+    while pos + 7 <= len(data):
+        left = block - pos % block
+        _, length, kind = struct.unpack("<IHB", data[pos : pos + 7]) if left >= 7 else (0, 0, 0)
+        if left < 7 or (length == 0 and kind == 0):  # the block's padding
+            pos += left
+            continue
+        part += data[pos + 7 : pos + 7 + length]
+        pos += 7 + length
+        if kind in (1, 4):
+            raw.append(part)
+            part = b""
+    config, rows = {}, []
+    key = lambda item: item.key or "/".join(item.nested_key)
+    for r in raw:
+        rec = wandb_internal_pb2.Record()
+        rec.ParseFromString(r)
+        kind = rec.WhichOneof("record_type")
+        if kind == "run":
+            config.update({key(i): json.loads(i.value_json) for i in rec.run.config.update})
+        elif kind == "history":
+            rows.append({key(i): json.loads(i.value_json) for i in rec.history.item})
+    return config, rows
+
+
+def test_wandb_offline_run_holds_the_config_and_every_chunks_metrics(tmp_path, monkeypatch):
+    """--wandb PROJECT with WANDB_MODE=offline: OUT/wandb holds the run with the run's config
+    and one history row per chunk, at its env steps, with the chunk's metrics."""
+    pytest.importorskip("wandb", reason="the wandb extra: pip install -e '.[wandb]'")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    out = str(tmp_path / "wb")
+    assert train.run(RUN_CFG, out, quiet=True, wandb="mbca-test")["status"] == "completed"
+    (run_dir,) = [d for d in os.listdir(os.path.join(out, "wandb")) if d.startswith("offline-run")]
+    run_dir = os.path.join(out, "wandb", run_dir)
+    config, rows = _wandb_records(run_dir)
+    assert config["num_envs"] == RUN_CFG.num_envs and config["credit"] == RUN_CFG.credit
+    recs = _records(out)
+    assert [r["env_steps"] for r in rows] == [r["env_steps"] for r in recs]
+    for row, rec in zip(rows, recs, strict=True):
+        assert row["critic_loss"] == pytest.approx(rec["critic_loss"], rel=1e-6)
+        for i, v in enumerate(rec["episode_return_per_seed"]):
+            if v is not None:
+                assert row[f"episode_return_per_seed/{i}"] == pytest.approx(v, rel=1e-6)
+    assert open(os.path.join(out, "wandb_id")).read().strip() in run_dir
+
+
+def test_wandb_without_the_extra_is_a_one_line_error(tmp_path, monkeypatch):
+    """Without wandb importable, --wandb stops before anything is written, naming the extra."""
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_wandb(name, *args, **kwargs):
+        if name == "wandb" or name.startswith("wandb."):
+            raise ImportError("No module named 'wandb'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_wandb)
+    out = str(tmp_path / "nowb")
+    with pytest.raises(runner.RunError, match=r"--wandb needs the wandb extra.*\[wandb\]"):
+        train.run(RUN_CFG, out, quiet=True, wandb="p")
+    assert not os.path.exists(out)
 
 
 def test_progress_bar_keeps_the_bar_below_the_log_lines():
@@ -817,9 +892,38 @@ def test_credit_controls_replace_the_semivalue_inside_credit_on_gae():
     rows = [int(np.argmin(np.abs(dev - r).sum(1))) for r in got_dev]
     np.testing.assert_allclose(got_dev, dev[rows], rtol=1e-4, atol=1e-5)
     assert sorted(rows) == list(range(len(rows))) and rows != list(range(len(rows)))
-    for bad in (dict(credit_control="oracles"), dict(credit_control="noise", credit_on_gae=0.0)):
+    for bad in (dict(credit_control="oracles"), dict(credit_control="oracle", credit_on_gae=0.0)):
         with pytest.raises(ConfigError, match="--credit-control"):
             dataclasses.replace(cfg, **bad).validate()
+
+
+def test_credit_control_oracle_values_coalitions_by_the_simulators_own_step():
+    """--credit-control oracle, leave-one-out, reward part: φ_i = r(s, a) - r(s, a with a_i at
+    the default 0), each reward from stepping the recorded env state in the simulator (a
+    jitted single-env step per state and agent here); inside --credit-on-gae. No model is
+    fitted, and the full coalition's reward is the recorded one."""
+    cfg = dataclasses.replace(
+        TINY, credit="model", semivalue="loo", adv_norm=False, credit_on_gae=1.0,
+        credit_bootstrap="none", credit_control="oracle",
+    )  # fmt: skip
+    tr = train.make_trainer(cfg)
+    assert tr.init(jax.random.PRNGKey(0)).model == {}
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(3))
+    _, batch = jax.jit(tr.phases["collect"])(ts, jax.random.PRNGKey(4))
+    ts, d = jax.jit(tr.phases["prepare"])(ts, batch)
+    got = np.asarray(jax.jit(tr.phases["credit"])(ts, jax.random.PRNGKey(5), d)[0], np.float64)
+    step, env = jax.jit(tr.env.step), tr.env
+    n, b = env.n_agents, d.r.shape[0]
+    phi = np.zeros((b, n))
+    for j in range(b):
+        state = jax.tree.map(lambda x, j=j: x[j], d.env_state)
+        full = float(step(state, d.a_env[j]).reward)
+        assert full == pytest.approx(float(d.r[j]), rel=1e-4, abs=1e-4)  # the recorded step
+        for i in range(n):
+            phi[j, i] = full - float(step(state, d.a_env[j].at[i].set(0.0)).reward)
+    gae = np.asarray(d.gae_adv, np.float64)[:, None]
+    np.testing.assert_allclose(got, gae + phi - phi.mean(1, keepdims=True), rtol=1e-3, atol=1e-4)
+    assert np.abs(phi - phi.mean(1, keepdims=True)).max() > 1e-3
 
 
 def test_credit_bootstrap_none_values_each_coalition_by_the_reward_model_alone():
