@@ -26,7 +26,14 @@ import jax.numpy as jnp
 import optax
 
 from mbca_jax import credit as credit_lib
-from mbca_jax import credit_modes, fused_actor_step, fused_critic_step, ppo, rollout
+from mbca_jax import (
+    credit_extensions,
+    credit_modes,
+    fused_actor_step,
+    fused_critic_step,
+    ppo,
+    rollout,
+)
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
 from mbca_jax.config import TrainConfig
@@ -64,6 +71,7 @@ class Setup(NamedTuple):
     env: MultiAgentEnv
     act_mask: Array  # (N, A) 1 where an action slot drives a joint
     mode: credit_modes.CreditMode
+    needs: credit_extensions.DataNeeds  # what `prepare` derives for the credit's extensions
     actor_tx: optax.GradientTransformation
     critic_tx: optax.GradientTransformation
     model_tx: optax.GradientTransformation
@@ -78,6 +86,7 @@ def make_setup(cfg: TrainConfig, env: MultiAgentEnv) -> Setup:
         env=env,
         act_mask=jnp.asarray(env.action_mask, jnp.float32),
         mode=credit_modes.make(cfg, env),
+        needs=credit_extensions.data_needs(credit_extensions.from_config(cfg)[1]),
         actor_tx=clipped_adam(cfg.actor_lr),
         critic_tx=clipped_adam(cfg.critic_lr),
         model_tx=adam(cfg.model_lr),
@@ -162,37 +171,38 @@ def collect(setup: Setup, ts: TrainState, key: Array) -> tuple[tuple[EnvState, A
     return rollout.collect(
         setup.env, ts.actor, ts.obs_stats, ts.env, ts.full_episode, key,
         length=cfg.rollout_length, obs_norm=cfg.obs_norm, fixed_std=cfg.fixed_std,
-        keep_state=cfg.credit_control == "oracle",
+        keep_state=setup.needs.env_state,
     )  # fmt: skip
 
 
-def _trace(cfg: TrainConfig, batch: Batch, values: Array, next_values: Array) -> Array | None:
-    """γλ(1 - cut_t) A^λ_{t+1} = A^λ_t - δ_t (λ = credit_lambda), flattened (B,): the observed
-    trace beyond the one-step value; None without `credit_lambda`."""
-    if cfg.credit_lambda <= 0:
+def _trace(
+    cfg: TrainConfig, lam: float, batch: Batch, values: Array, next_values: Array
+) -> Array | None:
+    """γλ(1 - cut_t) A^λ_{t+1} = A^λ_t - δ_t (the credit's `Trace` λ), flattened (B,): the
+    observed trace beyond the one-step value; None without it (λ = 0)."""
+    if lam <= 0:
         return None
     lam_adv, _ = ppo.gae(
-        batch.reward, values, next_values, batch.terminated, batch.truncated,
-        cfg.gamma, cfg.credit_lambda,
-    )  # fmt: skip
+        batch.reward, values, next_values, batch.terminated, batch.truncated, cfg.gamma, lam
+    )
     one_step = ppo.td_errors(batch.reward, values, next_values, batch.terminated, cfg.gamma)
     return _flat(lam_adv - one_step)
 
 
-def _default_actions(cfg: TrainConfig, batch: Batch, act_mask: Array) -> Array | None:
-    """(B, N, A) actions of agents outside a coalition: the policies' means (`default_action`
-    mean), or None for the paper's zeros."""
-    if cfg.default_action != "mean":
+def _default_actions(mean_default: bool, batch: Batch, act_mask: Array) -> Array | None:
+    """(B, N, A) actions of agents outside a coalition: the policies' means (the credit's
+    `MeanDefault`), or None for the paper's zeros."""
+    if not mean_default:
         return None
     return jnp.clip(_flat(batch.mean), -1.0, 1.0) * act_mask
 
 
-def _horizon(cfg: TrainConfig, applied: Array, batch: Batch) -> tuple[Array, ...] | None:
+def _horizon(h: int, applied: Array, batch: Batch) -> tuple[Array, ...] | None:
     """The recorded future of each state for an H-step model rollout (`credit.horizon_data`,
-    flattened), or None for the paper's one-step model."""
-    if cfg.credit_horizon <= 1:
+    flattened; the credit's `Horizon`), or None for the paper's one-step model (h = 1)."""
+    if h <= 1:
         return None
-    data = credit_lib.horizon_data(applied, batch.terminated, batch.truncated, cfg.credit_horizon)
+    data = credit_lib.horizon_data(applied, batch.terminated, batch.truncated, h)
     return tuple(_flat(x) for x in data)
 
 
@@ -224,10 +234,10 @@ def prepare(setup: Setup, ts: TrainState, batch: Batch) -> tuple[TrainState, Der
         r=r,
         ret=_flat(returns),
         gae_adv=_flat(gae_adv),
-        trace=_trace(cfg, batch, values, next_values),
+        trace=_trace(cfg, setup.needs.trace_lambda, batch, values, next_values),
         not_terminal=1.0 - _flat(batch.terminated).astype(jnp.float32),
-        a_default=_default_actions(cfg, batch, act_mask),
-        horizon=_horizon(cfg, applied, batch),
+        a_default=_default_actions(setup.needs.mean_default, batch, act_mask),
+        horizon=_horizon(setup.needs.horizon, applied, batch),
         env_state=None if batch.env_state is None else jax.tree.map(_flat_any, batch.env_state),
     )
     return ts, d

@@ -479,73 +479,33 @@ def _check_ppo(c: TrainConfig) -> None:
 
 
 def _check_credit_options(c: TrainConfig) -> None:
-    """The options beyond the paper, and the credit modes each one is for."""
+    """The options beyond the paper: each field's own values here, and which credit and other
+    options each goes with in its extension's `check` (`credit_extensions.from_config`)."""
+    from mbca_jax import credit_extensions
+
     _one_of("--default-action", c.default_action, DEFAULT_ACTIONS, "default action ")
     if not isinstance(c.credit_horizon, int) or c.credit_horizon < 1:
         raise ConfigError(
             "--credit-horizon", f"must be a positive integer, got {c.credit_horizon!r}"
         )
-    if c.credit_horizon > 1 and c.credit != "model":
-        raise ConfigError(
-            "--credit-horizon",
-            f"is for --credit model only (got --credit {c.credit}); leave it at 1",
-        )
-    if c.credit_horizon > c.rollout_length:
-        raise ConfigError(
-            "--credit-horizon",
-            f"{c.credit_horizon} is longer than --rollout-length {c.rollout_length}",
-        )
     if not 0.0 <= c.credit_lambda <= 1.0:
         raise ConfigError("--credit-lambda", f"must be in [0, 1], got {c.credit_lambda!r}")
-    if c.credit_lambda > 0 and c.credit == "shared":
-        raise ConfigError(
-            "--credit-lambda",
-            "is for --credit model|q (MAPPO's trace is --gae-lambda); leave it at 0",
-        )
     _one_of("--credit-trace", c.credit_trace, CREDIT_TRACES)
     if c.credit_trace != "grand" and c.credit_lambda == 0:
         raise ConfigError("--credit-trace", "only means something with --credit-lambda > 0")
     _one_of("--credit-termination", c.credit_termination, CREDIT_TERMINATIONS)
-    if c.credit_termination == "model" and (c.credit != "model" or c.credit_horizon != 1):
-        raise ConfigError(
-            "--credit-termination",
-            "model is for --credit model with --credit-horizon 1 (got --credit "
-            f"{c.credit}, --credit-horizon {c.credit_horizon})",
-        )
     _one_of("--credit-grand", c.credit_grand, CREDIT_GRANDS)
-    if c.credit_grand == "observed" and (c.credit == "shared" or c.credit_lambda):
-        raise ConfigError(
-            "--credit-grand",
-            "observed is for --credit model|q with --credit-lambda 0 (the observed λ-return "
-            f"already holds the trace; got --credit {c.credit}, --credit-lambda "
-            f"{c.credit_lambda})",
-        )
     _one_of("--credit-bootstrap", c.credit_bootstrap, CREDIT_BOOTSTRAPS)
-    if c.credit_bootstrap == "none" and (
-        c.credit != "model" or c.credit_horizon != 1 or c.credit_termination != "observed"
-    ):
-        raise ConfigError(
-            "--credit-bootstrap",
-            "none is for --credit model with --credit-horizon 1 and --credit-termination "
-            f"observed (got --credit {c.credit}, --credit-horizon {c.credit_horizon}, "
-            f"--credit-termination {c.credit_termination})",
-        )
     if not (isinstance(c.credit_on_gae, int | float) and 0.0 <= c.credit_on_gae < float("inf")):
         raise ConfigError(
             "--credit-on-gae", f"must be a finite number >= 0, got {c.credit_on_gae!r}"
         )
-    if c.credit_on_gae > 0 and (c.credit == "shared" or c.credit_lambda):
-        raise ConfigError(
-            "--credit-on-gae",
-            "is for --credit model|q with --credit-lambda 0 (a trace shared by every agent "
-            f"cancels in φ_i - mean_j φ_j; got --credit {c.credit}, --credit-lambda "
-            f"{c.credit_lambda})",
-        )
     _one_of("--credit-control", c.credit_control, CREDIT_CONTROLS, "control ")
-    if c.credit_control != "none" and c.credit_on_gae <= 0:
+    credit_extensions.from_config(c)  # each extension against the credit and the others
+    if c.credit_horizon > c.rollout_length:
         raise ConfigError(
-            "--credit-control",
-            f"{c.credit_control} replaces the semivalue φ of --credit-on-gae B: give B > 0",
+            "--credit-horizon",
+            f"{c.credit_horizon} is longer than --rollout-length {c.rollout_length}",
         )
 
 

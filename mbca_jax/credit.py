@@ -60,6 +60,7 @@ def model_coalition_values(
     not_terminal: Array | None = None,
     default: Array | None = None,
     healthy_fn: Callable[[Array], Array] | None = None,
+    bootstrap: bool = True,
 ) -> Array:
     """v(C) = f_r(s, ã) + γ V(s + f_s(s, ã)) for masks (K, B, N) -> (K, B).
 
@@ -68,12 +69,12 @@ def model_coalition_values(
     actions of agents outside C (None: zeros). `healthy_fn` maps predicted next states
     (K, B, S) to (K, B) bool: with it, each coalition's bootstrap is also zeroed where its own
     predicted next state ends the episode (the task's termination rule on the model's state).
-    reward_fn/dynamics_fn take (s, ã) with broadcastable leading dims. γ = 0 as a Python number
+    reward_fn/dynamics_fn take (s, ã) with broadcastable leading dims. Without `bootstrap`
     (`--credit-bootstrap none`): v(C) = f_r(s, ã), without evaluating f_s or V.
     """
     a_tilde = mask_actions(actions, masks, default)
     r = reward_fn(states, a_tilde)  # (K, B)
-    if isinstance(gamma, int | float) and gamma == 0:
+    if not bootstrap:
         return r
     s_next = states + dynamics_fn(states, a_tilde)  # (K, B, S)
     boot = value_fn(s_next)

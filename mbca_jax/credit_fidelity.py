@@ -159,11 +159,15 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
 
     cfg = runs.train_config(run_dir)
     exact = _exact_config(run_dir, cfg, seed_index)
-    parts = (
-        {"full": cfg.gamma, "reward_only": 0.0} if cfg.credit == "model" else {"full": cfg.gamma}
-    )
-    trainers = {g: train.make_trainer(dataclasses.replace(exact, gamma=g)) for g in parts.values()}
-    trainer = trainers[cfg.gamma]
+    # name -> (the simulator's bootstrap γ, the learned credit's --credit-bootstrap)
+    parts = {"full": (cfg.gamma, "value")}
+    if cfg.credit == "model":
+        parts["reward_only"] = (0.0, "none")
+    trainers = {
+        name: train.make_trainer(dataclasses.replace(exact, credit_bootstrap=boot))
+        for name, (_, boot) in parts.items()
+    }
+    trainer = trainers["full"]
     env, n = trainer.env, trainer.env.n_agents
     ts = runs.seed_slice(runs.restore_train_state(run_dir, trainer), seed_index)
     p = jnp.asarray(semivalue_p(cfg.semivalue, n))
@@ -205,9 +209,9 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
         out = {"kept": kept, "recorded_reward_error": jnp.max(jnp.where(kept, full_error, 0.0))}
         out["ended"] = kept_mean(term[:, -1], kept)
         out["split"] = kept_mean(jnp.any(term, axis=1) & ~jnp.all(term, axis=1), kept)
-        for name, g in parts.items():
+        for name, (g, _) in parts.items():
             truth = semivalues.exact(r + g * (1.0 - term.astype(r.dtype)) * v2, p)
-            model, _ = trainers[g].phases["credit"](ts_p, k_credit, d)
+            model, _ = trainers[name].phases["credit"](ts_p, k_credit, d)
             out[name] = (model, truth)
         return out
 

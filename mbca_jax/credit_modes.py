@@ -6,13 +6,15 @@ A `CreditMode` has one interface, whatever it learns:
     loss   = mode.fit_loss(ts)                   (params, minibatch) -> (loss, info), or None
     adv    = mode.advantage(ts, key, d, value)   (B, N) per-agent advantages (Alg. 1 l. 8-13)
 
-`make` builds the configured mode once (the only dispatch on `credit`):
+`make` builds the configured mode once from the credit's base and extensions
+(`credit_extensions.from_config`):
 
     model  (MB-*)       the semivalue of v(C) = f_r(s, ã) + γ V(s + f_s(s, ã))
     q      (Q-Shapley)  the semivalue of v(C) = Q(s, ã)
     shared (MAPPO)      every agent gets the shared GAE advantage
 
-The options beyond the paper are pieces composed onto a mode, each a small function:
+The options beyond the paper are pieces composed onto a mode, each a small function that its
+extension (`credit_extensions`) applies:
 `observed_grand` (v(N) := the observed λ-return), `with_trace` (the λ-trace added to v(N)),
 `on_gae` (MAPPO's advantage plus the semivalue's deviation from the team mean),
 the model's `horizon` and `termination` rules (in `model_game`). With no option set, `make`
@@ -30,6 +32,7 @@ import jax
 import jax.numpy as jnp
 
 from mbca_jax import credit as credit_lib
+from mbca_jax import credit_extensions as ext_lib
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
 from mbca_jax.config import semivalue_p
@@ -134,8 +137,11 @@ def _q_loss(ts: TrainState) -> LossFn:
 
 
 # -- games ----------------------------------------------------------------------------------
-def model_game(gamma: float, horizon: int = 1, termination: str = "observed", env=None) -> Game:
-    """v(C) = f_r(s, ã) + γ V(s + f_s(s, ã)) (the paper; `credit.model_coalition_values`).
+def model_game(
+    gamma: float, horizon: int = 1, termination: str = "observed", env=None, bootstrap: bool = True
+) -> Game:
+    """v(C) = f_r(s, ã) + γ V(s + f_s(s, ã)) (the paper; `credit.model_coalition_values`);
+    without `bootstrap`, f_r(s, ã) alone (`--credit-bootstrap none`).
 
     horizon H > 1: the model rolls on H - 1 more steps with the recorded actions
     (`credit.model_rollout_coalition_values`). termination "model": each coalition's bootstrap
@@ -155,6 +161,7 @@ def model_game(gamma: float, horizon: int = 1, termination: str = "observed", en
             None if predicted else x["not_terminal"],
             x["default"],
             env.healthy_state if predicted else None,
+            bootstrap,
         )  # fmt: skip
 
     return Game(values, _extra)
@@ -276,32 +283,34 @@ def p_of(cfg: Any, n: int) -> Array:
 
 
 def make(cfg: Any, env: Any) -> CreditMode:
-    """The credit mode of `cfg` (validated) on `env`, with its options composed: the one
-    place the trainer reads `credit`."""
+    """The credit mode of `cfg` on `env`: its base and extensions
+    (`credit_extensions.from_config`, checked there) composed; the one place the trainer reads
+    the credit. A `Control` of ctrl-cost or oracle replaces the semivalue's game (no model is
+    fitted); every other extension applies itself in order, the game's before the
+    advantage's."""
+    base, exts = ext_lib.from_config(cfg)
     n = env.n_agents
-    if cfg.credit == "shared":
+    if isinstance(base, ext_lib.Shared):
         return CreditMode(init=lambda key: {}, fit_loss=None, advantage=shared_advantage(n))
-    if cfg.credit_control == "ctrl-cost":  # model-free: nothing to fit
-        advantage = on_gae(ctrl_cost_advantage(env.task.ctrl_cost_weight), cfg.credit_on_gae)
-        return CreditMode(init=lambda key: {}, fit_loss=None, advantage=advantage)
-    if cfg.credit_control == "oracle":  # the simulator values the coalitions: nothing to fit
-        game = oracle_game(env, cfg.gamma, cfg.credit_bootstrap != "none")
-        advantage = semivalue_advantage(game, p_of(cfg, n), cfg.samples, cfg.credit_chunk)
-        return CreditMode(lambda key: {}, None, on_gae(advantage, cfg.credit_on_gae))
     p = p_of(cfg, n)
-    if cfg.credit == "model":
-        init, fit_loss = _model_init(cfg, env), _model_loss
-        gamma = 0.0 if cfg.credit_bootstrap == "none" else cfg.gamma  # none: v(C) = f_r
-        game = model_game(gamma, cfg.credit_horizon, cfg.credit_termination, env)
+    ctx = {"p": p, "n": n}
+    control = next((e.kind for e in exts if isinstance(e, ext_lib.Control)), None)
+    if control == "ctrl-cost":  # model-free: nothing to fit
+        advantage = ctrl_cost_advantage(env.task.ctrl_cost_weight)
+        init, fit_loss = (lambda key: {}), None
     else:
-        init, fit_loss, game = _q_init(cfg, env), _q_loss, q_game()
-    if cfg.credit_grand == "observed":
-        game = observed_grand(game)
-    advantage = semivalue_advantage(game, p, cfg.samples, cfg.credit_chunk)
-    if cfg.credit_control == "noise":
-        advantage = permuted_across_states(advantage)
-    if cfg.credit_lambda > 0:
-        advantage = with_trace(advantage, p[n - 1] if cfg.credit_trace == "grand" else 1.0)
-    if cfg.credit_on_gae > 0:
-        advantage = on_gae(advantage, cfg.credit_on_gae)
+        if control == "oracle":  # the simulator values the coalitions: nothing to fit
+            opts = ext_lib.model_game_options(exts)
+            game, init, fit_loss = oracle_game(env, cfg.gamma, opts.bootstrap), (lambda k: {}), None
+        elif isinstance(base, ext_lib.Paper):
+            opts = ext_lib.model_game_options(exts)
+            game = model_game(cfg.gamma, opts.horizon, opts.termination, env, opts.bootstrap)
+            init, fit_loss = _model_init(cfg, env), _model_loss
+        else:
+            init, fit_loss, game = _q_init(cfg, env), _q_loss, q_game()
+        for ext in exts:
+            game = ext.game(game, ctx)
+        advantage = semivalue_advantage(game, p, cfg.samples, cfg.credit_chunk)
+    for ext in exts:
+        advantage = ext.advantage(advantage, ctx)
     return CreditMode(init=init, fit_loss=fit_loss, advantage=advantage)
