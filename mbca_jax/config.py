@@ -140,6 +140,14 @@ class TrainConfig:
 
     # -- derived ----------------------------------------------------------------------------
     @property
+    def credit_base(self):
+        """The credit's base type (`credit_extensions.Paper | Q | Shared`): what the rest of the
+        package asks about the credit, instead of comparing `credit` strings."""
+        from mbca_jax.credit_extensions import base_of
+
+        return base_of(self.credit)
+
+    @property
     def steps_per_iteration(self) -> int:
         return self.num_envs * self.rollout_length
 
@@ -162,9 +170,7 @@ class TrainConfig:
         f_s and f_r take `model_epochs` passes in minibatches of `model_minibatch_size`; the Q
         critic of `credit="q"` takes the critic's own schedule (`critic_epochs` x
         `ppo_minibatches`), so the model-free baseline gets as many optimizer steps as V."""
-        if self.credit == "q":
-            return self.critic_epochs, self.ppo_minibatches
-        return self.model_epochs, self.model_minibatches
+        return self.credit_base.fit_schedule(self)
 
     @property
     def ppo_minibatches(self) -> int:
@@ -186,7 +192,7 @@ class TrainConfig:
 
     def coalition_values_per_state(self, n_agents: int) -> int:
         """Coalitions valued per state by the credit pass: 2^n exact, 2·n·M sampled, 0 shared."""
-        if self.credit == "shared":
+        if not self.credit_base.values_coalitions:
             return 0
         return 2**n_agents if self.samples == 0 else 2 * n_agents * self.samples
 
@@ -202,8 +208,8 @@ class TrainConfig:
         8x1 exact at 4096 envs, 8.6 GB a layer, 18.4 GB program; at 16384 envs, 34.4 GB a
         layer, it ran out of memory allocating 32.02 GiB)."""
         states = self.credit_pass_states * self.seeds
-        hidden = self.q_hidden if self.credit == "q" else self.dynamics_hidden + self.reward_hidden
-        return states * self.coalition_values_per_state(n_agents) * max(hidden) * 4 / 1e9
+        hidden = max(self.credit_base.learned_hidden(self), default=0)
+        return states * self.coalition_values_per_state(n_agents) * hidden * 4 / 1e9
 
     def advice(self, n_agents: int | None = None, backend: str | None = None) -> list[str]:
         """Hints about settings that run but are likely slow, learn slowly, or may run out of
@@ -231,7 +237,7 @@ class TrainConfig:
                 f"(~{per_state * chunk:.1f} GB per layer)"
             )
         steps = self.model_minibatches * self.model_epochs
-        if self.credit == "model" and self.model_minibatches > 256:
+        if self.credit_base.fits_model and self.model_minibatches > 256:
             good = max(64, self.steps_per_iteration // 8)
             notes.append(
                 f"the model fit makes {steps:,} sequential optimizer steps per iteration "
@@ -528,12 +534,13 @@ def _check_credit(c: TrainConfig) -> None:
             "--credit-chunk",
             f"num_envs * rollout_length = {batch} is not divisible by {c.credit_chunk}",
         )
-    if c.credit == "model" and c.model_minibatch_size > batch:  # MAPPO and Q fit no f_s, f_r
+    fits = c.credit_base.fits_model  # MAPPO and Q fit no f_s, f_r
+    if fits and c.model_minibatch_size > batch:
         raise ConfigError(
             "--model-minibatch-size",
             f"{c.model_minibatch_size} exceeds the batch of {batch} transitions per iteration",
         )
-    if c.credit == "model" and batch % c.model_minibatches:
+    if fits and batch % c.model_minibatches:
         fits = [s for s in range(1, batch + 1) if batch % s == 0]
         near = min(fits, key=lambda s: (abs(s - c.model_minibatch_size), s))
         raise ConfigError(
@@ -567,7 +574,7 @@ def _check_robot(c: TrainConfig, env: Any) -> None:
         raise ConfigError(
             "--semivalue", f"size-K needs 0 <= K <= n_agents - 1 = {n - 1} for this partition"
         )
-    if c.samples == 0 and n > 12 and c.credit != "shared":
+    if c.samples == 0 and n > 12 and c.credit_base.values_coalitions:
         raise ConfigError(
             "--samples", f"exact enumeration (0) of 2^{n} coalitions is too costly; use M >= 1"
         )

@@ -21,7 +21,7 @@ from mbca_jax.config import ConfigError
 __all__ = [
     "Paper", "Q", "Shared", "Extension", "Horizon", "PredictedTermination", "RewardOnly",
     "MeanDefault", "ObservedGrand", "Trace", "OnGae", "Control", "DataNeeds", "ModelGame",
-    "from_config", "data_needs",
+    "from_config", "data_needs", "base_of", "BASES",
 ]  # fmt: skip
 
 
@@ -30,13 +30,46 @@ class Paper:
     """The paper's credit: each agent's semivalue of v(C) = f_r(s, ã) + γ V(s + f_s(s, ã))."""
 
     name: ClassVar[str] = "model"
+    fits_model: ClassVar[bool] = True  # learns f_s and f_r each iteration
+    values_coalitions: ClassVar[bool] = True  # a semivalue of coalition values
+    game_name: ClassVar[str] = "model coalition values f_r + γV(s + f_s)"
+
+    @staticmethod
+    def learned_hidden(cfg: Any) -> tuple[int, ...]:
+        """Hidden widths of what it learns (f_s, then f_r)."""
+        return tuple(cfg.dynamics_hidden) + tuple(cfg.reward_hidden)
+
+    @staticmethod
+    def fit_schedule(cfg: Any) -> tuple[int, int]:
+        """(epochs, minibatches per epoch) of its fit each iteration."""
+        return cfg.model_epochs, cfg.model_minibatches
+
+    @staticmethod
+    def label(semivalue_name: str, samples: int) -> str:
+        return f"MB-{semivalue_name} ({'exact' if samples == 0 else f'm{samples}'})"
 
 
 @dataclasses.dataclass(frozen=True)
 class Q:
-    """Q-Shapley: the semivalue of v(C) = Q(s, ã), a model-free Q critic."""
+    """Q-Shapley: the semivalue of v(C) = Q(s, ã), a model-free Q critic, fitted with the
+    critic's own schedule (as many optimizer steps as V)."""
 
     name: ClassVar[str] = "q"
+    fits_model: ClassVar[bool] = False
+    values_coalitions: ClassVar[bool] = True
+    game_name: ClassVar[str] = "Q coalition values"
+
+    @staticmethod
+    def learned_hidden(cfg: Any) -> tuple[int, ...]:
+        return tuple(cfg.q_hidden)
+
+    @staticmethod
+    def fit_schedule(cfg: Any) -> tuple[int, int]:
+        return cfg.critic_epochs, cfg.ppo_minibatches
+
+    @staticmethod
+    def label(semivalue_name: str, samples: int) -> str:
+        return f"Q-{semivalue_name}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,10 +77,30 @@ class Shared:
     """MAPPO: every agent gets the shared GAE advantage."""
 
     name: ClassVar[str] = "shared"
+    fits_model: ClassVar[bool] = False
+    values_coalitions: ClassVar[bool] = False
+    game_name: ClassVar[str] = ""
+
+    @staticmethod
+    def learned_hidden(cfg: Any) -> tuple[int, ...]:
+        return ()
+
+    @staticmethod
+    def fit_schedule(cfg: Any) -> tuple[int, int]:
+        return 0, 0
+
+    @staticmethod
+    def label(semivalue_name: str, samples: int) -> str:
+        return "MAPPO"
 
 
 Base = Paper | Q | Shared
 BASES = {b.name: b for b in (Paper, Q, Shared)}
+
+
+def base_of(credit: str) -> Base:
+    """The base of a `--credit` value (model, q, shared)."""
+    return BASES[credit]()
 
 
 class DataNeeds(NamedTuple):
@@ -264,7 +317,7 @@ class Control(Extension):
 def from_config(cfg: Any) -> tuple[Base, tuple[Extension, ...]]:
     """The credit of a TrainConfig whose fields hold valid values: its base and extensions,
     in the order they apply, each checked (ConfigError naming the flag)."""
-    base = BASES[cfg.credit]()
+    base = base_of(cfg.credit)
     exts: list[Extension] = []
     if cfg.credit_horizon > 1:
         exts.append(Horizon(cfg.credit_horizon))

@@ -98,7 +98,7 @@ def _exact_config(run_dir: str, cfg, seed_index: int):
     is measured on its one-step model semivalue (with the bootstrap): the trace, the observed
     v(N) and the GAE advantage are observed returns, the same for the learned and the
     simulator's credit; the reward part is measured on its own beside it."""
-    if cfg.credit not in ("model", "q"):
+    if not cfg.credit_base.values_coalitions:
         raise ViewError(
             f"{run_dir}: --credit {cfg.credit}; fidelity needs a --credit model or q run"
         )
@@ -161,7 +161,7 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
     exact = _exact_config(run_dir, cfg, seed_index)
     # name -> (the simulator's bootstrap γ, the learned credit's --credit-bootstrap)
     parts = {"full": (cfg.gamma, "value")}
-    if cfg.credit == "model":
+    if cfg.credit_base.fits_model:
         parts["reward_only"] = (0.0, "none")
     trainers = {
         name: train.make_trainer(dataclasses.replace(exact, credit_bootstrap=boot))

@@ -78,7 +78,7 @@ def _batch(roll, b_cls):
 
 
 def _kind(cfg) -> str:
-    if cfg.credit == "shared":
+    if not cfg.credit_base.values_coalitions:
         return "MAPPO's shared GAE advantage (the same for every agent)"
     from mbca_jax.runs import semivalue_name
 
@@ -87,12 +87,7 @@ def _kind(cfg) -> str:
         if cfg.samples == 0
         else f"{cfg.samples} sampled coalition{'s' * (cfg.samples > 1)} per agent and step"
     )
-    game = (
-        "model coalition values f_r + γV(s + f_s)"
-        if cfg.credit == "model"
-        else "Q coalition values"
-    )
-    return f"{semivalue_name(cfg.semivalue)} values of {game} ({m})"
+    return f"{semivalue_name(cfg.semivalue)} values of {cfg.credit_base.game_name} ({m})"
 
 
 def compute_credit(
@@ -123,7 +118,7 @@ def compute_credit(
     @jax.jit
     def credit(ts, key, batch):
         _, d = trainer.phases["prepare"](ts, batch)
-        if cfg.credit == "shared":  # the trainer broadcasts GAE over agents the same way
+        if not cfg.credit_base.values_coalitions:  # the trainer broadcasts GAE the same way
             return jnp.broadcast_to(d.gae_adv[:, None], (d.gae_adv.shape[0], n)), d.a_env
         adv, _ = trainer.phases["credit"](ts, key, d)
         return adv, d.a_env

@@ -87,7 +87,8 @@ def default_out(cfg: TrainConfig) -> str:
         if kind == "p"
         else cfg.semivalue
     )
-    tag = cfg.credit if cfg.credit == "shared" else f"{cfg.credit}-{semivalue}-m{cfg.samples}"
+    coalitions = cfg.credit_base.values_coalitions
+    tag = f"{cfg.credit}-{semivalue}-m{cfg.samples}" if coalitions else cfg.credit
     return os.path.join("runs", f"{cfg.env}-{tag}-{time.strftime('%Y%m%d-%H%M%S')}")
 
 
@@ -249,7 +250,11 @@ def _header(cfg: TrainConfig, env, out: str, num_devices: int) -> str:
     return (
         f"{cfg.env} {len(env.agent_joints)} agents ({', '.join(agent_labels(env))})"
         f", credit={cfg.credit}"
-        + ("" if cfg.credit == "shared" else f" semivalue={cfg.semivalue} samples={cfg.samples}")
+        + (
+            f" semivalue={cfg.semivalue} samples={cfg.samples}"
+            if cfg.credit_base.values_coalitions
+            else ""
+        )
         + f", {cfg.seeds} seed(s) x {cfg.num_envs} envs, {cfg.num_iterations} iterations"
         f" of {cfg.steps_per_iteration} steps -> {cfg.num_iterations * cfg.steps_per_iteration:,}"
         f" env steps per seed, PPO {cfg.ppo_minibatches} minibatches x {cfg.ppo_epochs} epochs"

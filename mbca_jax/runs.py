@@ -89,14 +89,12 @@ def semivalue_name(semivalue: str) -> str:
 def run_label(cfg: dict[str, Any]) -> str:
     """Method name of a run's config: "MB-Shapley (m1)", "MB-Banzhaf (exact)", "Q-Shapley",
     "MAPPO"."""
-    credit = cfg.get("credit", "model")
-    if credit == "shared":
-        return "MAPPO"
-    name = semivalue_name(str(cfg.get("semivalue", "shapley")))
-    if credit == "q":
-        return f"Q-{name}"
-    samples = int(cfg.get("samples", 1))
-    return f"MB-{name} ({'exact' if samples == 0 else f'm{samples}'})"
+    from mbca_jax.credit_extensions import base_of
+
+    base = base_of(cfg.get("credit", "model"))
+    return base.label(
+        semivalue_name(str(cfg.get("semivalue", "shapley"))), int(cfg.get("samples", 1))
+    )
 
 
 def save_figure(fig: Any, out: str, dpi: int) -> str:

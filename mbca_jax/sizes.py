@@ -30,8 +30,7 @@ _F32 = 4
 
 
 def _hidden(cfg: TrainConfig) -> int:
-    hidden = cfg.q_hidden if cfg.credit == "q" else cfg.dynamics_hidden + cfg.reward_hidden
-    return max(hidden)
+    return max(cfg.credit_base.learned_hidden(cfg), default=0)
 
 
 def check_int32(cfg: TrainConfig, n_agents: int, obs_dim: int) -> None:
