@@ -252,6 +252,8 @@ def summarise(calls: list[tuple[float, int, dict]], t0: float, kw: dict) -> dict
             for _, step, m in calls
             if "eval/episode_reward" in m
         ],
+        # seconds from the call of ppo.train (compile included) to each eval_curve point
+        "eval_wall_s": [t - t0 for t, _, m in calls if "eval/episode_reward" in m],
     }
 
 

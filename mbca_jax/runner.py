@@ -285,6 +285,7 @@ class _Loop(NamedTuple):
     bar: _ProgressBar | None
     say: Callable[[str], None]  # progress (silent with quiet)
     log: Callable[[str], None]  # errors and interruptions (always)
+    on_chunk: Callable[[TrainState, dict], None] | None  # called with each logged chunk's state
 
 
 def _train_chunks(
@@ -325,6 +326,8 @@ def _train_chunks(
             io.metrics.flush()
             for tracker in io.trackers:
                 tracker.write(rec)
+            if io.on_chunk is not None:
+                io.on_chunk(ts, rec)
             if (c + 1) % cfg.checkpoint_every == 0 or c == cfg.num_chunks - 1 or stop.signal:
                 io.ckpt.save(c, ts)
             eta = (time.time() - run_t0) / (c + 1 - start_chunk) * (cfg.num_chunks - c - 1)
@@ -350,6 +353,7 @@ def run(
     tensorboard: bool = False,
     wandb: str | None = None,
     devices: int | None = None,
+    on_chunk: Callable[[TrainState, dict], None] | None = None,
     env: Any = None,
 ) -> dict:
     """Trains `cfg`, writing OUT/config.json, metrics.jsonl, checkpoints/ and actors.msgpack
@@ -362,6 +366,8 @@ def run(
     uninterrupted run). Progress goes to `log` (default: stdout, with a progress bar when
     stdout is a terminal, plain lines otherwise). `devices` > 1 shards the seeds and envs over
     that many devices (mbca_jax.parallel); None uses as many of them as the batch divides into.
+    `on_chunk(ts, record)` is called after each chunk is logged, with its TrainState (seed axis
+    leading), e.g. to evaluate the actors as training goes.
     `env` is the robot of a `cfg` validated with it (`cfg.checked_env()`); without it, `cfg`
     is validated and its robot built here, once for the whole run.
     """
@@ -404,7 +410,7 @@ def run(
     say(f"compiled one chunk ({cfg.iterations_per_chunk} iterations) in {compile_s:.1f} s")
     trackers = _trackers(cfg, out, start_chunk, tensorboard, wandb, resume)
     with open(metrics_path, "a") as mf:
-        io = _Loop(out, ckpt, mf, trackers, bar, say, log)
+        io = _Loop(out, ckpt, mf, trackers, bar, say, log, on_chunk)
         ts, rec, status = _train_chunks(cfg, compiled, ts, start_chunk, (t0, compile_s), io)
     ckpt.close()
     for tracker in trackers:

@@ -408,3 +408,45 @@ def test_stream_probe_cpu_path(tmp_path, capsys):
     assert list(rec["cases"]) == cases.split(";")
     for r in rec["cases"].values():
         assert "error" not in r and r["ms"] > 0 and r["annotated"] is False  # off a GPU: none
+
+
+def test_time_to_score_reads_the_first_point_at_each_target():
+    tts = importlib.import_module("time_to_score")
+    curve = [[10.0, 100, -5.0], [20.0, 200, 3.0], [30.0, 300, 2.0], [40.0, 400, 9.0]]
+    assert tts.first_reach(curve, 2.5) == 20.0  # the first point at or above, not the last
+    assert tts.first_reach(curve, 9.0) == 40.0 and tts.first_reach(curve, 9.5) is None
+    timed = {
+        "mappo": {"curve": curve, "compile_s": 5.0, "n_envs": 4, "config": {"credit": "shared"}}
+    }
+    rows = tts.rows_of("ant", timed, {"mappo-90": 0.9 * tts.final_return(timed, "mappo")}, "c")
+    assert [(r["target"], r["seconds"], r["credit"]) for r in rows] == [
+        ("mappo-90", 40.0, "shared")
+    ]
+    assert tts.final_return(timed, "brax-ppo") is None
+
+
+def test_time_to_score_cpu_path(tmp_path, monkeypatch):
+    """time_to_score.py CI-sized (MAPPO alone, a given Brax target): rows with every field
+    the results file names, the seconds those of the evaluations' own clock, a plot."""
+    tts = importlib.import_module("time_to_score")
+    out, png = tmp_path / "tts.json", tmp_path / "tts.png"
+    argv = ["--envs", "halfcheetah", "--methods", "mappo", "--cpu-smoke", "--eval-every", "1",
+            "--eval-envs", "2", "--eval-steps", "8", "--brax-final=-1e9", "--out", str(out),
+            "--plot", str(png)]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", ["time_to_score.py", *argv])
+    tts.main()
+    rows = json.loads(out.read_text())
+    assert [r["target"] for r in rows] == ["brax-final", "mappo-90"]
+    fields = {"env", "method", "credit", "card", "jax", "target", "target_return", "seconds",
+              "compile_s", "n_envs"}  # fmt: skip
+    for r in rows:
+        assert fields <= set(r) and (r["env"], r["method"], r["credit"]) == (
+            "halfcheetah",
+            "mappo",
+            "shared",
+        )
+        assert len(r["curve"]) == 2 and r["compile_s"] > 0  # 2 chunks of 32 env steps
+    brax = rows[0]
+    assert brax["seconds"] == brax["curve"][0][0]  # any return reaches -1e9 at the first point
+    assert rows[1]["target_return"] == pytest.approx(0.9 * rows[1]["curve"][-1][2])
+    assert png.stat().st_size > 1000

@@ -1,0 +1,227 @@
+"""Time to a score: wall-clock seconds from launch until the seeds' mean evaluation return first
+reaches a target, for Brax PPO, MAPPO and the best credit of a robot, one process, one card.
+
+    python benchmarks/time_to_score.py --envs halfcheetah,ant \\
+        --out benchmarks/results/time_to_score.json --plot benchmarks/results/time_to_score.png
+    python benchmarks/time_to_score.py --envs halfcheetah --cpu-smoke --out /tmp/tts.json  # CI
+
+Methods (`--methods`): `brax-ppo` (benchmarks/brax_ppo.py, Brax's published hyperparameters on
+mbca_jax's physics; its own deterministic evaluation after each epoch, one process per seed,
+each seed's clock from its own launch), `mappo` (`--credit shared`) and `best` (the shipped
+`best-<env>` config), both the trainer with the figure 1 scale of `figure1-<env>` (its env
+count unless `--n-envs`) and seeds vmapped in one program, evaluated every `--eval-every`
+chunks: the actors' deterministic mean return over `--eval-envs` envs per seed
+(`rollout.episode_returns`), the evaluation's own seconds counted, as Brax's are. Launch is
+the call that builds and compiles, so `seconds` includes compilation; `compile_s` says how
+much of it that was.
+
+Targets: `brax-final`, Brax PPO's mean final evaluation return in this call, and `mappo-90`,
+0.9 x MAPPO's mean final evaluation return in this call (`--brax-final`, `--mappo-final` give
+them instead, e.g. to time one method alone). A method that never reaches a target has
+`seconds` null. Rows: env, method, credit, card, target, target_return, seconds, compile_s,
+n_envs (and the curve: [seconds, env steps per seed, mean evaluation return]).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import statistics
+import sys
+import tempfile
+import time
+
+import jax
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import records as results  # noqa: E402
+
+from mbca_jax import config_file, rollout, xla_flags  # noqa: E402
+from mbca_jax.config import TrainConfig  # noqa: E402
+from mbca_jax.hardware import card_name  # noqa: E402
+
+TARGETS = ("brax-final", "mappo-90")
+# The CI smoke: tiny sizes on a CPU (the numbers mean nothing; the path is what runs).
+SMOKE = dict(seeds=1, num_envs=4, rollout_length=8, total_steps=64, iterations_per_chunk=1,
+             episode_length=16, model_minibatch_size=16, num_minibatches=2, ppo_epochs=1,
+             critic_epochs=1, actor_hidden=(8,), critic_hidden=(8,), dynamics_hidden=(16,),
+             reward_hidden=(16,))  # fmt: skip
+
+
+def first_reach(curve: list[list[float]], target: float) -> float | None:
+    """The seconds of the first curve point [seconds, steps, return] whose return reaches
+    `target`; None if none does."""
+    return next((t for t, _, r in curve if r >= target), None)
+
+
+def trainer_config(env: str, method: str, n_envs: int | None, smoke: bool) -> TrainConfig:
+    """`method`'s config: figure 1's scale on `env`, MAPPO or the robot's best credit."""
+    fields = config_file.load_fields(f"figure1-{env}")
+    if method == "best":
+        fields = config_file.load_fields(f"best-{env}")
+    elif method == "mappo":
+        fields = {**fields, "credit": "shared"}
+    if smoke:
+        fields = {**fields, **SMOKE}
+    if n_envs:
+        fields["num_envs"] = n_envs
+    return TrainConfig(**fields).validate()
+
+
+def time_trainer(cfg: TrainConfig, eval_envs: int, eval_every: int, eval_steps: int) -> dict:
+    """Trains `cfg` from launch, evaluating every `eval_every` chunks; the record with the
+    curve [seconds since launch, env steps per seed, seeds' mean evaluation return]."""
+    from mbca_jax import runner
+
+    env = cfg.checked_env()
+    steps = eval_steps or cfg.episode_length
+
+    def one_seed(actor, stats, key):
+        return rollout.episode_returns(cfg, env, actor, stats, key, num_envs=eval_envs, steps=steps)
+
+    evaluate = jax.jit(jax.vmap(one_seed))
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 12345), cfg.seeds)
+    curve: list[list[float]] = []
+    t0 = time.perf_counter()
+
+    def on_chunk(ts, rec):
+        if (rec["iteration"] // cfg.iterations_per_chunk) % eval_every:
+            return
+        ret, _ = evaluate(ts.actor, ts.obs_stats, keys)
+        curve.append([time.perf_counter() - t0, rec["env_steps"], float(np.mean(ret))])
+
+    with tempfile.TemporaryDirectory() as out:
+        res = runner.run(cfg, os.path.join(out, "run"), quiet=True, env=env, on_chunk=on_chunk)
+    return {"curve": curve, "compile_s": res["compile_s"], "n_envs": cfg.num_envs,
+            "config": res["config"].resolved().to_json()}  # fmt: skip
+
+
+def time_brax(env: str, seeds: list[int], n_envs: int | None, smoke: bool) -> dict:
+    """Brax PPO per seed (brax_ppo.run); the curve at each evaluation: the seeds' mean
+    seconds since their launch, env steps, the seeds' mean evaluation return."""
+    import brax_ppo
+
+    kw = dict(num_envs=4, batch_size=4, num_minibatches=2, num_timesteps=2048, num_evals=3,
+              num_eval_envs=2) if smoke else dict(num_envs=n_envs, num_timesteps=10_485_760)  # fmt: skip
+    recs = [brax_ppo.run(env, physics="mbca", seed=s, **kw) for s in seeds]
+    points = min(len(r["eval_curve"]) for r in recs)
+    curve = [
+        [statistics.mean(r["eval_wall_s"][i] for r in recs), recs[0]["eval_curve"][i][0],
+         statistics.mean(r["eval_curve"][i][1] for r in recs)]
+        for i in range(points)
+    ]  # fmt: skip
+    compile_s = statistics.mean(r["compile_s"] for r in recs)
+    return {"curve": curve, "compile_s": compile_s, "n_envs": recs[0]["n_envs"]}
+
+
+def final_return(timed: dict[str, dict], method: str) -> float | None:
+    """`method`'s last evaluation return in this call, None if it did not run."""
+    curve = timed.get(method, {}).get("curve")
+    return curve[-1][2] if curve else None
+
+
+def rows_of(env: str, timed: dict[str, dict], targets: dict[str, float], card: str) -> list[dict]:
+    """One row per method and target."""
+    out = []
+    for method, t in timed.items():
+        for name, target in targets.items():
+            out.append({
+                "env": env, "method": method,
+                "credit": t.get("config", {}).get("credit", "brax-ppo"), **results.stamp(card),
+                "target": name, "target_return": target,
+                "seconds": first_reach(t["curve"], target), "compile_s": t["compile_s"],
+                "n_envs": t["n_envs"], "curve": t["curve"],
+            })  # fmt: skip
+    return out
+
+
+def plot(rows: list[dict], path: str) -> None:
+    """Evaluation return against wall-clock seconds, one panel per robot, targets dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    envs = sorted({r["env"] for r in rows})
+    fig, axes = plt.subplots(1, len(envs), figsize=(6 * len(envs), 4), squeeze=False)
+    for ax, env in zip(axes[0], envs, strict=True):
+        seen = set()
+        for r in rows:
+            if r["env"] != env:
+                continue
+            if r["method"] not in seen:
+                seen.add(r["method"])
+                t, _, ret = zip(*r["curve"], strict=True) if r["curve"] else ((), (), ())
+                ax.plot(t, ret, marker=".", label=r["method"])
+            ax.axhline(r["target_return"], ls="--", lw=0.8, color="k")
+        ax.set(xlabel="seconds since launch", ylabel="mean evaluation return", title=env)
+        ax.legend(fontsize=8)
+    fig.suptitle(rows[0]["card"] if rows else "", fontsize=9)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    xla_flags.for_this_process()  # before the first JAX computation
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--envs", default="halfcheetah,ant")
+    ap.add_argument("--methods", default="brax-ppo,mappo,best")
+    ap.add_argument("--n-envs", default="", help="method=count, e.g. brax-ppo=2048,mappo=4096")
+    ap.add_argument("--seeds", type=int, default=None, help="default: the configs' (5)")
+    ap.add_argument("--eval-every", type=int, default=4, help="chunks between evaluations")
+    ap.add_argument("--eval-envs", type=int, default=16, help="evaluation envs per seed")
+    ap.add_argument("--eval-steps", type=int, default=0, help="default: the episode length")
+    ap.add_argument("--brax-final", type=float, default=None)
+    ap.add_argument("--mappo-final", type=float, default=None)
+    ap.add_argument("--cpu-smoke", action="store_true", help="tiny sizes (CI's CPU path)")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--plot", default=None)
+    args = ap.parse_args()
+    n_envs = dict(kv.split("=") for kv in args.n_envs.split(",") if kv)
+    card, rows = card_name(), []
+    for env in args.envs.split(","):
+        timed: dict[str, dict] = {}
+        for method in args.methods.split(","):
+            count = int(n_envs[method]) if method in n_envs else None
+            if method == "brax-ppo":
+                seeds = list(range(args.seeds or (1 if args.cpu_smoke else 5)))
+                timed[method] = time_brax(env, seeds, count, args.cpu_smoke)
+            else:
+                cfg = trainer_config(env, method, count, args.cpu_smoke)
+                if args.seeds:
+                    cfg = dataclasses.replace(cfg, seeds=args.seeds).validate()
+                timed[method] = time_trainer(cfg, args.eval_envs, args.eval_every, args.eval_steps)
+            print(
+                f"{env} {method}: {len(timed[method]['curve'])} evaluations, last "
+                f"{timed[method]['curve'][-1] if timed[method]['curve'] else None}",
+                flush=True,
+            )
+        brax = args.brax_final or final_return(timed, "brax-ppo")
+        mappo = args.mappo_final or final_return(timed, "mappo")
+        targets = {
+            k: v
+            for k, v in (("brax-final", brax), ("mappo-90", mappo and 0.9 * mappo))
+            if v is not None
+        }
+        rows += rows_of(env, timed, targets, card)
+    print("| env | method | target | target return | seconds | compile s | envs |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        s = "never" if r["seconds"] is None else f"{r['seconds']:.0f}"
+        print(
+            f"| {r['env']} | {r['method']} | {r['target']} | {r['target_return']:.0f} | {s} "
+            f"| {r['compile_s']:.0f} | {r['n_envs']} |"
+        )
+    results.save(args.out, rows)
+    if args.plot:
+        plot(rows, args.plot)
+
+
+if __name__ == "__main__":
+    main()
