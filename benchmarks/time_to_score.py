@@ -122,6 +122,14 @@ def final_return(timed: dict[str, dict], method: str) -> float | None:
     return curve[-1][2] if curve else None
 
 
+def targets_of(args: argparse.Namespace, timed: dict[str, dict]) -> dict[str, float]:
+    """brax-final and mappo-90 of this call's curves (or the flags'), those known."""
+    brax = args.brax_final if args.brax_final is not None else final_return(timed, "brax-ppo")
+    mappo = args.mappo_final if args.mappo_final is not None else final_return(timed, "mappo")
+    pairs = (("brax-final", brax), ("mappo-90", None if mappo is None else 0.9 * mappo))
+    return {k: v for k, v in pairs if v is not None}
+
+
 def rows_of(env: str, timed: dict[str, dict], targets: dict[str, float], card: str) -> list[dict]:
     """One row per method and target."""
     out = []
@@ -197,19 +205,11 @@ def main() -> None:
                 if args.seeds:
                     cfg = dataclasses.replace(cfg, seeds=args.seeds).validate()
                 timed[method] = time_trainer(cfg, args.eval_envs, args.eval_every, args.eval_steps)
-            print(
-                f"{env} {method}: {len(timed[method]['curve'])} evaluations, last "
-                f"{timed[method]['curve'][-1] if timed[method]['curve'] else None}",
-                flush=True,
-            )
-        brax = args.brax_final or final_return(timed, "brax-ppo")
-        mappo = args.mappo_final or final_return(timed, "mappo")
-        targets = {
-            k: v
-            for k, v in (("brax-final", brax), ("mappo-90", mappo and 0.9 * mappo))
-            if v is not None
-        }
-        rows += rows_of(env, timed, targets, card)
+            curve = timed[method]["curve"]
+            print(f"{env} {method}: {len(curve)} evaluations, last {curve[-1] if curve else None}")
+            # saved after every method, with the targets known so far (a cut call keeps them)
+            results.save(args.out, rows + rows_of(env, timed, targets_of(args, timed), card))
+        rows += rows_of(env, timed, targets_of(args, timed), card)
     print("| env | method | target | target return | seconds | compile s | envs |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
