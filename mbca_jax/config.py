@@ -63,80 +63,221 @@ class ConfigError(ValueError):
         self.flag = flag
 
 
+def _field(default: Any, help: str) -> Any:
+    """A TrainConfig field: its default, and its help (the flag's --help, docs/GUIDE.md's table)
+    in the field's metadata, the one place an option is described."""
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Everything that defines a training run (paper defaults where the paper gives them)."""
 
     # Environment
-    env: str = "halfcheetah"
-    partition: str | tuple[tuple[str, ...], ...] | None = None  # preset or joint names per agent
-    obs_depth: int = 1
-    root_obs: bool = True
-    contact_forces: bool = False
-    episode_length: int = 1000
-    solver_iterations: int = 0  # MJX Newton iterations; 0: the robot's (Ant 4, HalfCheetah 2)
-    ls_iterations: int = 4
-    ctrl_cost_scale: float = 1.0  # times the task's control-cost weight (1 = the task's)
-    # Credit assignment
-    credit: str = "model"  # model (MB-*), q (Q-Shapley), shared (MAPPO)
-    semivalue: str = "shapley"  # shapley | banzhaf | loo | size-K
-    samples: int = 1  # coalitions sampled per agent per state; 0 = exact enumeration
-    credit_chunk: int = 0  # states per credit pass (0 = all at once); bounds memory
-    default_action: str = "zeros"  # actions of agents outside a coalition: zeros | mean
-    credit_horizon: int = 1  # model steps in v(C) (1 = the paper's one-step model)
-    credit_lambda: float = 0.0  # λ of the observed trace added to v(N) (0 = the paper's)
-    credit_trace: str = "grand"  # who gets that trace: grand (p_(n-1) of it) | shared (all)
-    credit_termination: str = "observed"  # bootstrap cut in v(C): observed end | model's state
-    credit_grand: str = "model"  # v(N): the model's (or Q's) value | the observed λ-return
-    credit_bootstrap: str = "value"  # v(C) = f_r + γ V(s + f_s) | f_r alone ("none")
-    credit_on_gae: float = 0.0  # β > 0: A_i = A^GAE + β (φ_i - mean_j φ_j) (0 = φ_i, the paper's)
-    credit_control: str = "none"  # control arm for φ in --credit-on-gae: ctrl-cost|noise|oracle
-    # Scale
-    # The CPU defaults are the README's demo: 2 seeds x 64 envs x 16-step rollouts, 0.41 M steps
-    # per seed, ~3 min on 2 CPU cores, in which MB-Shapley's printed HalfCheetah return rises
-    # from about -200 to about +300..+1000 (tests/test_demo.py, for XLA's code for this CPU and
-    # for AVX2; at 0.31 M steps one AVX2 seed pair rose by only 203).
-    seeds: int = 2
-    seed: int = 0
-    num_envs: int = 64
-    rollout_length: int = 16
-    total_steps: int = 409_600  # env steps per seed
-    iterations_per_chunk: int = 5  # iterations per scanned chunk (one log line per chunk)
-    # PPO
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_eps: float = 0.2
-    ppo_epochs: int = 4
-    num_minibatches: int = 0  # 0: auto (`ppo_minibatches`)
-    entropy_coef: float = 0.0
-    actor_lr: float = 3e-4
-    critic_lr: float = 1e-3
-    critic_epochs: int = 4
-    max_grad_norm: float = 0.5
-    init_log_std: float = -0.5
-    fixed_std: bool = False
-    obs_norm: bool = True
-    adv_norm: bool = True
-    adv_norm_scope: str = "agent"  # one std per agent | one for the team (keeps credit shares)
-    value_norm: bool = False  # critic regresses λ-returns normalised by their running stats
-    actor_warmup_iterations: int = 0  # first iterations fit only model and critic
-    fit_kernels: str = "auto"  # auto | xla | pallas (actors' and critic's steps as 3 kernels each)
-    # Models (f_s, f_r, Q)
-    model_lr: float = 1e-3
-    model_epochs: int = (
-        4  # passes over each batch; 4 learned ~2x faster than 1 (tests/test_train.py)
+    env: str = _field("halfcheetah", "robot: halfcheetah or ant")
+    partition: str | tuple[tuple[str, ...], ...] | None = _field(
+        None,
+        "agents: a preset (halfcheetah 6x1|2x3, ant 8x1|4x2|2x4), or joint names per agent as "
+        '\'a,b;c,d\' or JSON [["a","b"],["c","d"]] (default: one agent per joint)',
     )
-    model_minibatch_size: int = 64
-    # Networks
-    actor_hidden: tuple[int, ...] = (32, 32, 32)
-    critic_hidden: tuple[int, ...] = (32, 32, 32)
-    dynamics_hidden: tuple[int, ...] = (128, 128, 128, 128)
-    reward_hidden: tuple[int, ...] = (128, 128, 128)
-    q_hidden: tuple[int, ...] = (128, 128, 128)
-    # Output
-    out: str | None = None
-    checkpoint_every: int = 1  # chunks between checkpoints
-    keep_checkpoints: int = 2
+    obs_depth: int = _field(
+        1, "an agent observes the qpos of joints within this many hops in the kinematic tree"
+    )
+    root_obs: bool = _field(
+        True, "give every agent the root's state (height, orientation, velocities)"
+    )
+    contact_forces: bool = _field(
+        False, "add each agent's bodies' external contact forces to its observation"
+    )
+    episode_length: int = _field(1000, "steps before an episode is truncated")
+    solver_iterations: int = _field(
+        0,
+        "MJX Newton solver iterations; 0 = the robot's own: HalfCheetah 2, Ant 4 (docs/GUIDE.md, "
+        "Physics settings)",
+    )
+    ls_iterations: int = _field(4, "MJX line-search iterations")
+    ctrl_cost_scale: float = _field(
+        1.0,
+        "multiply the task's control-cost weight (HalfCheetah 0.1, Ant 0.5) by this; 1 = the task"
+        " as published, 0 = no control cost (a diagnostic: it changes the reward, so returns are "
+        "not comparable with published ones)",
+    )
+    # Credit assignment (the paper's method: defaults; options beyond it: credit_extensions)
+    credit: str = _field(
+        "model",
+        "model: semivalues of a learned one-step model (MB-*); q: semivalues of a Q critic "
+        "(Q-Shapley); shared: one GAE advantage for all agents (MAPPO)",
+    )
+    semivalue: str = _field(
+        "shapley",
+        "shapley | banzhaf | loo | size-K (all weight on coalitions of size K) | p_0,...,p_(n-1):"
+        " your own coalition-size distribution (n numbers >= 0 summing to 1)",
+    )
+    samples: int = _field(
+        1, "coalitions sampled per agent and state; 0 = exact (all 2^n coalitions)"
+    )
+    credit_chunk: int = _field(
+        0, "evaluate coalition values this many states at a time (0 = all; bounds memory)"
+    )
+    default_action: str = _field(
+        "zeros",
+        "what agents outside a coalition do in v(C): zeros (the paper) or mean (each policy's "
+        "mean action at that state, so credit measures a deviation from the policy rather than "
+        "from standing still; model and q credit only)",
+    )
+    credit_horizon: int = _field(
+        1,
+        "model steps in a coalition's value: 1 is the paper's f_r(s, ã) + γ V(s + f_s(s, ã)); H >"
+        " 1 rolls the model on H-1 more steps with every agent's recorded actions, Σ γ^k r̂_k + "
+        "γ^H V(ŝ_H), cut at episode ends (model credit only)",
+    )
+    credit_lambda: float = _field(
+        0.0,
+        "beyond the paper: add the observed λ-trace γλ A^λ_{t+1} (GAE with this λ, cut at episode"
+        " ends) to the grand coalition's value v(N), so v(N) becomes a λ-return while other "
+        "coalitions keep the model's value; each agent's credit gains p_(n-1) times the trace "
+        "(Shapley: 1/n of it). 0 = the paper's one-step value (model and q credit)",
+    )
+    credit_trace: str = _field(
+        "grand",
+        "with --credit-lambda > 0, how the trace is shared out: grand (it is part of v(N), so "
+        "agent i gets p_(n-1) of it: all of it under leave-one-out, 1/n under Shapley, 1/2^(n-1) "
+        "under Banzhaf) or shared (every agent gets all of it, as MAPPO shares its advantage: "
+        "semivalue credit for step t, shared credit for what follows)",
+    )
+    credit_termination: str = _field(
+        "observed",
+        "beyond the paper: where v(C)'s bootstrap γ V(s') is cut at an episode's end. observed: "
+        "where the recorded step ended it, the same for every coalition, so no agent is credited "
+        "for a fall; model: where the coalition's own predicted next state s + f_s(s, ã) breaks "
+        "the task's health rule (Ant: torso height out of range), so the agents whose actions "
+        "make the model predict a fall lose its future value (model credit, horizon 1; a no-op on"
+        " tasks that never end early)",
+    )
+    credit_grand: str = _field(
+        "model",
+        "beyond the paper: the grand coalition's value v(N). model: the model's f_r + γV(s + f_s)"
+        " at the taken actions (Q's Q(s, a) for --credit q), as in the paper; observed: the "
+        "λ-return the critic regresses on (--gae-lambda), while every other coalition keeps the "
+        "model's (or Q's) value, so leave-one-out credit is G^λ - v(N \\ i), the shared return "
+        "minus a baseline free of agent i's action",
+    )
+    credit_bootstrap: str = _field(
+        "value",
+        "beyond the paper: v(C)'s bootstrap. value: f_r(s, ã) + γ V(s + f_s(s, ã)), the paper's; "
+        "none: f_r(s, ã) alone, the one-step reward part, which tracks the simulator's credit far"
+        " better than the full value does (experiments/RESULTS.md, Credit fidelity) but sees one "
+        "step only: meant for --credit-on-gae, where GAE carries the future (model credit, "
+        "horizon 1, termination observed)",
+    )
+    credit_on_gae: float = _field(
+        0.0,
+        "beyond the paper: β > 0 makes each agent's advantage MAPPO's shared GAE advantage plus β"
+        " times its semivalue relative to the team's mean, A^GAE + β (φ_i - mean_j φ_j): the team"
+        " keeps MAPPO's advantage and the semivalue only shares it out (the second term sums to 0"
+        " over the agents). 0 = the semivalue φ_i itself, the paper's (model and q credit, "
+        "--credit-lambda 0)",
+    )
+    credit_control: str = _field(
+        "none",
+        "a control arm for --credit-on-gae B (what the learned model's credit adds): ctrl-cost "
+        "replaces the semivalue φ_i by the agent's own control cost c_i = -w Σ a_i² (the task's "
+        "weight w, the applied actions; no model is fitted), so A_i = A^GAE + B (c_i - mean_j "
+        "c_j), a model-free shaping; noise keeps the model's φ but permutes it across the batch's"
+        " states (each agent's φ of another state: its size, no information about this state); "
+        "oracle values every coalition by the simulator's own step from the recorded state, v(C) "
+        "= r(s, ã) (+ γ V(s'(ã)) with --credit-bootstrap value): what a perfect model would give,"
+        " at one env step per coalition and state. none = φ itself",
+    )
+    model_lr: float = _field(0.001, "dynamics/reward/Q model Adam learning rate (paper: 1e-3)")
+    model_epochs: int = _field(
+        4,
+        "f_s/f_r fitting epochs per iteration (the Q critic takes the critic's --critic-epochs x "
+        "--num-minibatches)",
+    )
+    model_minibatch_size: int = _field(64, "f_s/f_r fitting minibatch size (paper: 64)")
+    dynamics_hidden: tuple[int, ...] = _field(
+        (128, 128, 128, 128), "dynamics model hidden sizes (paper: 128,128,128,128)"
+    )
+    reward_hidden: tuple[int, ...] = _field(
+        (128, 128, 128), "reward model hidden sizes (paper: 128,128,128)"
+    )
+    q_hidden: tuple[int, ...] = _field((128, 128, 128), "Q critic hidden sizes")
+    # PPO, critic and networks
+    gamma: float = _field(0.99, "discount factor")
+    gae_lambda: float = _field(0.95, "GAE lambda (MAPPO advantages and critic targets)")
+    clip_eps: float = _field(0.2, "PPO clipping epsilon")
+    ppo_epochs: int = _field(4, "PPO epochs over each iteration's data")
+    num_minibatches: int = _field(
+        0,
+        "PPO and critic minibatches per epoch; 0 = auto: about 64 transitions each, 4 to 32 "
+        "minibatches (a divisor of num_envs x rollout_length): 16 at the CPU default, 32 at 4096 "
+        "envs x 16 steps",
+    )
+    entropy_coef: float = _field(0.0, "entropy bonus coefficient")
+    actor_lr: float = _field(0.0003, "actor Adam learning rate (paper: 3e-4)")
+    critic_lr: float = _field(0.001, "critic Adam learning rate (paper: 1e-3)")
+    critic_epochs: int = _field(4, "critic regression epochs per iteration")
+    max_grad_norm: float = _field(0.5, "global gradient-norm clip of actor and critic updates")
+    init_log_std: float = _field(-0.5, "initial log standard deviation of the Gaussian policies")
+    fixed_std: bool = _field(
+        False, "keep the policies' standard deviation fixed at exp(init_log_std)"
+    )
+    obs_norm: bool = _field(True, "normalise observations with running mean/variance")
+    adv_norm: bool = _field(
+        True, "normalise each agent's advantages (zero mean, unit std) per iteration"
+    )
+    adv_norm_scope: str = _field(
+        "agent",
+        "beyond the paper: with advantage normalisation, agent: each agent's advantages get unit "
+        "std of their own; team: every agent's are centred and divided by one std (the root mean "
+        "of the agents' variances), so an agent whose semivalue is small keeps small updates (the"
+        " same as agent for MAPPO's shared advantage)",
+    )
+    value_norm: bool = _field(
+        False,
+        "beyond the paper: the critic predicts the λ-return normalised by its running mean/std "
+        "(as MAPPO implementations' value normalisation), its loss in those units; V(s) is mapped"
+        " back to raw returns wherever it is used (GAE, model credit)",
+    )
+    actor_warmup_iterations: int = _field(
+        0,
+        "iterations at the start that fit only the model and critic (the actors act but are not "
+        "updated)",
+    )
+    fit_kernels: str = _field(
+        "auto",
+        "how each optimizer step of the actors' PPO and the critic's regression runs: xla (XLA's "
+        "kernels, ~40-55 per step), pallas (three Pallas kernels each, "
+        "mbca_jax/fused_actor_step.py and fused_critic_step.py: the same arithmetic, 2.5 x faster"
+        " steps on an H100; one device only; on a CPU in Pallas' interpret mode, slow) or auto "
+        "(pallas where one GPU is visible and PPO minibatches are a multiple of 16 transitions, "
+        "else xla)",
+    )
+    actor_hidden: tuple[int, ...] = _field(
+        (32, 32, 32), "actor hidden layer sizes, comma-separated (paper: 32,32,32)"
+    )
+    critic_hidden: tuple[int, ...] = _field(
+        (32, 32, 32), "critic hidden layer sizes (paper: 32,32,32)"
+    )
+    # Scale and output
+    seeds: int = _field(2, "independent seeds trained together (vmapped) in one program")
+    seed: int = _field(0, "base random seed")
+    num_envs: int = _field(64, "parallel environments per seed")
+    rollout_length: int = _field(16, "env steps collected per environment per iteration")
+    total_steps: int = _field(
+        409600, "env steps per seed to train for (rounded up to whole chunks)"
+    )
+    iterations_per_chunk: int = _field(
+        5, "iterations per jitted lax.scan chunk; one log line and checkpoint per chunk"
+    )
+    out: str | None = _field(
+        None,
+        "output directory (config.json, metrics.jsonl, checkpoints/, actors.msgpack); default "
+        "runs/<env>-<credit>-<semivalue>-<time>",
+    )
+    checkpoint_every: int = _field(1, "chunks between checkpoints")
+    keep_checkpoints: int = _field(2, "checkpoints kept on disk")
 
     # -- derived ----------------------------------------------------------------------------
     @property
@@ -639,122 +780,6 @@ def _hidden_arg(s: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
 
 
-_HELP = {
-    "env": "robot: halfcheetah or ant",
-    "partition": "agents: a preset (halfcheetah 6x1|2x3, ant 8x1|4x2|2x4), or joint names "
-    'per agent as \'a,b;c,d\' or JSON [["a","b"],["c","d"]] (default: one agent per joint)',
-    "obs_depth": "an agent observes the qpos of joints within this many hops in the kinematic tree",
-    "root_obs": "give every agent the root's state (height, orientation, velocities)",
-    "contact_forces": "add each agent's bodies' external contact forces to its observation",
-    "episode_length": "steps before an episode is truncated",
-    "solver_iterations": "MJX Newton solver iterations; 0 = the robot's own: HalfCheetah 2, "
-    "Ant 4 (docs/GUIDE.md, Physics settings)",
-    "ls_iterations": "MJX line-search iterations",
-    "ctrl_cost_scale": "multiply the task's control-cost weight (HalfCheetah 0.1, Ant 0.5) by "
-    "this; 1 = the task as published, 0 = no control cost (a diagnostic: it changes the reward, "
-    "so returns are not comparable with published ones)",
-    "credit": "model: semivalues of a learned one-step model (MB-*); q: semivalues of a Q critic "
-    "(Q-Shapley); shared: one GAE advantage for all agents (MAPPO)",
-    "semivalue": "shapley | banzhaf | loo | size-K (all weight on coalitions of size K) | "
-    "p_0,...,p_(n-1): your own coalition-size distribution (n numbers >= 0 summing to 1)",
-    "samples": "coalitions sampled per agent and state; 0 = exact (all 2^n coalitions)",
-    "default_action": "what agents outside a coalition do in v(C): zeros (the paper) or mean "
-    "(each policy's mean action at that state, so credit measures a deviation from the "
-    "policy rather than from standing still; model and q credit only)",
-    "credit_horizon": "model steps in a coalition's value: 1 is the paper's "
-    "f_r(s, ã) + γ V(s + f_s(s, ã)); H > 1 rolls the model on H-1 more steps with every "
-    "agent's recorded actions, Σ γ^k r̂_k + γ^H V(ŝ_H), cut at episode ends (model credit only)",
-    "credit_lambda": "beyond the paper: add the observed λ-trace γλ A^λ_{t+1} (GAE with this "
-    "λ, cut at episode ends) to the grand coalition's value v(N), so v(N) becomes a λ-return "
-    "while other coalitions keep the model's value; each agent's credit gains p_(n-1) times "
-    "the trace (Shapley: 1/n of it). 0 = the paper's one-step value (model and q credit)",
-    "credit_trace": "with --credit-lambda > 0, how the trace is shared out: grand (it is part "
-    "of v(N), so agent i gets p_(n-1) of it: all of it under leave-one-out, 1/n under Shapley, "
-    "1/2^(n-1) under Banzhaf) or shared (every agent gets all of it, as MAPPO shares its "
-    "advantage: semivalue credit for step t, shared credit for what follows)",
-    "credit_termination": "beyond the paper: where v(C)'s bootstrap γ V(s') is cut at an "
-    "episode's end. observed: where the recorded step ended it, the same for every coalition, "
-    "so no agent is credited for a fall; model: where the coalition's own predicted next state "
-    "s + f_s(s, ã) breaks the task's health rule (Ant: torso height out of range), so the "
-    "agents whose actions make the model predict a fall lose its future value (model credit, "
-    "horizon 1; a no-op on tasks that never end early)",
-    "credit_grand": "beyond the paper: the grand coalition's value v(N). model: the model's "
-    "f_r + γV(s + f_s) at the taken actions (Q's Q(s, a) for --credit q), as in the paper; "
-    "observed: the λ-return the critic regresses on (--gae-lambda), while every other coalition "
-    "keeps the model's (or Q's) value, so leave-one-out credit is G^λ - v(N \\ i), the shared "
-    "return minus a baseline free of agent i's action",
-    "credit_bootstrap": "beyond the paper: v(C)'s bootstrap. value: f_r(s, ã) + γ V(s + "
-    "f_s(s, ã)), the paper's; none: f_r(s, ã) alone, the one-step reward part, which tracks "
-    "the simulator's credit far better than the full value does (experiments/RESULTS.md, "
-    "Credit fidelity) but sees one step only: meant for --credit-on-gae, where GAE carries the "
-    "future (model credit, horizon 1, termination observed)",
-    "credit_on_gae": "beyond the paper: β > 0 makes each agent's advantage MAPPO's shared GAE "
-    "advantage plus β times its semivalue relative to the team's mean, A^GAE + β (φ_i - "
-    "mean_j φ_j): the team keeps MAPPO's advantage and the semivalue only shares it out "
-    "(the second term sums to 0 over the agents). 0 = the semivalue φ_i itself, the paper's "
-    "(model and q credit, --credit-lambda 0)",
-    "credit_control": "a control arm for --credit-on-gae B (what the learned model's credit "
-    "adds): ctrl-cost replaces the semivalue φ_i by the agent's own control cost "
-    "c_i = -w Σ a_i² (the task's weight w, the applied actions; no model is fitted), so "
-    "A_i = A^GAE + B (c_i - mean_j c_j), a model-free shaping; noise keeps the model's φ but "
-    "permutes it across the batch's states (each agent's φ of another state: its size, no "
-    "information about this state); oracle values every coalition by the simulator's own step "
-    "from the recorded state, v(C) = r(s, ã) (+ γ V(s'(ã)) with --credit-bootstrap value): what a "
-    "perfect model would give, at one env step per coalition and state. none = φ itself",
-    "credit_chunk": "evaluate coalition values this many states at a time (0 = all; bounds memory)",
-    "seeds": "independent seeds trained together (vmapped) in one program",
-    "seed": "base random seed",
-    "num_envs": "parallel environments per seed",
-    "rollout_length": "env steps collected per environment per iteration",
-    "total_steps": "env steps per seed to train for (rounded up to whole chunks)",
-    "iterations_per_chunk": "iterations per jitted lax.scan chunk; one log line and checkpoint per chunk",
-    "gamma": "discount factor",
-    "gae_lambda": "GAE lambda (MAPPO advantages and critic targets)",
-    "clip_eps": "PPO clipping epsilon",
-    "ppo_epochs": "PPO epochs over each iteration's data",
-    "num_minibatches": "PPO and critic minibatches per epoch; 0 = auto: about 64 transitions "
-    "each, 4 to 32 minibatches (a divisor of num_envs x rollout_length): 16 at the CPU "
-    "default, 32 at 4096 envs x 16 steps",
-    "entropy_coef": "entropy bonus coefficient",
-    "actor_lr": "actor Adam learning rate (paper: 3e-4)",
-    "critic_lr": "critic Adam learning rate (paper: 1e-3)",
-    "critic_epochs": "critic regression epochs per iteration",
-    "max_grad_norm": "global gradient-norm clip of actor and critic updates",
-    "init_log_std": "initial log standard deviation of the Gaussian policies",
-    "fixed_std": "keep the policies' standard deviation fixed at exp(init_log_std)",
-    "obs_norm": "normalise observations with running mean/variance",
-    "value_norm": "beyond the paper: the critic predicts the λ-return normalised by its "
-    "running mean/std (as MAPPO implementations' value normalisation), its loss in those units; "
-    "V(s) is mapped back to raw returns wherever it is used (GAE, model credit)",
-    "adv_norm": "normalise each agent's advantages (zero mean, unit std) per iteration",
-    "adv_norm_scope": "beyond the paper: with advantage normalisation, agent: each agent's "
-    "advantages get unit std of their own; team: every agent's are centred and divided by one "
-    "std (the root mean of the agents' variances), so an agent whose semivalue is small keeps "
-    "small updates (the same as agent for MAPPO's shared advantage)",
-    "actor_warmup_iterations": "iterations at the start that fit only the model and critic "
-    "(the actors act but are not updated)",
-    "fit_kernels": "how each optimizer step of the actors' PPO and the critic's regression "
-    "runs: xla (XLA's kernels, ~40-55 per step), pallas (three Pallas kernels each, "
-    "mbca_jax/fused_actor_step.py and fused_critic_step.py: the same arithmetic, 2.5 x faster "
-    "steps on an H100; one device only; on a CPU in Pallas' interpret mode, slow) or auto "
-    "(pallas where one GPU is visible and PPO minibatches are a multiple of 16 transitions, "
-    "else xla)",
-    "model_lr": "dynamics/reward/Q model Adam learning rate (paper: 1e-3)",
-    "model_epochs": "f_s/f_r fitting epochs per iteration (the Q critic takes the critic's "
-    "--critic-epochs x --num-minibatches)",
-    "model_minibatch_size": "f_s/f_r fitting minibatch size (paper: 64)",
-    "actor_hidden": "actor hidden layer sizes, comma-separated (paper: 32,32,32)",
-    "critic_hidden": "critic hidden layer sizes (paper: 32,32,32)",
-    "dynamics_hidden": "dynamics model hidden sizes (paper: 128,128,128,128)",
-    "reward_hidden": "reward model hidden sizes (paper: 128,128,128)",
-    "q_hidden": "Q critic hidden sizes",
-    "out": "output directory (config.json, metrics.jsonl, checkpoints/, actors.msgpack); "
-    "default runs/<env>-<credit>-<semivalue>-<time>",
-    "checkpoint_every": "chunks between checkpoints",
-    "keep_checkpoints": "checkpoints kept on disk",
-}
-
-
 # advice(): flag credit passes above this many GB per hidden layer, suggest a chunk below TARGET
 CREDIT_LAYER_GB_ADVICE = 16.0
 CREDIT_LAYER_GB_TARGET = 4.0
@@ -777,7 +802,7 @@ def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentPar
     for f in dataclasses.fields(TrainConfig):
         flag = "--" + f.name.replace("_", "-")
         d = getattr(defaults, f.name)
-        kw: dict[str, Any] = {"help": _HELP.get(f.name, f.name), "dest": f.name, "default": None}
+        kw: dict[str, Any] = {"help": f.metadata["help"], "dest": f.name, "default": None}
         if isinstance(d, bool):
             kw["action"] = argparse.BooleanOptionalAction
             kw["help"] += f" (default: {d})"
