@@ -47,10 +47,10 @@ from mbca_jax import fused_actor_step as fas  # noqa: E402
 from mbca_jax import fused_critic_step as fcs  # noqa: E402
 from mbca_jax import networks as nets  # noqa: E402
 from mbca_jax.config import TrainConfig  # noqa: E402
+from mbca_jax.envs import DEFAULT_PARTITION  # noqa: E402
 from mbca_jax.hardware import card_name  # noqa: E402
 
 DEFAULT_OUT = os.path.join(os.path.dirname(__file__), "results", "fit_steps_gpu.json")
-PARTITIONS = {"halfcheetah": "6x1", "ant": "8x1"}
 FITS = ("actor", "critic")
 
 
@@ -105,7 +105,7 @@ def critic_problem(cfg: TrainConfig, env, rows: int, warps: int, key: jax.Array)
 def measure(
     env_name: str, n_envs: int, fit: str, rows: int, warps: int, repeats: int, profile: bool
 ) -> dict:
-    cfg = TrainConfig(env=env_name, partition=PARTITIONS[env_name], num_envs=n_envs, seeds=1)
+    cfg = TrainConfig(env=env_name, partition=DEFAULT_PARTITION[env_name], num_envs=n_envs, seeds=1)
     env = envs.make(cfg.env, partition=cfg.partition)
     make = actor_problem if fit == "actor" else critic_problem
     xla, pallas, (data, params, opt) = make(cfg, env, rows, warps, jax.random.PRNGKey(0))
@@ -126,7 +126,7 @@ def measure(
     return {
         **stamp(card_name()),
         "env": env_name,
-        "partition": PARTITIONS[env_name],
+        "partition": DEFAULT_PARTITION[env_name],
         "n_envs": n_envs,
         "fit": fit,
         "batch": cfg.steps_per_iteration,

@@ -82,7 +82,7 @@ def summarise(run: dict, figure: str, env: str, card: str, file: str | None = No
     return {
         "figure": figure,
         "env": env,
-        "partition": cfg["partition"] or ("6x1" if env == "halfcheetah" else "8x1"),
+        "partition": cfg["partition"] or default_partition(env),
         "method": run["label"],
         "credit": cfg["credit"],
         "semivalue": None if cfg["credit"] == "shared" else cfg["semivalue"],
@@ -109,6 +109,13 @@ def summarise(run: dict, figure: str, env: str, card: str, file: str | None = No
 
 
 FWD = "mean_forward_reward"
+
+
+def default_partition(env: str) -> str:
+    """The robot's default partition preset (what a run without --partition used)."""
+    from mbca_jax.envs import DEFAULT_PARTITION
+
+    return DEFAULT_PARTITION[env]
 
 
 def ctrl_cost_per_step(metrics: list[dict], tail: int, env: str) -> float | None:

@@ -74,10 +74,11 @@ class TrainConfig:
     """Everything that defines a training run (paper defaults where the paper gives them)."""
 
     # Environment
-    env: str = _field("halfcheetah", "robot: halfcheetah or ant")
+    env: str = _field("halfcheetah", "robot: halfcheetah, ant or swimmer")
     partition: str | tuple[tuple[str, ...], ...] | None = _field(
         None,
-        "agents: a preset (halfcheetah 6x1|2x3, ant 8x1|4x2|2x4), or joint names per agent as "
+        "agents: a preset (halfcheetah 6x1|2x3, ant 8x1|4x2|2x4, swimmer 2x1), or joint names per"
+        " agent as "
         '\'a,b;c,d\' or JSON [["a","b"],["c","d"]] (default: one agent per joint)',
     )
     obs_depth: int = _field(
@@ -98,7 +99,8 @@ class TrainConfig:
     ls_iterations: int = _field(4, "MJX line-search iterations")
     ctrl_cost_scale: float = _field(
         1.0,
-        "multiply the task's control-cost weight (HalfCheetah 0.1, Ant 0.5) by this; 1 = the task"
+        "multiply the task's control-cost weight (HalfCheetah 0.1, Ant 0.5, Swimmer 1e-4) by "
+        "this; 1 = the task"
         " as published, 0 = no control cost (a diagnostic: it changes the reward, so returns are "
         "not comparable with published ones)",
     )

@@ -20,14 +20,14 @@ import mujoco
 import numpy as np
 import pytest
 
-from mbca_jax.envs import PARTITIONS, SOLVER_DEFAULTS, load_model, make
+from mbca_jax.envs import DEFAULT_PARTITION, PARTITIONS, SOLVER_DEFAULTS, load_model, make
 
 # The tests run tiny batches, so compile time is all that matters: LLVM without optimization
 # compiles an MJX step in half the time (~7 s instead of ~14 s on this CPU). Same HLO, same
 # semantics; only the machine code is slower.
 _jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
 
-ROBOTS = ("halfcheetah", "ant")
+ROBOTS = ("halfcheetah", "ant", "swimmer")
 B = 48  # batch size of every jitted step (also the number of teacher-forced steps)
 # An uneven custom partition: agent 1 has two padded action slots. The same env also checks
 # truncation (episode_length=5), which saves one compile.
@@ -175,7 +175,7 @@ def _c_rollout(m, qpos, qvel, ctrls, n_frames):
 # Seeds of the teacher-forced comparison. With ant's seed 3 the C trajectory stays healthy
 # (torso z in [0.5, 0.84]) for all 48 steps, so no row is lost to an auto-reset (seeds 0-2 leave
 # [0.2, 1.0]: Brax's ant torso has no collision geometry and can sink below the floor).
-TF_SEED = {"halfcheetah": 0, "ant": 3}
+TF_SEED = {"halfcheetah": 0, "ant": 3, "swimmer": 0}
 
 
 def _teacher_forced_errors(robot: Robot, step, seed: int):
@@ -222,18 +222,21 @@ def test_loading_a_robot_prints_no_known_mujoco_warning(capfd, tmp_path, monkeyp
 
 
 def test_solver_defaults():
-    # The env runs Newton with 4 line-search steps and 2 iterations (HalfCheetah) or 4 (Ant);
-    # MuJoCo C's reference (load_model) keeps the XML's 4 iterations / 50 line-search steps.
+    # The env runs Newton with 4 line-search steps and 2 iterations (HalfCheetah, Swimmer) or 4
+    # (Ant); MuJoCo C's reference (load_model) keeps the XML's (4 or, Swimmer, 8 iterations; 50
+    # line-search steps).
     assert SOLVER_DEFAULTS == {
         "halfcheetah": {"solver_iterations": 2, "ls_iterations": 4},
         "ant": {"solver_iterations": 4, "ls_iterations": 4},
+        "swimmer": {"solver_iterations": 2, "ls_iterations": 4},
     }
     for name in ROBOTS:
         env = make(name)
-        its = {"halfcheetah": 2, "ant": 4}[name]
+        its = {"halfcheetah": 2, "ant": 4, "swimmer": 2}[name]
         assert (env.mj_model.opt.iterations, env.mj_model.opt.ls_iterations) == (its, 4)
         ref = load_model(name)
-        assert (ref.opt.iterations, ref.opt.ls_iterations) == (4, 50)
+        xml_its = 8 if name == "swimmer" else 4
+        assert (ref.opt.iterations, ref.opt.ls_iterations) == (xml_its, 50)
     assert make("ant", solver_iterations=3, ls_iterations=7).mj_model.opt.iterations == 3
 
 
@@ -304,7 +307,7 @@ MAPPING_IDS = [f"{n}-{p if isinstance(p, str) else 'uneven'}" for n, p in MAPPIN
 def _mapping_env(name, partition):
     if partition == PAD_PARTITION:
         return _stepper(name, PAD_PARTITION, episode_length=PAD_EPISODE)
-    default = {"halfcheetah": "6x1", "ant": "8x1"}[name]
+    default = DEFAULT_PARTITION[name]
     if partition == default:
         return _robot(name).env, _robot(name).step
     return _stepper(name, partition)
@@ -387,7 +390,8 @@ def test_partition_covers_every_actuator_once(name, partition):
             a[i, k] = 1.0
             np.testing.assert_array_equal(np.asarray(env.actions_to_ctrl(a)), np.eye(m.nu)[u])
     assert env.act_dim == max(len(a) for a in env.agent_actuators)
-    assert env.state_dim == (m.nq - (2 if name == "ant" else 1)) + m.nv
+    horizontal = {"halfcheetah": 1, "ant": 2, "swimmer": 2}[name]  # root x (and y) left out
+    assert env.state_dim == (m.nq - horizontal) + m.nv
 
 
 def test_custom_partition_equals_preset():
@@ -626,7 +630,7 @@ def test_truncation_at_episode_length():
 
 def test_rewards(robot):
     env, m = robot.env, robot.env.mj_model
-    x = _qadr(m, "rootx" if robot.name == "halfcheetah" else "root")
+    x = _qadr(m, {"halfcheetah": "rootx", "ant": "root", "swimmer": "slider1"}[robot.name])
     rng = np.random.default_rng(7)
     acts = rng.uniform(-1.5, 1.5, (B, env.n_agents, env.act_dim)).astype(np.float32)
     start = _tile(robot.settled, B)
@@ -635,10 +639,10 @@ def test_rewards(robot):
     assert keep.sum() >= B // 2
     velocity = (np.asarray(out.data.qpos[:, x]) - np.asarray(start.data.qpos[:, x])) / env.dt
     ctrl = (np.clip(acts, -1, 1) ** 2 * env.action_mask).sum(axis=(1, 2))
-    if robot.name == "halfcheetah":
-        want = velocity - 0.1 * ctrl
-    else:
-        want = velocity + 1.0 - 0.5 * ctrl
+    # each task's weights (Gymnasium v5, as Brax's): forward 1, control cost 0.1 / 0.5 / 1e-4,
+    # healthy reward 0 / 1 / 0
+    healthy, w = {"halfcheetah": (0.0, 0.1), "ant": (1.0, 0.5), "swimmer": (0.0, 1e-4)}[robot.name]
+    want = velocity + healthy - w * ctrl
     np.testing.assert_allclose(np.asarray(out.reward)[keep], want[keep], rtol=1e-4, atol=1e-4)
     forward = np.asarray(env.forward_reward(out.reward, jnp.asarray(acts)))
     np.testing.assert_allclose(forward[keep], velocity[keep], rtol=1e-4, atol=1e-4)
@@ -725,3 +729,27 @@ def test_ant_steps_512_envs_on_cpu_without_deadlock():
         pytest.fail("a vmapped Ant step over 512 envs did not return in 300 s (XLA:CPU deadlock)")
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.split()[-2:] == ["ok", "True"], res.stdout[-500:]
+
+
+def test_swimmer_never_terminates_truncates_and_names_its_partitions():
+    """Swimmer (Gymnasium v5's task on Brax's model): no health rule, so it never terminates,
+    even under actions far beyond the limits; it is truncated at its episode length; 4 physics
+    steps per control step; velocities reset uniformly in ±0.1; an unknown preset is refused
+    naming the one it has."""
+    env, step = _stepper("swimmer", "2x1", episode_length=3)
+    assert not env.terminates and env.n_frames == 4 and env.dt == pytest.approx(0.04)
+    state = _tile(jax.jit(env.reset)(jax.random.PRNGKey(1)), 1)
+    ends = []
+    for _ in range(3):
+        state = step(state, jnp.full((1, env.n_agents, env.act_dim), 50.0))
+        ends.append((bool(state.terminated[0]), bool(state.truncated[0])))
+    assert ends == [(False, False), (False, False), (False, True)]
+    qvel = np.stack(
+        [
+            np.asarray(jax.jit(env.reset)(k).data.qvel)
+            for k in jax.random.split(jax.random.PRNGKey(2), 64)
+        ]
+    )
+    assert np.abs(qvel).max() <= 0.1 and np.abs(qvel).max() > 0.09  # uniform, not normal
+    with pytest.raises(ValueError, match="unknown partition '3x1' for swimmer; allowed: 2x1"):
+        make("swimmer", partition="3x1")

@@ -604,7 +604,9 @@ def test_summary_records_of_two_files_with_the_same_method_both_stay(tmp_path, m
         path.write_text(json.dumps({"figure": "overall", "env": "ant", "card": "c", "runs": [run]}))
         paths.append(str(path))
     for p in (*paths, paths[0]):
-        monkeypatch.setattr(sys, "argv", ["plot_figures", p, "--summary", str(summary), "--no-plots"])
+        monkeypatch.setattr(
+            sys, "argv", ["plot_figures", p, "--summary", str(summary), "--no-plots"]
+        )
         plot_figures.main()
     rows = json.loads(summary.read_text())
     assert [(r["file"], r["final_return_mean"]) for r in rows] == [

@@ -2,10 +2,12 @@
 and variant, 2 seeds, 8 chunks of 5 iterations; ~2-4 min each on a 2-core CPU). A file of their
 own, so pytest-xdist (one file per worker) trains them beside the rest of test_train.py."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
-from test_train import CREDITS, VARIANTS, _trained, check_finite_metrics
+from test_train import CREDITS, LEARN, VARIANTS, _trained, check_finite_metrics, train_chunks
 
 
 @pytest.mark.parametrize("credit", CREDITS)
@@ -50,3 +52,19 @@ def test_every_credit_mode_raises_the_return(credit):
     msg = f"{credit}: mean reward per step by chunk (rows) and seed:\n{np.round(per_chunk, 3)}"
     assert rise.mean() > MIN_RISE_MEAN, msg
     assert np.all(rise > MIN_RISE_EACH), msg
+
+
+# MAPPO on Swimmer at LEARN's shapes, measured on a 2-core AMD EPYC, 3 base keys x 2 seeds: the
+# mean reward per step of the last two chunks rose 0.164 .. 0.185 over the first chunk's; with
+# no learning (actor_lr=1e-9) 0.005 and -0.001.
+SWIM_MIN_RISE = 0.08  # every seed: half the smallest rise measured, 16 x the no-learning one
+
+
+def test_mappo_learns_to_swim():
+    cfg = dataclasses.replace(LEARN, env="swimmer", credit="shared")
+    _, _, m = train_chunks(cfg, full_opt=True)
+    per_chunk = m["mean_reward"].mean(axis=2)  # (chunks, seeds)
+    rise = per_chunk[-2:].mean(axis=0) - per_chunk[0]
+    assert np.all(rise > SWIM_MIN_RISE), (
+        f"swimmer MAPPO, per chunk and seed:\n{np.round(per_chunk, 3)}"
+    )

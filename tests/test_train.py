@@ -99,10 +99,16 @@ def _trained(env: str, credit: str):
     """(trainer, final TrainState, metrics of every chunk stacked to (chunks, seeds, K))."""
     base = LEARN if env == "halfcheetah" else TINY
     cfg = dataclasses.replace(base, **VARIANTS.get(credit, dict(credit=credit)))
+    return train_chunks(cfg, full_opt=base is LEARN)
+
+
+def train_chunks(cfg: TrainConfig, full_opt: bool):
+    """`cfg` trained chunk by chunk: (trainer, final TrainState, metrics (chunks, seeds, K)).
+    `full_opt`: at XLA's default level, the programs the learning margins were measured on
+    outside the tests (the other tests' programs compile at level 0, compile_flags.py)."""
     trainer = train.make_trainer(cfg)
     init_seeds, chunk = trainer.init_seeds, trainer.chunk
-    if base is LEARN:  # at XLA's default level: the programs the learning margins were measured
-        # on, outside the tests (the other tests' programs compile at level 0, compile_flags.py)
+    if full_opt:
         init_seeds = jax.jit(trainer.init_seeds_fn, compiler_options=FULL_OPT)
         chunk = jax.jit(trainer.chunk_fn, compiler_options=FULL_OPT)
     ts = init_seeds(jax.random.PRNGKey(cfg.seed))

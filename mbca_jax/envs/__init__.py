@@ -31,7 +31,7 @@ __all__ = [
     "solver_defaults",
 ]
 
-# Brax's MuJoCo models and rewards (brax/envs/half_cheetah.py, ant.py).
+# Brax's MuJoCo models and rewards (brax/envs/half_cheetah.py, ant.py, swimmer.py).
 _SPECS: dict[str, tuple[str, TaskSpec]] = {
     "halfcheetah": ("half_cheetah.xml", TaskSpec(ctrl_cost_weight=0.1)),
     "ant": (
@@ -43,11 +43,12 @@ _SPECS: dict[str, tuple[str, TaskSpec]] = {
             healthy_z_range=(0.2, 1.0),
         ),
     ),
+    "swimmer": ("swimmer.xml", TaskSpec(ctrl_cost_weight=1e-4, frame_skip=4, qvel_noise="uniform")),
 }
 ENVS = tuple(_SPECS)
 _ALIASES = {"half_cheetah": "halfcheetah", "cheetah": "halfcheetah"}
-PARTITIONS = {"halfcheetah": ("6x1", "2x3"), "ant": ("8x1", "4x2", "2x4")}
-DEFAULT_PARTITION = {"halfcheetah": "6x1", "ant": "8x1"}
+PARTITIONS = {"halfcheetah": ("6x1", "2x3"), "ant": ("8x1", "4x2", "2x4"), "swimmer": ("2x1",)}
+DEFAULT_PARTITION = {"halfcheetah": "6x1", "ant": "8x1", "swimmer": "2x1"}
 
 # Each robot's solver settings unless overridden: Newton with 4 line-search steps and 2
 # iterations (HalfCheetah) or 4 (Ant). Both match MuJoCo C with the models' own settings (4
@@ -58,6 +59,7 @@ DEFAULT_PARTITION = {"halfcheetah": "6x1", "ant": "8x1"}
 SOLVER_DEFAULTS = {
     "halfcheetah": {"solver_iterations": 2, "ls_iterations": 4},
     "ant": {"solver_iterations": 4, "ls_iterations": 4},
+    "swimmer": {"solver_iterations": 2, "ls_iterations": 4},
 }
 
 _OPTIONS = (
@@ -124,11 +126,11 @@ def make(
     """A multi-agent robot.
 
     Args:
-      name: "halfcheetah" or "ant".
+      name: "halfcheetah", "ant" or "swimmer".
       partition: a preset ("6x1", "2x3" for halfcheetah; "8x1", "4x2", "2x4" for ant), or a
         list of lists of joint names (one list per agent). Default: one agent per joint.
       **options: obs_depth (1), root_obs (True), contact_forces (False), episode_length
-        (1000), n_frames (5), solver_iterations and ls_iterations (`SOLVER_DEFAULTS`:
+        (1000), n_frames (the task's frame skip: 5, Swimmer 4), solver_iterations and ls_iterations (`SOLVER_DEFAULTS`:
         HalfCheetah 2 / 4, Ant 4 / 4), reset_noise_scale (0.1), ctrl_cost_weight,
         healthy_reward, terminate_when_unhealthy, healthy_z_range, forward_reward_weight (the
         task's defaults).
@@ -178,7 +180,7 @@ def make(
         m,
         layout,
         task,
-        n_frames=int(opts.get("n_frames", 5)),
+        n_frames=int(opts.get("n_frames", task.frame_skip)),
         episode_length=int(opts.get("episode_length", 1000)),
         contact_forces=bool(opts.get("contact_forces", False)),
     )

@@ -63,7 +63,8 @@ class EnvState:
 
 @dataclasses.dataclass(frozen=True)
 class TaskSpec:
-    """Reward and termination of a locomotion task (Brax's definitions)."""
+    """Reward, termination and reset of a locomotion task (Brax's definitions, which are
+    Gymnasium's v5 weights; docs/GUIDE.md lists each task's with its source)."""
 
     forward_reward_weight: float = 1.0
     ctrl_cost_weight: float = 0.1
@@ -71,6 +72,8 @@ class TaskSpec:
     terminate_when_unhealthy: bool = False
     healthy_z_range: tuple[float, float] | None = None
     reset_noise_scale: float = 0.1
+    frame_skip: int = 5  # physics steps per control step
+    qvel_noise: str = "normal"  # reset velocities: scale * N(0, 1), or "uniform" in ±scale
 
 
 def _strong(tree: Any) -> Any:
@@ -154,7 +157,11 @@ class MultiAgentEnv:
         k1, k2 = jax.random.split(key)
         s = self.task.reset_noise_scale
         qpos = self._init_qpos + jax.random.uniform(k1, (self.mj_model.nq,), minval=-s, maxval=s)
-        qvel = s * jax.random.normal(k2, (self.mj_model.nv,))
+        nv = self.mj_model.nv
+        if self.task.qvel_noise == "uniform":
+            qvel = jax.random.uniform(k2, (nv,), minval=-s, maxval=s)
+        else:
+            qvel = s * jax.random.normal(k2, (nv,))
         return qpos, qvel
 
     def _unit_quaternions(self, qpos: jax.Array) -> jax.Array:
