@@ -302,10 +302,6 @@ class Control(Extension):
                 self.flag, f"{self.kind} replaces the semivalue φ of --credit-on-gae B: give B > 0"
             )
 
-    @property
-    def fits_model(self) -> bool:
-        return self.kind == "noise"
-
     def data(self, needs):
         return needs._replace(env_state=self.kind == "oracle")
 

@@ -66,7 +66,10 @@ class WandB:
         import wandb
 
         id_path = os.path.join(out, "wandb_id")
-        run_id = open(id_path).read().strip() if resume and os.path.exists(id_path) else None
+        run_id = None
+        if resume and os.path.exists(id_path):
+            with open(id_path) as f:
+                run_id = f.read().strip()
         self._run = wandb.init(
             project=project,
             dir=out,
