@@ -251,8 +251,9 @@ class TrainConfig:
         "auto",
         "how each optimizer step of the actors' PPO and the critic's regression runs: xla (XLA's "
         "kernels, ~40-55 per step), pallas (three Pallas kernels each, "
-        "mbca_jax/fused_actor_step.py and fused_critic_step.py: the same arithmetic, 2.5 x faster"
-        " steps on an H100; one device only; on a CPU in Pallas' interpret mode, slow) or auto "
+        "mbca_jax/fused_actor_step.py and fused_critic_step.py: the same arithmetic in fewer, "
+        "faster steps on a GPU (benchmarks/README.md); one device only; on a CPU in Pallas' "
+        "interpret mode, slow) or auto "
         "(pallas where one GPU is visible and PPO minibatches are a multiple of 16 transitions, "
         "else xla)",
     )
@@ -319,10 +320,8 @@ class TrainConfig:
     def ppo_minibatches(self) -> int:
         """PPO and critic minibatches per epoch: `num_minibatches`, or for 0 (auto) about 64
         transitions each, between 4 and 32 minibatches, as the largest divisor of the batch
-        B = num_envs * rollout_length not above that. Measured (HalfCheetah, 2 seeds, MAPPO /
-        MB-Shapley final return): B = 1,024, 16 instead of 4: 372 / 372 against 222 / 50;
-        B = 4,096, 32 instead of 4: 1582 / 817 against 259 / -5; B = 65,536 (H200, 5 seeds,
-        10 M steps), 32 instead of 4: 4712 / 2852 against 610 / 241 (H100)."""
+        B = num_envs * rollout_length not above that (why: experiments/RESULTS.md, "PPO
+        minibatch count")."""
         if self.num_minibatches:
             return self.num_minibatches
         b = self.steps_per_iteration
@@ -347,9 +346,8 @@ class TrainConfig:
     def credit_layer_gb(self, n_agents: int) -> float:
         """GB of one hidden layer's activations in one credit pass: every seed's states of a pass
         (`credit_chunk`, or the whole batch) x coalitions per state x the widest hidden layer of
-        f_s, f_r (or Q), float32. The compiled program holds about two such layers (H100: Ant
-        8x1 exact at 4096 envs, 8.6 GB a layer, 18.4 GB program; at 16384 envs, 34.4 GB a
-        layer, it ran out of memory allocating 32.02 GiB)."""
+        f_s, f_r (or Q), float32. The compiled program holds about two such layers
+        (benchmarks/README.md, "Cost growth")."""
         states = self.credit_pass_states * self.seeds
         hidden = max(self.credit_base.learned_hidden(self), default=0)
         return states * self.coalition_values_per_state(n_agents) * hidden * 4 / 1e9
@@ -386,9 +384,7 @@ class TrainConfig:
                 f"the model fit makes {steps:,} sequential optimizer steps per iteration "
                 f"({self.model_minibatches:,} minibatches of {self.model_minibatch_size} x "
                 f"{self.model_epochs} epochs); at this batch --model-minibatch-size {good} "
-                "is much faster (on an H100 at 4096 envs x 16 steps, 8192 ran the whole loop "
-                "1.13x faster than 2048; at 16384 envs, 32768 ran MB-Shapley at 0.74x raw "
-                "stepping on an H200, 2048 at 0.57x on an H100)"
+                "is much faster (benchmarks/README.md)"
             )
         ppo_mb = self.ppo_minibatch_size
         good = _largest_divisor_at_most(
@@ -398,10 +394,8 @@ class TrainConfig:
             notes.append(
                 f"PPO takes {self.ppo_epochs * self.ppo_minibatches} gradient steps per iteration "
                 f"on minibatches of {ppo_mb:,} transitions; more minibatches "
-                f"(--num-minibatches {good}) likely learn much faster per env step (256 envs x "
-                "16 steps, 0.5 M steps, CPU: 32 minibatches instead of 4 raised the return of "
-                "MAPPO / MB-Shapley from 259 / -5 to 1582 / 817 on HalfCheetah and from 26 / 36 "
-                "to 164 / 732 on Ant, for ~5% more time)"
+                f"(--num-minibatches {good}) likely learn much faster per env step "
+                '(experiments/RESULTS.md, "PPO minibatch count")'
             )
         return notes
 
