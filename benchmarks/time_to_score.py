@@ -58,10 +58,8 @@ def first_reach(curve: list[list[float]], target: float) -> float | None:
 
 def trainer_config(env: str, method: str, n_envs: int | None, smoke: bool) -> TrainConfig:
     """`method`'s config: figure 1's scale on `env`, MAPPO or the robot's best credit."""
-    fields = config_file.load_fields(f"figure1-{env}")
-    if method == "best":
-        fields = config_file.load_fields(f"best-{env}")
-    elif method == "mappo":
+    fields = config_file.load_fields(f"{'best' if method == 'best' else 'figure1'}-{env}")
+    if method == "mappo":
         fields = {**fields, "credit": "shared"}
     if smoke:
         fields = {**fields, **SMOKE}

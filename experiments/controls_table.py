@@ -34,17 +34,18 @@ def _runs(paths: list[str]) -> list[tuple[dict, dict]]:
         with open(path) as f:
             result = json.load(f)
         pairs += [(result, run) for run in result.get("runs", []) if run.get("metrics")]
-    group = lambda res, run: (
-        res["env"],
-        settings({**DEFAULTS, "env": res["env"], **run["config"]}),
-    )
+    keys = [
+        (res["env"], settings({**DEFAULTS, "env": res["env"], **run["config"]}))
+        for res, run in pairs
+    ]
     reached: dict[tuple, int] = {}
-    for res, run in pairs:
-        key = group(res, run)
-        reached[key] = min(reached.get(key, run["metrics"][-1]["env_steps"]),
-                           run["metrics"][-1]["env_steps"])  # fmt: skip
-    cut = lambda res, run: [m for m in run["metrics"] if m["env_steps"] <= reached[group(res, run)]]
-    return [(res, {**run, "metrics": cut(res, run)}) for res, run in pairs]
+    for key, (_, run) in zip(keys, pairs, strict=True):
+        last = run["metrics"][-1]["env_steps"]
+        reached[key] = min(reached.get(key, last), last)
+    return [
+        (res, {**run, "metrics": [m for m in run["metrics"] if m["env_steps"] <= reached[key]]})
+        for key, (res, run) in zip(keys, pairs, strict=True)
+    ]
 
 
 def arms(paths: list[str]) -> list[dict]:

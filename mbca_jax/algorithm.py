@@ -26,14 +26,7 @@ import jax.numpy as jnp
 import optax
 
 from mbca_jax import credit as credit_lib
-from mbca_jax import (
-    credit_extensions,
-    credit_modes,
-    fused_actor_step,
-    fused_critic_step,
-    ppo,
-    rollout,
-)
+from mbca_jax import credit_modes, fused_actor_step, fused_critic_step, ppo, rollout
 from mbca_jax import networks as nets
 from mbca_jax import normalization as norm
 from mbca_jax.config import TrainConfig
@@ -71,7 +64,6 @@ class Setup(NamedTuple):
     env: MultiAgentEnv
     act_mask: Array  # (N, A) 1 where an action slot drives a joint
     mode: credit_modes.CreditMode
-    needs: credit_extensions.DataNeeds  # what `prepare` derives for the credit's extensions
     actor_tx: optax.GradientTransformation
     critic_tx: optax.GradientTransformation
     model_tx: optax.GradientTransformation
@@ -86,7 +78,6 @@ def make_setup(cfg: TrainConfig, env: MultiAgentEnv) -> Setup:
         env=env,
         act_mask=jnp.asarray(env.action_mask, jnp.float32),
         mode=credit_modes.make(cfg, env),
-        needs=credit_extensions.data_needs(credit_extensions.from_config(cfg)[1]),
         actor_tx=clipped_adam(cfg.actor_lr),
         critic_tx=clipped_adam(cfg.critic_lr),
         model_tx=adam(cfg.model_lr),
@@ -103,11 +94,6 @@ def _finite(tree: Any) -> Array:
 
 
 def _flat(x: Array) -> Array:
-    """(T, E, ...) -> (T*E, ...)."""
-    return x.reshape(-1, *x.shape[2:])
-
-
-def _flat_any(x: Array) -> Array:
     """(T, E, ...) -> (T*E, ...), also for zero-size arrays (MJX data has some)."""
     return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
 
@@ -171,7 +157,7 @@ def collect(setup: Setup, ts: TrainState, key: Array) -> tuple[tuple[EnvState, A
     return rollout.collect(
         setup.env, ts.actor, ts.obs_stats, ts.env, ts.full_episode, key,
         length=cfg.rollout_length, obs_norm=cfg.obs_norm, fixed_std=cfg.fixed_std,
-        keep_state=setup.needs.env_state,
+        keep_state=setup.mode.needs.env_state,
     )  # fmt: skip
 
 
@@ -234,11 +220,11 @@ def prepare(setup: Setup, ts: TrainState, batch: Batch) -> tuple[TrainState, Der
         r=r,
         ret=_flat(returns),
         gae_adv=_flat(gae_adv),
-        trace=_trace(cfg, setup.needs.trace_lambda, batch, values, next_values),
+        trace=_trace(cfg, setup.mode.needs.trace_lambda, batch, values, next_values),
         not_terminal=1.0 - _flat(batch.terminated).astype(jnp.float32),
-        a_default=_default_actions(setup.needs.mean_default, batch, act_mask),
-        horizon=_horizon(setup.needs.horizon, applied, batch),
-        env_state=None if batch.env_state is None else jax.tree.map(_flat_any, batch.env_state),
+        a_default=_default_actions(setup.mode.needs.mean_default, batch, act_mask),
+        horizon=_horizon(setup.mode.needs.horizon, applied, batch),
+        env_state=None if batch.env_state is None else jax.tree.map(_flat, batch.env_state),
     )
     return ts, d
 

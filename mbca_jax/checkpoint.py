@@ -48,15 +48,17 @@ def leaf_name(path: tuple) -> str:
     return ".".join(parts)
 
 
-def _leaf_names(state: Any) -> list[str]:
-    return [leaf_name(p) for p, _ in jax.tree_util.tree_flatten_with_path(state)[0]]
+def _named_leaves(state: Any) -> tuple[list[str], list[Any], Any]:
+    """The state's leaf names (`leaf_name`), leaves and tree structure, from one flatten."""
+    pairs, treedef = jax.tree_util.tree_flatten_with_path(state)
+    return [leaf_name(p) for p, _ in pairs], [x for _, x in pairs], treedef
 
 
 def _by_path(state: Any) -> dict[str, Any]:
     """The state's leaves by name; orbax refuses zero-size arrays (MJX data has some), so
     those are left out and restored as empty arrays."""
-    leaves = jax.tree.leaves(state)
-    return {n: x for n, x in zip(_leaf_names(state), leaves, strict=True) if x.size > 0}
+    names, leaves, _ = _named_leaves(state)
+    return {n: x for n, x in zip(names, leaves, strict=True) if x.size > 0}
 
 
 class Checkpointer:
@@ -88,10 +90,9 @@ class Checkpointer:
         leaf index (the trainer's earlier format) is read by index. Raises ValueError when the
         checkpoint does not fit `like` (a leaf it holds that the state has not, another shape
         or dtype, or leaves missing and no `fresh`)."""
-        leaves, treedef = jax.tree.flatten(like)
+        names, leaves, treedef = _named_leaves(like)
         device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
         stored = self._stored(step)
-        names = _leaf_names(like)
         if stored and all(k.isdigit() for k in stored):  # keyed by leaf index
             names = [f"{i:05d}" for i in range(len(leaves))]
         wanted = {n: x for n, x in zip(names, leaves, strict=True) if x.size > 0}

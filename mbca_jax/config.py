@@ -343,14 +343,18 @@ class TrainConfig:
         """States of one seed valued in one credit pass: `credit_chunk`, or the whole batch."""
         return self.credit_chunk or self.steps_per_iteration
 
+    @property
+    def credit_width(self) -> int:
+        """The widest hidden layer of the credit's learned functions (0 for none)."""
+        return max(self.credit_base.learned_hidden(self), default=0)
+
     def credit_layer_gb(self, n_agents: int) -> float:
         """GB of one hidden layer's activations in one credit pass: every seed's states of a pass
         (`credit_chunk`, or the whole batch) x coalitions per state x the widest hidden layer of
         f_s, f_r (or Q), float32. The compiled program holds about two such layers
         (benchmarks/README.md, "Cost growth")."""
         states = self.credit_pass_states * self.seeds
-        hidden = max(self.credit_base.learned_hidden(self), default=0)
-        return states * self.coalition_values_per_state(n_agents) * hidden * 4 / 1e9
+        return states * self.coalition_values_per_state(n_agents) * self.credit_width * 4 / 1e9
 
     def advice(self, n_agents: int | None = None, backend: str | None = None) -> list[str]:
         """Hints about settings that run but are likely slow, learn slowly, or may run out of

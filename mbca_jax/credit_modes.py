@@ -5,6 +5,7 @@ A `CreditMode` has one interface, whatever it learns:
     params = mode.init(key)                      its learned functions ({} when none)
     loss   = mode.fit_loss(ts)                   (params, minibatch) -> (loss, info), or None
     adv    = mode.advantage(ts, key, d, value)   (B, N) per-agent advantages (Alg. 1 l. 8-13)
+    mode.needs                                   the data its extensions need derived
 
 `make` builds the configured mode once from the credit's base and extensions
 (`credit_extensions.from_config`):
@@ -68,6 +69,8 @@ class CreditMode(NamedTuple):
     init: Callable[[Array], dict]  # key -> parameters of its learned functions ({} for none)
     fit_loss: Callable[[TrainState], LossFn] | None  # ts -> minibatch loss; None: no fit
     advantage: AdvantageFn  # (ts, key, d, V) -> (B, N), before advantage normalisation
+    # what the iteration derives for it beyond the paper's data (algorithm.prepare)
+    needs: ext_lib.DataNeeds = ext_lib.DataNeeds()
 
 
 class Game(NamedTuple):
@@ -277,11 +280,6 @@ def shared_advantage(n: int) -> AdvantageFn:
     return lambda ts, key, d, value: jnp.broadcast_to(d.gae_adv[:, None], (d.gae_adv.shape[0], n))
 
 
-def p_of(cfg: Any, n: int) -> Array:
-    """The size distribution p (n,) of `cfg`'s semivalue."""
-    return semivalue_p(cfg.semivalue, n)
-
-
 def make(cfg: Any, env: Any) -> CreditMode:
     """The credit mode of `cfg` on `env`: its base and extensions
     (`credit_extensions.from_config`, checked there) composed; the one place the trainer reads
@@ -291,8 +289,8 @@ def make(cfg: Any, env: Any) -> CreditMode:
     base, exts = ext_lib.from_config(cfg)
     n = env.n_agents
     if isinstance(base, ext_lib.Shared):
-        return CreditMode(init=lambda key: {}, fit_loss=None, advantage=shared_advantage(n))
-    p = p_of(cfg, n)
+        return CreditMode(lambda key: {}, None, shared_advantage(n), ext_lib.data_needs(exts))
+    p = semivalue_p(cfg.semivalue, n)
     ctx = {"p": p, "n": n}
     control = next((e.kind for e in exts if isinstance(e, ext_lib.Control)), None)
     if control == "ctrl-cost":  # model-free: nothing to fit
@@ -313,4 +311,4 @@ def make(cfg: Any, env: Any) -> CreditMode:
         advantage = semivalue_advantage(game, p, cfg.samples, cfg.credit_chunk)
     for ext in exts:
         advantage = ext.advantage(advantage, ctx)
-    return CreditMode(init=init, fit_loss=fit_loss, advantage=advantage)
+    return CreditMode(init, fit_loss, advantage, ext_lib.data_needs(exts))

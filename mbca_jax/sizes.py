@@ -29,10 +29,6 @@ INT32_MAX = 2**31 - 1
 _F32 = 4
 
 
-def _hidden(cfg: TrainConfig) -> int:
-    return max(cfg.credit_base.learned_hidden(cfg), default=0)
-
-
 def check_int32(cfg: TrainConfig, n_agents: int, obs_dim: int) -> None:
     """ConfigError where an array of one chunk would have more than 2^31 - 1 elements: the
     seeds' transitions of one iteration (their local observations the largest), or one credit
@@ -46,10 +42,10 @@ def check_int32(cfg: TrainConfig, n_agents: int, obs_dim: int) -> None:
             "indexing): use fewer envs, steps or seeds",
         )
     layer = cfg.seeds * cfg.credit_pass_states * cfg.coalition_values_per_state(n_agents)
-    if layer * _hidden(cfg) > INT32_MAX:
+    if layer * cfg.credit_width > INT32_MAX:
         raise ConfigError(
             "--credit-chunk",
-            f"one credit pass values {layer:,} coalitions at once ({_hidden(cfg)} units wide), "
+            f"one credit pass values {layer:,} coalitions at once ({cfg.credit_width} units wide), "
             "more than 2^31 - 1 elements per hidden layer: give --credit-chunk a smaller "
             "divisor of num_envs x rollout_length (or fewer --samples)",
         )
@@ -70,7 +66,7 @@ def min_chunk_bytes(cfg: TrainConfig, env: Any) -> int:
     per_transition = (2 * n * o + 2 * s + 2 * n * a + n + 7) * _F32
     envs = 2 * cfg.num_envs * env_state_bytes(env)
     batch = cfg.steps_per_iteration * per_transition
-    layer = cfg.credit_pass_states * cfg.coalition_values_per_state(n) * _hidden(cfg) * _F32
+    layer = cfg.credit_pass_states * cfg.coalition_values_per_state(n) * cfg.credit_width * _F32
     return cfg.seeds * (envs + batch + 2 * layer)
 
 
