@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 import records as results
 
-from mbca_jax import xla_flags
+from mbca_jax.run import xla_flags
 
 # Brax's published PPO settings (notebooks/training.ipynb, `train_fn` table).
 PUBLISHED: dict[str, dict[str, Any]] = {
@@ -321,7 +321,7 @@ def meta() -> dict[str, Any]:
     """Card, versions and date of this run."""
     import brax
 
-    from mbca_jax.hardware import card_name
+    from mbca_jax.run.hardware import card_name
 
     return {
         "card": card_name(),

@@ -25,16 +25,13 @@ import jax
 import jax.numpy as jnp
 import records
 
-from mbca_jax import networks as nets
-from mbca_jax import (
-    ppo,
-    rollout,
-    xla_flags,  # noqa: E402
-)
 from mbca_jax.config import TrainConfig
-from mbca_jax.hardware import card_name
+from mbca_jax.learn import networks as nets
+from mbca_jax.learn import ppo, rollout  # noqa: E402
+from mbca_jax.learn.train_state import TrainState
+from mbca_jax.run import xla_flags  # noqa: E402
+from mbca_jax.run.hardware import card_name
 from mbca_jax.train import Trainer, make_trainer
-from mbca_jax.train_state import TrainState
 
 STAGES = ("raw", "policy", "log-prob", "collect")
 

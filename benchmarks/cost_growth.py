@@ -44,9 +44,10 @@ sys.path.insert(0, os.path.dirname(HERE))
 import compare  # noqa: E402
 import trainer_throughput as tt  # noqa: E402
 
-from mbca_jax import xla_flags  # noqa: E402
 from mbca_jax.config import TrainConfig  # noqa: E402
-from mbca_jax.hardware import card_name  # noqa: E402
+from mbca_jax.envs.build import from_config  # noqa: E402
+from mbca_jax.run import xla_flags  # noqa: E402
+from mbca_jax.run.hardware import card_name  # noqa: E402
 
 PARTITIONS = ("2x4", "4x2", "8x1")
 METHODS = ("shared", "model-1", "model-3", "model-5", "model-0")  # without tt.PALLAS
@@ -86,7 +87,7 @@ def point(
 ) -> dict[str, Any]:
     """One point of `cfg` (`want`: its record without measurements): reused from `old` when
     it holds it, else measured."""
-    n_agents = cfg.make_env().n_agents
+    n_agents = from_config(cfg).n_agents
     hit = reusable(old, want)
     if hit:
         rec = {**hit, "reused_from": os.path.basename(args.reuse)}

@@ -1,5 +1,5 @@
 """One iteration's actor and critic fits, XLA's optimizer steps against the Pallas kernels of
-`--fit-kernels pallas` (mbca_jax.fused_actor_step, fused_critic_step), on the robot's shapes at
+`--fit-kernels pallas` (mbca_jax.kernels.actor_step, fused_critic_step), on the robot's shapes at
 a config's batch and minibatches.
 
 Both sides get the same data (random, of the trainer's shapes: B = num_envs x rollout_length
@@ -37,18 +37,15 @@ import kernel_profile as kp  # noqa: E402
 from records import load, save, stamp  # noqa: E402
 from semivalue_kernels import timeit  # noqa: E402
 
-from mbca_jax import (  # noqa: E402
-    algorithm,
-    envs,
-    ppo,
-    xla_flags,  # noqa: E402
-)
-from mbca_jax import fused_actor_step as fas  # noqa: E402
-from mbca_jax import fused_critic_step as fcs  # noqa: E402
-from mbca_jax import networks as nets  # noqa: E402
+from mbca_jax import algorithm, envs  # noqa: E402
 from mbca_jax.config import TrainConfig  # noqa: E402
 from mbca_jax.envs import DEFAULT_PARTITION  # noqa: E402
-from mbca_jax.hardware import card_name  # noqa: E402
+from mbca_jax.kernels import actor_step as fas  # noqa: E402
+from mbca_jax.kernels import critic_step as fcs  # noqa: E402
+from mbca_jax.learn import networks as nets  # noqa: E402
+from mbca_jax.learn import ppo  # noqa: E402
+from mbca_jax.run import xla_flags  # noqa: E402
+from mbca_jax.run.hardware import card_name  # noqa: E402
 
 DEFAULT_OUT = os.path.join(os.path.dirname(__file__), "results", "fit_steps_gpu.json")
 FITS = ("actor", "critic")

@@ -39,9 +39,9 @@ import jax
 import phase_profile
 import records
 
-from mbca_jax import xla_flags  # noqa: E402
 from mbca_jax.config import TrainConfig
-from mbca_jax.hardware import card_name
+from mbca_jax.run import xla_flags  # noqa: E402
+from mbca_jax.run.hardware import card_name
 from mbca_jax.train import make_trainer
 
 
@@ -101,7 +101,7 @@ def kernel_events(trace: dict[str, Any], hlo_names: set[str] | None = None) -> l
 
 
 KINDS = (  # (kind, substrings of a kernel's name), the first match wins
-    # --fit-kernels pallas: mbca_jax.fused_fit's kernels (their pallas_call names)
+    # --fit-kernels pallas: mbca_jax.kernels.fit's kernels (their pallas_call names)
     ("pallas-fit", ("actor_ppo_grads", "critic_grads", "fit_reduce", "fit_adam")),
     # cuSOLVER / batched cuBLAS and the pointer arrays they are called with
     ("solver", ("potrf", "trsm", "getrf", "getrs", "syevj", "batchpointers")),

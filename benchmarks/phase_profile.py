@@ -19,9 +19,9 @@ import env_throughput
 import jax
 import records
 
-from mbca_jax import xla_flags  # noqa: E402
 from mbca_jax.config import TrainConfig
-from mbca_jax.hardware import card_name
+from mbca_jax.run import xla_flags  # noqa: E402
+from mbca_jax.run.hardware import card_name
 from mbca_jax.train import Trainer, make_trainer
 
 

@@ -22,8 +22,8 @@ import mujoco
 import numpy as np
 import records
 
-from mbca_jax import xla_flags  # noqa: E402
 from mbca_jax.envs import load_model, make
+from mbca_jax.run import xla_flags  # noqa: E402
 
 
 def c_rollout(m, qpos, qvel, ctrls, n_frames):

@@ -23,9 +23,9 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import records as results  # noqa: E402
 from trainer_throughput import measure  # noqa: E402
 
-from mbca_jax import xla_flags  # noqa: E402
 from mbca_jax.config import TrainConfig  # noqa: E402
-from mbca_jax.hardware import card_name  # noqa: E402
+from mbca_jax.run import xla_flags  # noqa: E402
+from mbca_jax.run.hardware import card_name  # noqa: E402
 
 
 def main() -> None:

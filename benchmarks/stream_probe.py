@@ -31,8 +31,8 @@ from jax.experimental import pallas as pl
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import records  # noqa: E402
 
-from mbca_jax import xla_flags  # noqa: E402
-from mbca_jax.hardware import card_name  # noqa: E402
+from mbca_jax.run import xla_flags  # noqa: E402
+from mbca_jax.run.hardware import card_name  # noqa: E402
 
 
 def beside(fn: Callable, stream: int = 1) -> Callable:

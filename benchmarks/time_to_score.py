@@ -38,9 +38,10 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import records as results  # noqa: E402
 
-from mbca_jax import config_file, rollout, xla_flags  # noqa: E402
 from mbca_jax.config import TrainConfig  # noqa: E402
-from mbca_jax.hardware import card_name  # noqa: E402
+from mbca_jax.learn import rollout  # noqa: E402
+from mbca_jax.run import config_file, xla_flags  # noqa: E402
+from mbca_jax.run.hardware import card_name  # noqa: E402
 
 TARGETS = ("brax-final", "mappo-90")
 # The CI smoke: tiny sizes on a CPU (the numbers mean nothing; the path is what runs).
@@ -71,7 +72,7 @@ def trainer_config(env: str, method: str, n_envs: int | None, smoke: bool) -> Tr
 def time_trainer(cfg: TrainConfig, eval_envs: int, eval_every: int, eval_steps: int) -> dict:
     """Trains `cfg` from launch, evaluating every `eval_every` chunks; the record with the
     curve [seconds since launch, env steps per seed, seeds' mean evaluation return]."""
-    from mbca_jax import runner
+    from mbca_jax.run import runner
 
     env = cfg.checked_env()
     steps = eval_steps or cfg.episode_length

@@ -26,11 +26,11 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from mbca_jax import xla_flags  # noqa: E402
-from mbca_jax.cache import enable_compile_cache
 from mbca_jax.config import TrainConfig
 from mbca_jax.envs import DEFAULT_PARTITION
-from mbca_jax.hardware import card_name
+from mbca_jax.run import xla_flags  # noqa: E402
+from mbca_jax.run.cache import enable_compile_cache
+from mbca_jax.run.hardware import card_name
 from mbca_jax.train import make_trainer
 
 METHODS = ("shared", "model-1", "model-3", "model-5", "model-0", "q-1")
@@ -144,10 +144,10 @@ def measure(
     cfg: TrainConfig, warmup: int = 2, repeats: int = 2, devices: int = 1
 ) -> dict[str, Any]:
     """Compile and time `cfg`'s scanned chunk (see module doc for the fields), sharded over
-    `devices` devices when > 1 (mbca_jax.parallel)."""
+    `devices` devices when > 1 (mbca_jax.run.parallel)."""
     tr = make_trainer(cfg)
     if devices > 1:
-        from mbca_jax import parallel
+        from mbca_jax.run import parallel
 
         tr = parallel.shard_trainer(tr, parallel.make_mesh(cfg, devices))
     t = time.perf_counter()

@@ -22,10 +22,8 @@ import jax
 import mujoco
 import numpy as np
 
-from mbca_jax import (
-    envs,
-    xla_flags,  # noqa: E402
-)
+from mbca_jax import envs  # noqa: E402
+from mbca_jax.run import xla_flags  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "benchmarks"))
 from trainer_throughput import card_name  # noqa: E402

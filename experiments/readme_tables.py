@@ -107,7 +107,7 @@ def controls_tables() -> str:
 
 def flags_table() -> str:
     """docs/GUIDE.md's flag table: the trainer's --help as a table."""
-    from mbca_jax.config import flag_table
+    from mbca_jax.cli import flag_table
 
     return flag_table()
 

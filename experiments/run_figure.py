@@ -38,9 +38,10 @@ import jax
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from scales import SCALES, scale_sizes  # noqa: E402
 
-from mbca_jax import xla_flags  # noqa: E402
 from mbca_jax.config import ConfigError, TrainConfig  # noqa: E402
-from mbca_jax.hardware import card_name  # noqa: E402
+from mbca_jax.envs.build import from_config
+from mbca_jax.run import xla_flags  # noqa: E402
+from mbca_jax.run.hardware import card_name  # noqa: E402
 from mbca_jax.train import run  # noqa: E402
 
 METHODS = {
@@ -183,7 +184,7 @@ def main() -> None:
     print(f"scale {scale}: " + ", ".join(f"{k}={v}" for k, v in sizes.items()), flush=True)
     base = TrainConfig(env=args.env, **sizes)
     extra = parse_sets(args.set)
-    methods = figure_methods(args.figure, base.make_env().n_agents)
+    methods = figure_methods(args.figure, from_config(base).n_agents)
     if args.methods:
         chosen = args.methods.split(",")
         unknown = sorted(set(chosen) - set(methods))

@@ -12,7 +12,7 @@
 
 How credit is assigned (model, q, shared and the options beyond the paper) is the
 `credit_modes.CreditMode` in the setup; the loop around the chunks (logging, checkpoints,
-resume) is `mbca_jax.runner`.
+resume) is `mbca_jax.run.runner`.
 """
 
 from __future__ import annotations
@@ -25,15 +25,19 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mbca_jax import credit as credit_lib
-from mbca_jax import credit_modes, fused_actor_step, fused_critic_step, ppo, rollout
-from mbca_jax import networks as nets
-from mbca_jax import normalization as norm
+from mbca_jax import kernels
 from mbca_jax.config import TrainConfig
+from mbca_jax.credit import games as credit_lib
+from mbca_jax.credit import modes as credit_modes
 from mbca_jax.envs import EnvState, MultiAgentEnv
-from mbca_jax.fused_fit import B1, B2, EPS
-from mbca_jax.rollout import Batch
-from mbca_jax.train_state import Derived, TrainState
+from mbca_jax.kernels import actor_step as fused_actor_step
+from mbca_jax.kernels import critic_step as fused_critic_step
+from mbca_jax.kernels.fit import B1, B2, EPS
+from mbca_jax.learn import networks as nets
+from mbca_jax.learn import normalization as norm
+from mbca_jax.learn import ppo, rollout
+from mbca_jax.learn.rollout import Batch
+from mbca_jax.learn.train_state import Derived, TrainState
 
 Array = jax.Array
 
@@ -423,7 +427,7 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
     runs."""
     if env is None:
         env = cfg.checked_env()
-    cfg = cfg.on_backend(jax.default_backend(), jax.device_count())  # --fit-kernels auto
+    cfg = kernels.resolve(cfg, jax.default_backend(), jax.device_count())  # --fit-kernels auto
     setup = make_setup(cfg, env)
     bind = lambda f: functools.partial(f, setup)
     init_seeds = lambda key: jax.vmap(bind(init))(jax.random.split(key, cfg.seeds))

@@ -1,29 +1,24 @@
-"""Training configuration: a frozen dataclass, its validation and the command line behind it.
+"""Training configuration: `TrainConfig`, a frozen record of a run's settings in four groups
+(`FIELD_GROUPS`: environment, credit, ppo, run), each field's help in its metadata, and the
+checks of each group.
 
 Validation happens before anything is compiled; a bad value raises `ConfigError` naming the
-flag and what is allowed (the CLI turns it into one line on stderr and exit status 2).
+flag and what is allowed (the CLI, `mbca_jax.cli`, turns it into one line and exit status 2).
+Building the robot is `envs.build.from_config`, the fit kernels' choice `kernels.resolve`,
+advice on slow settings `run.sizes.advice`.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
-import re
-import sys
-from collections.abc import Sequence
 from typing import Any
 
-__all__ = [
-    "TrainConfig",
-    "ConfigError",
-    "FIELD_GROUPS",
-    "parse_args",
-    "build_parser",
-    "parse_semivalue",
-    "semivalue_p",
-    "flag_table",
-]
+from mbca_jax.credit.semivalues import parse_semivalue, semivalue_p
+from mbca_jax.errors import ConfigError
+from mbca_jax.kernels import FIT_KERNELS, PALLAS_ROWS
+from mbca_jax.learn.ppo import ADV_NORM_SCOPES
+
+__all__ = ["TrainConfig", "ConfigError", "FIELD_GROUPS", "INT32_MAX", "check_int32"]
 
 CREDITS = ("model", "q", "shared")
 DEFAULT_ACTIONS = ("zeros", "mean")
@@ -32,35 +27,6 @@ CREDIT_TERMINATIONS = ("observed", "model")
 CREDIT_GRANDS = ("model", "observed")
 CREDIT_BOOTSTRAPS = ("value", "none")
 CREDIT_CONTROLS = ("none", "ctrl-cost", "noise", "oracle")  # control arms of --credit-on-gae's φ
-ADV_NORM_SCOPES = ("agent", "team")
-FIT_KERNELS = ("auto", "xla", "pallas")  # how the actors' and critic's optimizer steps run
-PALLAS_ROWS = 16  # the Pallas fit kernels' PPO minibatches: a multiple of this many transitions
-_SEMIVALUE_RE = re.compile(r"^(shapley|banzhaf|loo|size-(\d+))$")
-_NUMBER = r"\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*"
-_P_VECTOR_RE = re.compile(rf"^{_NUMBER}(,{_NUMBER})*$")  # a user's own p: "0.5,0,0,0,0,0.5"
-
-
-def parse_semivalue(semivalue: str) -> tuple[str, Any]:
-    """A `--semivalue` value, parsed once: ("shapley" | "banzhaf" | "loo", None), ("size", K)
-    or ("p", [p_0, ..., p_(n-1)]) for a user's own size distribution. ConfigError if none."""
-    m = _SEMIVALUE_RE.match(semivalue)
-    if m is not None:
-        return ("size", int(m.group(2))) if m.group(2) is not None else (semivalue, None)
-    if _P_VECTOR_RE.match(semivalue):
-        return "p", [float(x) for x in semivalue.split(",")]
-    raise ConfigError(
-        "--semivalue",
-        f"unknown semivalue {semivalue!r}; allowed: shapley, banzhaf, loo, size-K, "
-        "or p_0,...,p_(n-1) (comma-separated coalition-size weights summing to 1)",
-    )
-
-
-class ConfigError(ValueError):
-    """A configuration value that cannot work: `flag` names the option."""
-
-    def __init__(self, flag: str, message: str):
-        super().__init__(f"{flag}: {message}")
-        self.flag = flag
 
 
 def _field(default: Any, help: str) -> Any:
@@ -251,7 +217,7 @@ class TrainConfig:
         "auto",
         "how each optimizer step of the actors' PPO and the critic's regression runs: xla (XLA's "
         "kernels, ~40-55 per step), pallas (three Pallas kernels each, "
-        "mbca_jax/fused_actor_step.py and fused_critic_step.py: the same arithmetic in fewer, "
+        "mbca_jax/kernels/actor_step.py and critic_step.py: the same arithmetic in fewer, "
         "faster steps on a GPU (benchmarks/README.md); one device only; on a CPU in Pallas' "
         "interpret mode, slow) or auto "
         "(pallas where one GPU is visible and PPO minibatches are a multiple of 16 transitions, "
@@ -287,7 +253,7 @@ class TrainConfig:
     def credit_base(self):
         """The credit's base type (`credit_extensions.Paper | Q | Shared`): what the rest of the
         package asks about the credit, instead of comparing `credit` strings."""
-        from mbca_jax.credit_extensions import base_of
+        from mbca_jax.credit.extensions import base_of
 
         return base_of(self.credit)
 
@@ -325,7 +291,7 @@ class TrainConfig:
         if self.num_minibatches:
             return self.num_minibatches
         b = self.steps_per_iteration
-        return _largest_divisor_at_most(b, min(32, max(4, b // 64)))
+        return largest_divisor_at_most(b, min(32, max(4, b // 64)))
 
     @property
     def ppo_minibatch_size(self) -> int:
@@ -348,61 +314,6 @@ class TrainConfig:
         """The widest hidden layer of the credit's learned functions (0 for none)."""
         return max(self.credit_base.learned_hidden(self), default=0)
 
-    def credit_layer_gb(self, n_agents: int) -> float:
-        """GB of one hidden layer's activations in one credit pass: every seed's states of a pass
-        (`credit_chunk`, or the whole batch) x coalitions per state x the widest hidden layer of
-        f_s, f_r (or Q), float32. The compiled program holds about two such layers
-        (benchmarks/README.md, "Cost growth")."""
-        states = self.credit_pass_states * self.seeds
-        return states * self.coalition_values_per_state(n_agents) * self.credit_width * 4 / 1e9
-
-    def advice(self, n_agents: int | None = None, backend: str | None = None) -> list[str]:
-        """Hints about settings that run but are likely slow, learn slowly, or may run out of
-        accelerator memory (printed at the start of a run; `n_agents` enables the memory one,
-        `backend`, JAX's default backend, the one on Pallas kernels without a GPU)."""
-        notes = []
-        if self.fit_kernels == "pallas" and backend not in (None, "gpu"):
-            notes.append(
-                f"--fit-kernels pallas on {backend}: without a GPU its kernels run in Pallas' "
-                "interpret mode, many times slower than --fit-kernels xla (for tests; a run "
-                "resumes with XLA's steps by --resume OUT --fit-kernels xla)"
-            )
-        gb = 0.0 if n_agents is None else self.credit_layer_gb(n_agents)
-        if gb > CREDIT_LAYER_GB_ADVICE:
-            states = self.credit_pass_states
-            per_state = gb / states
-            chunk = _largest_divisor_at_most(
-                self.steps_per_iteration, max(1, int(CREDIT_LAYER_GB_TARGET / per_state))
-            )
-            notes.append(
-                f"one credit pass values {self.coalition_values_per_state(n_agents):,} "
-                f"coalitions for each of {states * self.seeds:,} states at once (~{gb:.0f} GB "
-                "per hidden layer, about twice that in all), which may exhaust the accelerator's "
-                f"memory; --credit-chunk {chunk} evaluates {chunk:,} states per seed at a time "
-                f"(~{per_state * chunk:.1f} GB per layer)"
-            )
-        steps = self.model_minibatches * self.model_epochs
-        if self.credit_base.fits_model and self.model_minibatches > 256:
-            good = max(64, self.steps_per_iteration // 8)
-            notes.append(
-                f"the model fit makes {steps:,} sequential optimizer steps per iteration "
-                f"({self.model_minibatches:,} minibatches of {self.model_minibatch_size} x "
-                f"{self.model_epochs} epochs); at this batch --model-minibatch-size {good} "
-                "is much faster (benchmarks/README.md)"
-            )
-        ppo_mb = self.ppo_minibatch_size
-        good = _largest_divisor_at_most(
-            self.steps_per_iteration, max(32, self.steps_per_iteration // 2048)
-        )
-        if ppo_mb > 512 and good > self.ppo_minibatches:
-            notes.append(
-                f"PPO takes {self.ppo_epochs * self.ppo_minibatches} gradient steps per iteration "
-                f"on minibatches of {ppo_mb:,} transitions; more minibatches "
-                f"(--num-minibatches {good}) likely learn much faster per env step "
-                '(experiments/RESULTS.md, "PPO minibatch count")'
-            )
-        return notes
-
     def resolved(self) -> TrainConfig:
         """The config as it runs, its automatic fields (0) replaced by what they stand for:
         `solver_iterations` by the robot's own (`envs.SOLVER_DEFAULTS`), `num_minibatches` by
@@ -416,31 +327,6 @@ class TrainConfig:
         return dataclasses.replace(
             self, solver_iterations=its, num_minibatches=self.ppo_minibatches
         )
-
-    def on_backend(self, backend: str, device_count: int) -> TrainConfig:
-        """The config with `fit_kernels` as it runs where JAX's default backend is `backend`
-        with `device_count` devices visible: "auto" becomes pallas on a single GPU where the
-        PPO minibatches are a multiple of 16 transitions (the kernels' row blocks), xla
-        otherwise (several devices: GSPMD does not partition the kernels); xla and pallas
-        stay as they are."""
-        if self.fit_kernels != "auto":
-            return self
-        fits = self.ppo_minibatch_size % PALLAS_ROWS == 0
-        pallas = backend == "gpu" and device_count == 1 and fits
-        return dataclasses.replace(self, fit_kernels="pallas" if pallas else "xla")
-
-    def env_options(self) -> dict[str, Any]:
-        from mbca_jax.envs import task_spec
-
-        return {
-            "obs_depth": self.obs_depth,
-            "root_obs": self.root_obs,
-            "contact_forces": self.contact_forces,
-            "episode_length": self.episode_length,
-            "solver_iterations": self.resolved().solver_iterations,
-            "ls_iterations": self.ls_iterations,
-            "ctrl_cost_weight": task_spec(self.env).ctrl_cost_weight * self.ctrl_cost_scale,
-        }
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -471,37 +357,25 @@ class TrainConfig:
         """`validate_fields`, then what depends on the robot: against `env` if given, else
         against the robot it builds. Returns self."""
         self.validate_fields()
-        _check_robot(self, self._build_env() if env is None else env)
+        if env is None:
+            from mbca_jax.envs.build import from_config
+
+            env = from_config(self)
+        _check_robot(self, env)
         return self
 
     def checked_env(self):
-        """Validates everything and returns the robot, built once for both."""
-        env = self.validate_fields()._build_env()
+        """Validates everything and returns the robot (`envs.from_config`), built once for
+        both."""
+        from mbca_jax.envs.build import from_config
+
+        env = from_config(self.validate_fields())
         _check_robot(self, env)
         return env
-
-    def _build_env(self):
-        """The robot, with MuJoCo's compiler warnings (e.g. on Brax's half_cheetah.xml) held
-        back so that a bad partition gives one line."""
-        import mujoco
-
-        old_warning = mujoco.get_mju_user_warning()
-        mujoco.set_mju_user_warning(lambda msg: None)
-        try:
-            return self.make_env()
-        except ValueError as e:
-            raise ConfigError("--partition", str(e)) from None
-        finally:
-            mujoco.set_mju_user_warning(old_warning)
 
     def group(self, name: str) -> dict[str, Any]:
         """The fields of one group of `FIELD_GROUPS` (environment, credit, ppo, run) as a dict."""
         return {f: getattr(self, f) for f in FIELD_GROUPS[name]}
-
-    def make_env(self):
-        from mbca_jax.envs import make
-
-        return make(self.env, partition=self.partition, **self.env_options())
 
 
 # -- the groups of fields, each with its own checks ----------------------------------------------
@@ -628,7 +502,7 @@ def _check_ppo(c: TrainConfig) -> None:
 def _check_credit_options(c: TrainConfig) -> None:
     """The options beyond the paper: each field's own values here, and which credit and other
     options each goes with in its extension's `check` (`credit_extensions.from_config`)."""
-    from mbca_jax import credit_extensions
+    from mbca_jax.credit import extensions as credit_extensions
 
     _one_of("--default-action", c.default_action, DEFAULT_ACTIONS, "default action ")
     if not isinstance(c.credit_horizon, int) or c.credit_horizon < 1:
@@ -703,7 +577,7 @@ def _check_credit(c: TrainConfig) -> None:
 
 def _check_robot(c: TrainConfig, env: Any) -> None:
     """What depends on the robot: the semivalue's size against its number of agents, and the
-    arrays' sizes against int32 indexing (`sizes.check_int32`)."""
+    arrays' sizes against int32 indexing (`check_int32`)."""
     n = env.n_agents
     kind, arg = parse_semivalue(c.semivalue)
     if kind == "p":
@@ -719,8 +593,6 @@ def _check_robot(c: TrainConfig, env: Any) -> None:
         raise ConfigError(
             "--samples", f"exact enumeration (0) of 2^{n} coalitions is too costly; use M >= 1"
         )
-    from mbca_jax.sizes import check_int32
-
     check_int32(c, n, env.obs_dim)
 
 
@@ -733,181 +605,33 @@ _FIELD_CHECKS = {
 }
 
 
-def semivalue_p(semivalue: str, n: int):
-    """The size distribution p (n,) of a semivalue flag value."""
-    from mbca_jax import semivalues
-
-    kind, arg = parse_semivalue(semivalue)
-    if kind == "p":
-        return semivalues.weights(arg, n)
-    if kind == "size":
-        return semivalues.weights("size", n, size=arg)
-    return semivalues.weights(kind, n)
-
-
-# -- command line ---------------------------------------------------------------------------
-class OneLineParser(argparse.ArgumentParser):
-    """argparse with one-line errors (exit status 2); every command line of the package."""
-
-    def error(self, message: str) -> None:  # one clear line, exit status 2
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
-        raise SystemExit(2)
-
-    def fail(self, err: Exception) -> None:
-        """Exits 2 with `err` as one line."""
-        self.error(str(err))
-
-
-def _partition_arg(s: str):
-    s = s.strip()
-    if s.startswith("["):
-        try:
-            v = json.loads(s)
-        except json.JSONDecodeError as e:
-            raise argparse.ArgumentTypeError(f"not valid JSON ({e.msg})") from None
-        if not isinstance(v, list):
-            raise argparse.ArgumentTypeError("a JSON partition is a list of lists of joint names")
-        return tuple(tuple(g) if isinstance(g, list) else (g,) for g in v)
-    if ";" in s or "," in s:  # "bthigh,bshin,bfoot;fthigh,fshin,ffoot"
-        return tuple(tuple(x.strip() for x in g.split(",") if x.strip()) for g in s.split(";"))
-    return s
-
-
-def _hidden_arg(s: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(x) for x in s.split(",") if x.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
-
-
-# advice(): flag credit passes above this many GB per hidden layer, suggest a chunk below TARGET
-CREDIT_LAYER_GB_ADVICE = 16.0
-CREDIT_LAYER_GB_TARGET = 4.0
-
-
-def _largest_divisor_at_most(b: int, n: int) -> int:
+def largest_divisor_at_most(b: int, n: int) -> int:
     """The largest divisor of `b` that is <= `n` (n >= 1)."""
     while b % n:
         n -= 1
     return n
 
 
-def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentParser:
-    p = OneLineParser(
-        prog=prog,
-        description="Train decentralised actors on a multi-agent MJX robot with model-based "
-        "semivalue credit assignment (MB-Shapley/Banzhaf/Loo), Q-Shapley or MAPPO.",
-    )  # defaults are written into each help text (argparse's own would all read None)
-    defaults = TrainConfig()
-    for f in dataclasses.fields(TrainConfig):
-        flag = "--" + f.name.replace("_", "-")
-        d = getattr(defaults, f.name)
-        kw: dict[str, Any] = {"help": f.metadata["help"], "dest": f.name, "default": None}
-        if isinstance(d, bool):
-            kw["action"] = argparse.BooleanOptionalAction
-            kw["help"] += f" (default: {d})"
-        elif f.name == "partition":
-            kw["type"] = _partition_arg
-        elif isinstance(d, tuple):
-            kw["type"] = _hidden_arg
-            kw["help"] += f" (default: {','.join(map(str, d))})"
-        elif isinstance(d, int):
-            kw["type"] = int
-            kw["help"] += f" (default: {d})"
-        elif isinstance(d, float):
-            kw["type"] = float
-            kw["help"] += f" (default: {d})"
-        elif d is not None:  # (--out says its default in words)
-            kw["help"] += f" (default: {d})"
-        p.add_argument(flag, **kw)
-    from mbca_jax import config_file
-
-    names = ", ".join(config_file.shipped())
-    p.add_argument(
-        "--config",
-        default=None,
-        metavar="FILE",
-        help="a run file: TOML or JSON of these fields (flat or in [environment], [credit], "
-        "[ppo], [run] tables; a run's own config.json is one), or a shipped config's name: "
-        f"{names} (mbca_jax/configs/); flags given beside it override its values",
-    )
-    p.add_argument(
-        "--resume",
-        default=None,
-        metavar="OUT",
-        help="continue the run in OUT from its last checkpoint (its config.json is used; "
-        "--total-steps may extend it, --fit-kernels may change how its fits' steps run)",
-    )
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
-    p.add_argument(
-        "--devices",
-        type=int,
-        default=None,
-        metavar="N",
-        help="shard the seeds and envs over N devices (default: all visible devices that the "
-        "seeds x envs batch divides over; results match one device at the same batch)",
-    )
-    p.add_argument(
-        "--distributed",
-        action="store_true",
-        help="call jax.distributed.initialize() first (one process per host, cluster settings "
-        "auto-detected, e.g. SLURM); --devices then counts the devices of every host",
-    )
-    p.add_argument(
-        "--tensorboard",
-        action="store_true",
-        help="also write TensorBoard event files to OUT/tensorboard (tensorboard --logdir OUT)",
-    )
-    p.add_argument(
-        "--wandb",
-        default=None,
-        metavar="PROJECT",
-        help="also log the run to Weights & Biases project PROJECT (files under OUT/wandb; "
-        "WANDB_MODE=offline keeps them on disk); needs the wandb extra: pip install -e '.[wandb]'",
-    )
-    return p
+INT32_MAX = 2**31 - 1
 
 
-def flag_table() -> str:
-    """Every flag of `python -m mbca_jax.train` as a markdown table (flag, default, what it
-    does): the text of --help, for docs/GUIDE.md (`experiments/readme_tables.py` writes it)."""
-    rows = ["| flag | default | what it does |", "|---|---|---|"]
-    for action in build_parser()._actions:
-        if not action.option_strings or action.dest == "help":
-            continue
-        flag = " / ".join(f"`{o}`" for o in action.option_strings)
-        field = next((f for f in dataclasses.fields(TrainConfig) if f.name == action.dest), None)
-        default = "" if field is None else getattr(TrainConfig(), field.name)
-        if isinstance(default, tuple):
-            default = ",".join(map(str, default))
-        text = (action.help or "").replace("|", "\\|").replace("\n", " ")
-        text = re.sub(r" \(default: [^)]*\)$", "", text)
-        rows.append(f"| {flag} | {'' if default is None else f'`{default}`'} | {text} |")
-    return "\n".join(rows) + "\n"
-
-
-def parse_args(
-    argv: Sequence[str] | None = None, *, validate: bool = True
-) -> tuple[TrainConfig, argparse.Namespace]:
-    """Parses flags (over `--config FILE`'s fields) into a validated TrainConfig (exits with
-    status 2 on a bad value). With
-    `validate=False` the config is returned as given (the trainer's CLI validates it once,
-    with `checked_env`, and trains on the robot that builds)."""
-    from mbca_jax import config_file
-
-    parser = build_parser()
-    ns = parser.parse_args(argv)
-    given = {
-        f.name: getattr(ns, f.name)
-        for f in dataclasses.fields(TrainConfig)
-        if getattr(ns, f.name) is not None
-    }
-    try:
-        if ns.config is not None:  # the file's fields, the flags given over them
-            given = {**config_file.load_fields(ns.config), **given}
-        cfg = TrainConfig(**given)
-        if validate:
-            cfg.validate()
-    except ConfigError as e:
-        parser.error(str(e))
-    return cfg, ns
+def check_int32(cfg: TrainConfig, n_agents: int, obs_dim: int) -> None:
+    """ConfigError where an array of one chunk would have more than 2^31 - 1 elements: the
+    seeds' transitions of one iteration (their local observations the largest), or one credit
+    pass's hidden layer (states x coalitions per state x width)."""
+    batch = cfg.seeds * cfg.steps_per_iteration
+    if batch * max(1, n_agents * obs_dim) > INT32_MAX:
+        raise ConfigError(
+            "--num-envs" if cfg.num_envs >= cfg.rollout_length else "--rollout-length",
+            f"seeds x num_envs x rollout_length = {batch:,} transitions of {n_agents} x "
+            f"{obs_dim} observations exceed 2^31 - 1 elements per array (JAX's int32 "
+            "indexing): use fewer envs, steps or seeds",
+        )
+    layer = cfg.seeds * cfg.credit_pass_states * cfg.coalition_values_per_state(n_agents)
+    if layer * cfg.credit_width > INT32_MAX:
+        raise ConfigError(
+            "--credit-chunk",
+            f"one credit pass values {layer:,} coalitions at once ({cfg.credit_width} units wide), "
+            "more than 2^31 - 1 elements per hidden layer: give --credit-chunk a smaller "
+            "divisor of num_envs x rollout_length (or fewer --samples)",
+        )

@@ -13,8 +13,8 @@ Paper Algorithm 1, one jitted iteration scanned into chunks, seeds vmapped:
       ts      = update_critic(ts, d)     V regression on λ-returns                   17-18
 
 The algorithm is `mbca_jax.algorithm` (phases as pure functions of a static setup), the
-credit modes `mbca_jax.credit_modes`, acting in the env `mbca_jax.rollout`, the loop around
-the compiled chunks (logging, checkpoints, signals, resume) `mbca_jax.runner`. This module is
+credit modes `mbca_jax.credit.modes`, acting in the env `mbca_jax.learn.rollout`, the loop around
+the compiled chunks (logging, checkpoints, signals, resume) `mbca_jax.run.runner`. This module is
 the command line, and keeps their names importable from one place.
 """
 
@@ -24,12 +24,13 @@ import dataclasses
 import sys
 from collections.abc import Sequence
 
-from mbca_jax import parallel, xla_flags
 from mbca_jax.algorithm import PHASES, Setup, Trainer, make_setup, make_trainer
-from mbca_jax.config import ConfigError, TrainConfig, parse_args
-from mbca_jax.rollout import Batch
-from mbca_jax.runner import RunError, default_out, load_run_config, run, save_actors
-from mbca_jax.train_state import Derived, TrainState
+from mbca_jax.cli import parse_args
+from mbca_jax.config import ConfigError, TrainConfig
+from mbca_jax.learn.rollout import Batch
+from mbca_jax.learn.train_state import Derived, TrainState
+from mbca_jax.run import parallel, xla_flags
+from mbca_jax.run.runner import RunError, default_out, load_run_config, run, save_actors
 
 __all__ = [
     "TrainState",
@@ -56,8 +57,8 @@ RESUME_OPTIONS = ("total_steps", "fit_kernels")
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    from mbca_jax.cache import enable_compile_cache
-    from mbca_jax.config import build_parser
+    from mbca_jax.cli import build_parser
+    from mbca_jax.run.cache import enable_compile_cache
 
     xla_flags.for_this_process()
     enable_compile_cache()

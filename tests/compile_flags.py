@@ -7,7 +7,7 @@ must be set before JAX creates its backend; the subprocesses the tests start inh
 XLA_FLAGS that already name a level are left alone.
 """
 
-from mbca_jax.xla_flags import add_flag
+from mbca_jax.run.xla_flags import add_flag
 
 OPT_FLAG = "--xla_backend_optimization_level"
 # XLA's default level, for programs that execute far more than they compile (test_train's

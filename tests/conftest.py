@@ -1,5 +1,5 @@
 """Test setup: XLA's CPU backend at its lowest optimisation level (compile_flags.py) with the
-flags the package's programs set (mbca_jax/xla_flags.py), and JAX's
+flags the package's programs set (mbca_jax/run/xla_flags.py), and JAX's
 persistent compilation cache, so repeated compiles of the same jitted function (across test
 modules and runs) are read from disk."""
 
@@ -7,12 +7,12 @@ import os
 
 from compile_flags import lowest_opt_level
 
-from mbca_jax import xla_flags
+from mbca_jax.run import xla_flags
 
 lowest_opt_level()  # before JAX creates its backend (compile_flags.py)
 xla_flags.for_this_process()  # the flags the package's programs run with
 
-from mbca_jax.cache import enable_compile_cache  # noqa: E402
+from mbca_jax.run.cache import enable_compile_cache  # noqa: E402
 
 _CACHE = os.environ.get(
     "MBCA_JAX_CACHE", os.path.join(os.path.dirname(os.path.dirname(__file__)), ".jax_cache")

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mbca_jax.checkpoint import Checkpointer
+from mbca_jax.run.checkpoint import Checkpointer
 
 
 def _state(seed: int):

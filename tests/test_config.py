@@ -6,8 +6,10 @@ import json
 
 import pytest
 
-from mbca_jax import algorithm, config, envs, runner, train
+from mbca_jax import algorithm, config, envs, kernels, train
 from mbca_jax.config import FIELD_GROUPS, ConfigError, TrainConfig
+from mbca_jax.envs.build import env_options
+from mbca_jax.run import runner
 
 # One bad value per group, each caught by its own group's check alone.
 BAD = {
@@ -65,14 +67,14 @@ def test_automatic_fields_are_resolved_in_saved_configs(tmp_path):
         cfg = TrainConfig(env=env)  # 1,024 transitions an iteration: 16 minibatches
         assert cfg.solver_iterations == 0 and cfg.resolved().solver_iterations == its
         assert cfg.num_minibatches == 0 and cfg.resolved().num_minibatches == 16
-        assert cfg.env_options()["solver_iterations"] == its
+        assert env_options(cfg)["solver_iterations"] == its
         assert envs.solver_defaults(env)["solver_iterations"] == its
         runner._prepare_out(cfg, str(tmp_path / env), resume=False)
         saved = TrainConfig.from_json(json.loads((tmp_path / env / "config.json").read_text()))
         assert saved == dataclasses.replace(cfg, solver_iterations=its, num_minibatches=16)
         assert saved.resolved() is saved
     three = TrainConfig(env="ant", solver_iterations=3, num_minibatches=8)
-    assert three.resolved() is three and three.env_options()["solver_iterations"] == 3
+    assert three.resolved() is three and env_options(three)["solver_iterations"] == 3
     assert TrainConfig(env="ant", solver_iterations=3).resolved().solver_iterations == 3
 
 
@@ -82,16 +84,18 @@ def test_auto_fit_kernels_are_pallas_on_one_gpu_only():
     does not partition the kernels) and for other minibatches; xla and pallas as given."""
     cfg = TrainConfig(num_envs=64, rollout_length=16, num_minibatches=4)  # 256 rows each
     assert cfg.fit_kernels == "auto"
-    assert cfg.on_backend("gpu", 1).fit_kernels == "pallas"
-    assert cfg.on_backend("gpu", 2).fit_kernels == "xla"
-    assert cfg.on_backend("cpu", 1).fit_kernels == "xla"
-    assert cfg.on_backend("tpu", 1).fit_kernels == "xla"
+    assert kernels.resolve(cfg, "gpu", 1).fit_kernels == "pallas"
+    assert kernels.resolve(cfg, "gpu", 2).fit_kernels == "xla"
+    assert kernels.resolve(cfg, "cpu", 1).fit_kernels == "xla"
+    assert kernels.resolve(cfg, "tpu", 1).fit_kernels == "xla"
     odd = dataclasses.replace(cfg, num_envs=63, model_minibatch_size=63)  # 4 minibatches of 252
     odd.validate_fields()
-    assert odd.on_backend("gpu", 1).fit_kernels == "xla"
+    assert kernels.resolve(odd, "gpu", 1).fit_kernels == "xla"
     for given in ("xla", "pallas"):
         fixed = dataclasses.replace(cfg, fit_kernels=given)
-        assert fixed.on_backend("gpu", 1) is fixed and fixed.on_backend("cpu", 8) is fixed
+        assert (
+            kernels.resolve(fixed, "gpu", 1) is fixed and kernels.resolve(fixed, "cpu", 8) is fixed
+        )
     with pytest.raises(config.ConfigError, match="--fit-kernels"):
         dataclasses.replace(cfg, fit_kernels="triton").validate_fields()
 

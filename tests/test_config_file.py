@@ -1,4 +1,4 @@
-"""Run files (mbca_jax.config_file, `--config FILE`): TOML or JSON of TrainConfig's fields,
+"""Run files (mbca_jax.run.config_file, `--config FILE`): TOML or JSON of TrainConfig's fields,
 flags over them, the same one-line errors as flags, and the configurations the package ships."""
 
 import dataclasses
@@ -6,8 +6,9 @@ import json
 
 import pytest
 
-from mbca_jax import config_file, runner
-from mbca_jax.config import TrainConfig, parse_args
+from mbca_jax.cli import parse_args
+from mbca_jax.config import TrainConfig
+from mbca_jax.run import config_file, runner
 
 
 def _parse(capsys, *argv):

@@ -1,4 +1,4 @@
-"""Tests for mbca_jax.credit: coalition values (model / Q) and their semivalue credit.
+"""Tests for mbca_jax.credit.games: coalition values (model / Q) and their semivalue credit.
 
 Pure functions only (no environments): problems whose credit is known in closed form, and the
 coalition masks / values checked against explicit loops.
@@ -13,8 +13,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mbca_jax import credit, semivalues
-from mbca_jax import networks as nets
+from mbca_jax.credit import games as credit
+from mbca_jax.credit import semivalues
+from mbca_jax.learn import networks as nets
 
 N, A, S, B = 4, 2, 3, 6  # agents, action dims per agent, state dims, states
 GAMMA = 0.9

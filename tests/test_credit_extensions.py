@@ -1,4 +1,4 @@
-"""Credit as a type and extensions (mbca_jax.credit_extensions): each flag beyond the paper is
+"""Credit as a type and extensions (mbca_jax.credit.extensions): each flag beyond the paper is
 one frozen extension that checks itself against the base and the others; the paper's method
 is the base with none. (That the composed credit trains as before: tests/test_golden.py.)"""
 
@@ -6,8 +6,8 @@ import dataclasses
 
 import pytest
 
-from mbca_jax import credit_extensions as ext
 from mbca_jax.config import ConfigError, TrainConfig
+from mbca_jax.credit import extensions as ext
 
 CFG = TrainConfig(env="ant", num_envs=4, rollout_length=8, model_minibatch_size=16)
 

@@ -1,4 +1,4 @@
-"""Credit modes (mbca_jax.credit_modes): one interface for model, q and shared, and the
+"""Credit modes (mbca_jax.credit.modes): one interface for model, q and shared, and the
 options beyond the paper as pieces that compose onto it."""
 
 import dataclasses
@@ -8,10 +8,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mbca_jax import credit as credit_lib
-from mbca_jax import credit_modes, semivalues
-from mbca_jax.config import TrainConfig, semivalue_p
-from mbca_jax.train_state import Derived
+from mbca_jax.config import TrainConfig
+from mbca_jax.credit import games as credit_lib
+from mbca_jax.credit import modes as credit_modes
+from mbca_jax.credit import semivalues
+from mbca_jax.credit.semivalues import semivalue_p
+from mbca_jax.learn.train_state import Derived
 
 B, N, A, S = 6, 3, 2, 5
 CFG = TrainConfig(
@@ -117,9 +119,9 @@ def test_the_papers_model_credit_is_the_plain_composition():
     """With no option beyond the paper, `make` values coalitions exactly as
     credit.model_coalition_values and credits them with credit.semivalue_credit."""
     from mbca_jax import algorithm
-    from mbca_jax import networks as nets
-    from mbca_jax import normalization as norm
-    from mbca_jax.train_state import TrainState
+    from mbca_jax.learn import networks as nets
+    from mbca_jax.learn import normalization as norm
+    from mbca_jax.learn.train_state import TrainState
 
     cfg = dataclasses.replace(CFG, samples=0, dynamics_hidden=(16,), reward_hidden=(16,))
     env = cfg.checked_env()

@@ -33,7 +33,7 @@ import numpy as np
 import pytest
 from compile_flags import users_flags
 
-from mbca_jax.runs import read_metrics
+from mbca_jax.views.loading import read_metrics
 
 README_COMMAND = ("-m", "mbca_jax.train", "--env", "halfcheetah", "--semivalue", "shapley")
 MIN_RISE = 200.0  # printed return, last 10 chunks over the first 3 with episodes

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from mbca_jax.envs import DEFAULT_PARTITION, PARTITIONS, SOLVER_DEFAULTS, load_model, make
+from mbca_jax.envs.build import from_config
 
 # The tests run tiny batches, so compile time is all that matters: LLVM without optimization
 # compiles an MJX step in half the time (~7 s instead of ~14 s on this CPU). Same HLO, same
@@ -658,13 +659,13 @@ def test_ctrl_cost_scale_scales_the_task_control_cost():
     acts = jnp.full((3, 8, 1), 0.5)
     for name, weight in (("halfcheetah", 0.1), ("ant", 0.5)):
         assert task_spec(name).ctrl_cost_weight == weight
-        base = TrainConfig(env=name).make_env()
+        base = from_config(TrainConfig(env=name))
         assert base.task.ctrl_cost_weight == weight
-        env = TrainConfig(env=name, ctrl_cost_scale=0.25).make_env()
+        env = from_config(TrainConfig(env=name, ctrl_cost_scale=0.25))
         assert env.task.ctrl_cost_weight == pytest.approx(0.25 * weight)
         a = acts[:, : env.n_agents, : env.act_dim]
         np.testing.assert_allclose(env.ctrl_cost(a), 0.25 * base.ctrl_cost(a), rtol=1e-6)
-        assert TrainConfig(env=name, ctrl_cost_scale=0.0).make_env().task.ctrl_cost_weight == 0
+        assert from_config(TrainConfig(env=name, ctrl_cost_scale=0.0)).task.ctrl_cost_weight == 0
     for bad in (-0.5, float("nan"), float("inf"), True):
         with pytest.raises(ConfigError, match="--ctrl-cost-scale"):
             TrainConfig(ctrl_cost_scale=bad).validate()
@@ -702,7 +703,7 @@ def test_shared_functions_compiled_once():
 
 _MANY_ENVS = """
 import os
-from mbca_jax import xla_flags
+from mbca_jax.run import xla_flags
 assert "XLA_FLAGS" not in os.environ  # importing the package sets nothing
 xla_flags.for_this_process()  # what every command line of the package does first
 import jax, jax.numpy as jnp
@@ -717,7 +718,7 @@ print("ok", bool(jnp.isfinite(s.reward).all()))
 def test_ant_steps_512_envs_on_cpu_without_deadlock():
     """XLA:CPU's concurrency-optimised scheduler deadlocks on this step at >= ~384 envs (all
     threads parked, nothing returns); the package's programs turn it off for their process
-    (mbca_jax/xla_flags.py), importing the package does not. In a fresh process because XLA
+    (mbca_jax/run/xla_flags.py), importing the package does not. In a fresh process because XLA
     reads its flags once."""
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "MBCA_JAX_KEEP_XLA_FLAGS")}
     env["JAX_PLATFORMS"] = "cpu"

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from mbca_jax import hardware
+from mbca_jax import kernels
+from mbca_jax.run import hardware
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _spec = importlib.util.spec_from_file_location(
@@ -229,7 +230,7 @@ def test_run_figure_record_as_names_the_study_its_runs_join(tmp_path, monkeypatc
         os.makedirs(out)
         with open(os.path.join(out, "metrics.jsonl"), "w") as f:
             f.write(json.dumps({"env_steps": 1024, "episode_return": float(cfg.seed)}) + "\n")
-        return {"status": "completed", "compile_s": 0.0, "config": cfg.on_backend("cpu", 1)}
+        return {"status": "completed", "compile_s": 0.0, "config": kernels.resolve(cfg, "cpu", 1)}
 
     monkeypatch.setattr(run_figure, "run", fake_run)
     path = str(tmp_path / "solver_ant.json")

@@ -1,4 +1,4 @@
-"""mbca_jax.fused_actor_step and fused_critic_step: the actors' PPO epochs and the critic's
+"""mbca_jax.kernels.actor_step and critic_step: the actors' PPO epochs and the critic's
 regression as Pallas kernels (interpret mode on the CPU) against XLA's `ppo.minibatch_epochs`
 of `algorithm._actor_loss` / `_critic_loss` with the trainer's clipped Adam: the same
 parameters, optimizer state and statistics after several steps."""
@@ -13,10 +13,11 @@ import numpy as np
 import optax
 import pytest
 
-from mbca_jax import algorithm, ppo
-from mbca_jax import fused_actor_step as fas
-from mbca_jax import fused_fit as ff
-from mbca_jax import networks as nets
+from mbca_jax import algorithm
+from mbca_jax.kernels import actor_step as fas
+from mbca_jax.kernels import fit as ff
+from mbca_jax.learn import networks as nets
+from mbca_jax.learn import ppo
 
 N, OBS, A, HIDDEN, BATCH, EPOCHS, MINIBATCHES = 3, 5, 2, (8, 8), 64, 2, 4
 
@@ -99,15 +100,15 @@ def test_pallas_fit_kernels_need_minibatches_of_16s():
 
 
 def test_pallas_critic_update_matches_xla():
-    """algorithm.update_critic with --fit-kernels pallas (fused_critic_step on the normalised
+    """algorithm.update_critic with --fit-kernels pallas (kernels.critic_step on the normalised
     states, targets in the critic's units of --value-norm) against XLA's: the same critic,
     optimizer state and loss after two epochs' minibatches, with running state and return
     statistics that are not the identity (without --value-norm: test_golden's pallas case)."""
     from test_train import TINY
 
-    from mbca_jax import normalization as norm
     from mbca_jax import train
-    from mbca_jax.train_state import Derived
+    from mbca_jax.learn import normalization as norm
+    from mbca_jax.learn.train_state import Derived
 
     cfg = dataclasses.replace(TINY, value_norm=True, critic_epochs=2)
     tr = {k: train.make_trainer(dataclasses.replace(cfg, fit_kernels=k)) for k in ("xla", "pallas")}
@@ -138,7 +139,7 @@ def test_kernels_lower_for_a_gpu(n, obs_dim, act_dim):
     """The GPU (Triton) lowering of both fits' kernels, done here on the CPU (what interpret
     mode does not check: power-of-two blocks, Triton's types): Ant 8x1 and a two-agent
     partition with four joints each."""
-    from mbca_jax import fused_critic_step as fcs
+    from mbca_jax.kernels import critic_step as fcs
 
     b, sd = 1024, 27
     actor = nets.actor_init(jax.random.PRNGKey(0), n, obs_dim, act_dim)

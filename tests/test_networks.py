@@ -1,4 +1,4 @@
-"""Tests for mbca_jax.networks: stacked actors, critic, dynamics/reward/Q models."""
+"""Tests for mbca_jax.learn.networks: stacked actors, critic, dynamics/reward/Q models."""
 
 import functools
 import re
@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mbca_jax import networks as nets
+from mbca_jax.learn import networks as nets
 
 N, OBS, A, S = 3, 5, 2, 7
 
@@ -211,7 +211,7 @@ def test_mlp_options():
 def test_orthogonal_init_is_orthogonal_without_lapack():
     """W^T W = I (or W W^T = I for wide matrices), with the gain applied; the jaxpr has no
     LAPACK call (the QR-based initialiser deadlocked XLA CPU on 2 cores)."""
-    from mbca_jax.networks import orthogonal_init
+    from mbca_jax.learn.networks import orthogonal_init
 
     for shape in [(32, 32), (17, 32), (145, 128), (128, 6)]:
         w = orthogonal_init(2.0)(jax.random.PRNGKey(3), shape)

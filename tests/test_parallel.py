@@ -1,4 +1,4 @@
-"""Data-parallel training (mbca_jax.parallel) on 4 forced host devices.
+"""Data-parallel training (mbca_jax.run.parallel) on 4 forced host devices.
 
 XLA's device count is fixed when JAX starts, so the check runs in a subprocess with
 XLA_FLAGS=--xla_force_host_platform_device_count=4: the same config trained one chunk on 1
@@ -18,14 +18,15 @@ import pytest
 from jax.sharding import PartitionSpec as P
 from test_train import TINY
 
-from mbca_jax import parallel
 from mbca_jax.config import ConfigError
+from mbca_jax.run import parallel
 
 _SCRIPT = textwrap.dedent(
     """
     import dataclasses, json, sys, time
     import jax, numpy as np
-    from mbca_jax import parallel, runner, train
+    from mbca_jax.run import parallel, runner
+    from mbca_jax import train
     from mbca_jax.config import TrainConfig
 
     cfg = TrainConfig.from_json(json.loads(sys.argv[1]))

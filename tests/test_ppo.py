@@ -1,4 +1,4 @@
-"""Tests for mbca_jax.ppo and mbca_jax.normalization."""
+"""Tests for mbca_jax.learn.ppo and mbca_jax.learn.normalization."""
 
 import math
 
@@ -8,9 +8,9 @@ import numpy as np
 import optax
 import pytest
 
-from mbca_jax import networks as nets
-from mbca_jax import normalization as norm
-from mbca_jax import ppo
+from mbca_jax.learn import networks as nets
+from mbca_jax.learn import normalization as norm
+from mbca_jax.learn import ppo
 
 gae = jax.jit(ppo.gae, static_argnames=("gamma", "lam"))
 

@@ -20,7 +20,7 @@ import pytest
 from test_train import RUN_CFG, TIMING_FIELDS, _cli, _records, _wait
 
 from mbca_jax import train
-from mbca_jax.checkpoint import Checkpointer
+from mbca_jax.run.checkpoint import Checkpointer
 
 
 def _flags(cfg) -> list[str]:
@@ -171,7 +171,7 @@ def test_signal_finishes_the_chunk_checkpoints_and_resumes(sig, tmp_path):
 _SAVER = textwrap.dedent(
     """
     import sys, numpy as np
-    from mbca_jax.checkpoint import Checkpointer
+    from mbca_jax.run.checkpoint import Checkpointer
     ckpt = Checkpointer(sys.argv[1], keep=2)
     step = (ckpt.latest() or 0) + 1
     while True:  # ~64 MB per checkpoint, every leaf filled with its step number
@@ -250,8 +250,9 @@ def test_host_memory_stays_flat_over_many_chunks(tmp_path):
 
 
 def test_a_users_own_p_vector_is_the_semivalue_it_names():
-    from mbca_jax import semivalues
-    from mbca_jax.config import parse_args, semivalue_p
+    from mbca_jax.cli import parse_args
+    from mbca_jax.credit import semivalues
+    from mbca_jax.credit.semivalues import semivalue_p
 
     cfg, _ = parse_args(["--semivalue", "0,0,0,0,0,1"])
     np.testing.assert_array_equal(semivalue_p(cfg.semivalue, 6), semivalues.weights("loo", 6))

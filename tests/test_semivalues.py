@@ -1,4 +1,4 @@
-"""Tests for mbca_jax.semivalues (exact + Monte-Carlo semivalues)."""
+"""Tests for mbca_jax.credit.semivalues (exact + Monte-Carlo semivalues)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mbca_jax import semivalues as sv
+from mbca_jax.credit import semivalues as sv
 
 # ---------------------------------------------------------------- helpers
 

@@ -1,4 +1,4 @@
-"""mbca_jax.sizes: sizes that cannot run are refused before anything is allocated."""
+"""mbca_jax.run.sizes: sizes that cannot run are refused before anything is allocated."""
 
 import dataclasses
 import math
@@ -7,8 +7,8 @@ import jax
 import numpy as np
 import pytest
 
-from mbca_jax import sizes
 from mbca_jax.config import ConfigError, TrainConfig
+from mbca_jax.run import sizes
 
 CFG = TrainConfig(env="ant", num_envs=8, rollout_length=4, model_minibatch_size=16)
 

@@ -28,10 +28,14 @@ import optax
 import pytest
 from compile_flags import FULL_OPT
 
-from mbca_jax import credit_modes, runner, train
-from mbca_jax import networks as nets
-from mbca_jax import normalization as norm
-from mbca_jax.config import ConfigError, TrainConfig, semivalue_p
+from mbca_jax import train
+from mbca_jax.config import ConfigError, TrainConfig
+from mbca_jax.credit import modes as credit_modes
+from mbca_jax.credit.semivalues import semivalue_p
+from mbca_jax.envs.build import from_config
+from mbca_jax.learn import networks as nets
+from mbca_jax.learn import normalization as norm
+from mbca_jax.run import runner, sizes
 
 CREDITS = ("model", "q", "shared")
 # Credit variants beyond the paper that the learning test also trains (label -> fields).
@@ -228,7 +232,7 @@ def test_run_writes_config_metrics_checkpoints_and_actors(full_run):
     with open(os.path.join(out, "actors.msgpack"), "rb") as f:
         actors = serialization.msgpack_restore(f.read())
     assert set(actors) == {"actor", "obs_stats"}
-    n_agents = RUN_CFG.make_env().n_agents
+    n_agents = from_config(RUN_CFG).n_agents
     for leaf in jax.tree.leaves(actors["actor"]):
         assert leaf.shape[:2] == (RUN_CFG.seeds, n_agents)
         assert np.all(np.isfinite(leaf))
@@ -687,26 +691,35 @@ def test_auto_ppo_minibatches_are_about_64_transitions_4_to_32_dividing_the_batc
 
 
 def test_advice_flags_a_slow_model_fit_and_huge_ppo_minibatches_only():
-    assert TrainConfig().advice() == []  # CPU defaults: 16 minibatches of 64, PPO's of 64
-    assert TrainConfig(num_envs=4096, rollout_length=16, model_minibatch_size=8192).advice() == []
+    assert (
+        sizes.advice(sizes, TrainConfig()) == []
+    )  # CPU defaults: 16 minibatches of 64, PPO's of 64
+    assert (
+        sizes.advice(
+            sizes, TrainConfig(num_envs=4096, rollout_length=16, model_minibatch_size=8192)
+        )
+        == []
+    )
     # 65,536 transitions, model minibatches of 64, 4 PPO minibatches (the default before auto)
     big = TrainConfig(num_envs=4096, rollout_length=16, num_minibatches=4)
-    model_note, ppo_note = big.advice()
+    model_note, ppo_note = sizes.advice(sizes, big)
     assert "4,096 sequential optimizer steps" in model_note
     assert "--model-minibatch-size 8192" in model_note
     assert "minibatches of 16,384" in ppo_note and "--num-minibatches 32" in ppo_note
     tuned = {"num_minibatches": 32, "model_minibatch_size": 8192}
-    assert TrainConfig(num_envs=4096, rollout_length=16, **tuned).advice() == []
+    assert sizes.advice(sizes, TrainConfig(num_envs=4096, rollout_length=16, **tuned)) == []
     shared = TrainConfig(num_envs=4096, rollout_length=16, credit="shared", num_minibatches=32)
-    assert shared.advice() == []  # MAPPO fits no model
-    assert TrainConfig(num_envs=128, rollout_length=16, num_minibatches=4).advice() == []  # 512
-    (proxy,) = TrainConfig(num_envs=256, rollout_length=16, num_minibatches=4).advice()
+    assert sizes.advice(sizes, shared) == []  # MAPPO fits no model
+    assert (
+        sizes.advice(sizes, TrainConfig(num_envs=128, rollout_length=16, num_minibatches=4)) == []
+    )  # 512
+    (proxy,) = sizes.advice(sizes, TrainConfig(num_envs=256, rollout_length=16, num_minibatches=4))
     assert "minibatches of 1,024" in proxy and "--num-minibatches 32" in proxy
-    (odd,) = TrainConfig(num_envs=100, rollout_length=30, num_minibatches=1).advice()
+    (odd,) = sizes.advice(sizes, TrainConfig(num_envs=100, rollout_length=30, num_minibatches=1))
     assert "--num-minibatches 30" in odd  # 3,000 transitions: the largest divisor <= 32
     pallas = TrainConfig(fit_kernels="pallas")
-    assert pallas.advice(backend="gpu") == [] and pallas.advice() == []
-    (interpret,) = pallas.advice(backend="cpu")
+    assert sizes.advice(pallas, backend="gpu") == [] and sizes.advice(sizes, pallas) == []
+    (interpret,) = sizes.advice(pallas, backend="cpu")
     assert "interpret mode" in interpret and "--fit-kernels xla" in interpret
 
 
@@ -716,22 +729,24 @@ def test_advice_flags_a_credit_pass_that_may_exhaust_memory():
     tuned = {"num_minibatches": 128, "model_minibatch_size": 8192, "samples": 0}
     big = TrainConfig(env="ant", seeds=1, num_envs=16384, rollout_length=16, **tuned)
     assert big.coalition_values_per_state(8) == 256
-    assert big.credit_layer_gb(8) == pytest.approx(256 * 262144 * 128 * 4 / 1e9)
-    (note,) = big.advice(8)
+    assert sizes.credit_layer_gb(big, 8) == pytest.approx(256 * 262144 * 128 * 4 / 1e9)
+    (note,) = sizes.advice(big, 8)
     assert "256 coalitions for each of 262,144 states" in note
     assert "--credit-chunk 16384" in note  # 2.1 GB a layer: largest divisor under 4 GB
     chunked = dataclasses.replace(big, credit_chunk=16384)
-    assert chunked.credit_layer_gb(8) == pytest.approx(big.credit_layer_gb(8) / 16)
-    assert chunked.advice(8) == [] and big.advice() == []  # no agent count: no memory check
-    assert dataclasses.replace(big, num_envs=4096).advice(8) == []
+    assert sizes.credit_layer_gb(chunked, 8) == pytest.approx(sizes.credit_layer_gb(big, 8) / 16)
+    assert (
+        sizes.advice(chunked, 8) == [] and sizes.advice(sizes, big) == []
+    )  # no agent count: no memory check
+    assert sizes.advice(dataclasses.replace(big, num_envs=4096), 8) == []
     # seeds multiply the pass (vmapped): 5 seeds x 4096 envs exact on Ant is flagged
-    (seeds,) = dataclasses.replace(big, num_envs=4096, seeds=5).advice(8)
+    (seeds,) = sizes.advice(dataclasses.replace(big, num_envs=4096, seeds=5), 8)
     assert "327,680 states" in seeds and "--credit-chunk 4096" in seeds
     sampled = dataclasses.replace(big, samples=1)  # 2 n M = 16 coalitions: 2.1 GB
-    assert sampled.coalition_values_per_state(8) == 16 and sampled.advice(8) == []
-    assert dataclasses.replace(big, credit="shared").advice(8) == []  # MAPPO values none
+    assert sampled.coalition_values_per_state(8) == 16 and sizes.advice(sampled, 8) == []
+    assert sizes.advice(dataclasses.replace(big, credit="shared"), 8) == []  # MAPPO values none
     q = dataclasses.replace(big, credit="q", q_hidden=(64,))  # Q's width, not the model's
-    assert q.credit_layer_gb(8) == pytest.approx(big.credit_layer_gb(8) / 2)
+    assert sizes.credit_layer_gb(q, 8) == pytest.approx(sizes.credit_layer_gb(big, 8) / 2)
 
 
 def test_credit_horizon_changes_the_credit_not_the_data():

@@ -1,6 +1,6 @@
-"""Tests of the views of a run: learning curves (mbca_jax.plot), rollout videos
-(mbca_jax.render), per-agent credit (mbca_jax.credit_view) and its fidelity to the simulator
-(mbca_jax.credit_fidelity).
+"""Tests of the views of a run: learning curves (mbca_jax.views.plot), rollout videos
+(mbca_jax.views.render), per-agent credit (mbca_jax.views.credit_view) and its fidelity to the simulator
+(mbca_jax.views.credit_fidelity).
 
 One tiny CPU training run (Ant, MB-Shapley, 2 seeds, tests/test_train.py's TINY shapes so the
 persistent compilation cache of conftest.py serves its chunk) is shared by every test.
@@ -23,7 +23,10 @@ import pytest
 from PIL import Image
 from test_train import TINY
 
-from mbca_jax import credit_fidelity, credit_view, evaluate, plot, render, runs, train
+from mbca_jax import train
+from mbca_jax.envs.build import from_config
+from mbca_jax.views import credit_fidelity, credit_view, evaluate, plot, render
+from mbca_jax.views import loading as runs
 
 # tests/test_train.py's TINY configuration with credit=model, 2 chunks.
 CFG = dataclasses.replace(TINY, credit="model", total_steps=2 * 2 * 4 * 8)
@@ -118,7 +121,7 @@ def test_plot_bad_input_exits_2_with_one_line(run_dir, tmp_path):
         ((run_dir, "--out", str(tmp_path / "p.txt")), "--out"),
         ((run_dir,), "--out"),
     ]
-    procs = [(needle, _cli("mbca_jax.plot", *args)) for args, needle in cases]  # in parallel
+    procs = [(needle, _cli("mbca_jax.views.plot", *args)) for args, needle in cases]  # in parallel
     for needle, proc in procs:
         rc, _, err = _wait(proc, 60)
         lines = _error_lines(err)
@@ -163,7 +166,7 @@ def test_render_cli_falls_back_from_egl_to_osmesa(run_dir, tmp_path):
     out = str(tmp_path / "fallback.gif")
     broken_egl = {"MUJOCO_EGL_DEVICE_ID": "999"}
     fallback = _cli(
-        "mbca_jax.render",
+        "mbca_jax.views.render",
         run_dir,
         "--out",
         out,
@@ -176,7 +179,7 @@ def test_render_cli_falls_back_from_egl_to_osmesa(run_dir, tmp_path):
         env={**broken_egl, "MUJOCO_GL": None},
     )
     honoured = _cli(
-        "mbca_jax.render",
+        "mbca_jax.views.render",
         run_dir,
         "--out",
         str(tmp_path / "no.gif"),
@@ -208,7 +211,7 @@ def test_render_bad_input(run_dir, tmp_path):
 
 
 def test_evaluate_deterministic_actors(run_dir, capsys):
-    """`python -m mbca_jax.evaluate OUT`: the actors alone, deterministic means; one result per
+    """`python -m mbca_jax.views.evaluate OUT`: the actors alone, deterministic means; one result per
     seed, the same twice for the same --seed, written to OUT/evaluation.json."""
     import json
 
@@ -251,7 +254,7 @@ def test_credit_view_png_and_npz(run_dir, tmp_path):
     with Image.open(out) as img:
         assert img.format == "PNG" and img.size[0] > 200 and img.size[1] > 200
     z = np.load(os.path.splitext(out)[0] + ".npz")
-    env = CFG.make_env()
+    env = from_config(CFG)
     n, a = env.n_agents, env.act_dim
     assert z["credit"].shape == (STEPS, n)
     assert z["actions"].shape == (STEPS, n, a)
@@ -268,10 +271,10 @@ def test_credit_view_png_and_npz(run_dir, tmp_path):
 def test_credit_view_matches_the_trainers_semivalue_call(run_dir):
     """The view's credit equals credit.semivalue_credit called as make_trainer does (the
     model coalition values of the restored state, the run's p and samples)."""
-    from mbca_jax import credit as credit_lib
-    from mbca_jax import networks as nets
-    from mbca_jax import normalization as norm
-    from mbca_jax.config import semivalue_p
+    from mbca_jax.credit import games as credit_lib
+    from mbca_jax.credit.semivalues import semivalue_p
+    from mbca_jax.learn import networks as nets
+    from mbca_jax.learn import normalization as norm
 
     trainer = train.make_trainer(CFG)
     ts = runs.seed_slice(runs.restore_train_state(run_dir, trainer), 0)
@@ -300,7 +303,9 @@ def test_credit_view_matches_the_trainers_semivalue_call(run_dir):
 
 def test_credit_view_bad_input_exits_2(tmp_path):
     missing = str(tmp_path / "none")
-    rc, _, err = _wait(_cli("mbca_jax.credit_view", missing, "--out", str(tmp_path / "c.png")))
+    rc, _, err = _wait(
+        _cli("mbca_jax.views.credit_view", missing, "--out", str(tmp_path / "c.png"))
+    )
     lines = _error_lines(err)
     assert rc == 2 and len(lines) == 1 and missing in lines[0], err
 
@@ -308,17 +313,19 @@ def test_credit_view_bad_input_exits_2(tmp_path):
 @pytest.mark.parametrize(
     "module",
     [
-        "mbca_jax.plot",
-        "mbca_jax.render",
-        "mbca_jax.credit_view",
-        "mbca_jax.evaluate",
-        "mbca_jax.credit_fidelity",
+        "mbca_jax.views.plot",
+        "mbca_jax.views.render",
+        "mbca_jax.views.credit_view",
+        "mbca_jax.views.evaluate",
+        "mbca_jax.views.credit_fidelity",
     ],
 )
 def test_help(module):
     rc, out, err = _wait(_cli(module, "--help"), 60)
     assert rc == 0, err
-    flag = "--num-envs" if module == "mbca_jax.evaluate" else "--out"  # evaluate writes in RUN_DIR
+    flag = (
+        "--num-envs" if module == "mbca_jax.views.evaluate" else "--out"
+    )  # evaluate writes in RUN_DIR
     assert flag in out and "RUN_DIR" in out and "python -m " + module in out
 
 

@@ -1,10 +1,10 @@
-"""mbca_jax.xla_flags: the flags the package's programs set for their own process, and none
+"""mbca_jax.run.xla_flags: the flags the package's programs set for their own process, and none
 set on import."""
 
 import subprocess
 import sys
 
-from mbca_jax import xla_flags
+from mbca_jax.run import xla_flags
 
 
 def test_for_this_process_turns_the_cpu_scheduler_off_and_keeps_what_the_user_gave():

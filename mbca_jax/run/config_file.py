@@ -19,7 +19,7 @@ from mbca_jax.config import FIELD_GROUPS, ConfigError, TrainConfig
 
 __all__ = ["CONFIG_DIR", "shipped", "resolve", "load_fields"]
 
-CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs")
+CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
 _FIELDS = {f.name: f for f in dataclasses.fields(TrainConfig)}
 _DEFAULTS = TrainConfig()
 

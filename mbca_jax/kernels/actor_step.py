@@ -3,10 +3,10 @@
 XLA runs one PPO step of the stacked actors (forward, backward of the clipped surrogate, global
 norm clipping, Adam) as ~50 kernels of about 2 us (benchmarks/kernel_profile.py, H100); here
 it is `_grad_kernel` (grid (N, nb): agent i's forward and backward on row block j) and
-fused_fit's reduction and Adam kernels.
+kernels.fit's reduction and Adam kernels.
 
 The arithmetic is that of `algorithm._actor_loss` + `optax.chain(clip_by_global_norm, adam)`:
-the same minibatches (`fused_fit.epochs`), the same loss (Eq. 2's clipped surrogate summed over
+the same minibatches (`kernels.fit.epochs`), the same loss (Eq. 2's clipped surrogate summed over
 agents, averaged over the minibatch, minus the entropy bonus), the same update.
 
 Shapes: B batch, N agents, O local obs dim, A action dim; the kernels see padded agent-major
@@ -24,8 +24,8 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
-from mbca_jax import fused_fit as ff
-from mbca_jax import networks as nets
+from mbca_jax.kernels import fit as ff
+from mbca_jax.learn import networks as nets
 
 Array = jax.Array
 
@@ -101,7 +101,7 @@ def make_step(
 
     Returns:
       step(off, data, carry, bc) -> carry, `data` = the epoch's shuffled (obs, act, logp, adv)
-      and the (N, A_p) action mask, `carry` = (leaves, mu, nu, acc) (`fused_fit.make_update`;
+      and the (N, A_p) action mask, `carry` = (leaves, mu, nu, acc) (`kernels.fit.make_update`;
       the tracked vector is log_std, for the entropy).
     """
     if mb_size % rows:

@@ -1,7 +1,7 @@
 """Roll out a run's decentralised actors alone (deterministic means) and report return and
 mean |action|.
 
-    python -m mbca_jax.evaluate RUN_DIR [--num-envs 16] [--steps 1000] [--seed 0]
+    python -m mbca_jax.views.evaluate RUN_DIR [--num-envs 16] [--steps 1000] [--seed 0]
 
 Each agent acts on its own local observation only (decentralised execution); no critic,
 model or global state is used.
@@ -20,11 +20,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from mbca_jax import networks as nets
-from mbca_jax import normalization as norm
-from mbca_jax import rollout, xla_flags
-from mbca_jax.cache import enable_compile_cache
-from mbca_jax.config import OneLineParser, TrainConfig
+from mbca_jax.config import TrainConfig
+from mbca_jax.envs.build import from_config
+from mbca_jax.errors import OneLineParser
+from mbca_jax.learn import networks as nets
+from mbca_jax.learn import normalization as norm
+from mbca_jax.learn import rollout
+from mbca_jax.run import xla_flags
+from mbca_jax.run.cache import enable_compile_cache
 
 __all__ = ["load_actors", "evaluate", "main"]
 
@@ -51,7 +54,7 @@ def evaluate(
 ) -> dict:
     """Deterministic rollouts of every seed's actors: mean return of the first episode of
     each env (episodes cut at `steps`, default the episode length) and mean |action|."""
-    env = cfg.make_env()
+    env = from_config(cfg)
     steps = steps or cfg.episode_length
 
     def one_seed(actor, stats, key):
@@ -74,7 +77,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     xla_flags.for_this_process()
     enable_compile_cache()
     ap = OneLineParser(
-        prog="python -m mbca_jax.evaluate",
+        prog="python -m mbca_jax.views.evaluate",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

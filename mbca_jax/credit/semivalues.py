@@ -46,13 +46,17 @@ from __future__ import annotations
 
 import functools
 import math
+import re
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
+
+from mbca_jax.errors import ConfigError
 
 Array = jax.Array
 PLike = str | ArrayLike | Sequence[float]
@@ -291,3 +295,34 @@ def credit_per_state(
         chex.assert_tree_shape_prefix(vals, (2**n, batch_size))
         return exact(jnp.moveaxis(vals, 0, -1), p)
     return monte_carlo_per_state(value_fn, key, n, p, num_samples, batch_size)
+
+
+# -- the --semivalue flag -------------------------------------------------------------------
+_SEMIVALUE_RE = re.compile(r"^(shapley|banzhaf|loo|size-(\d+))$")
+_NUMBER = r"\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*"
+_P_VECTOR_RE = re.compile(rf"^{_NUMBER}(,{_NUMBER})*$")  # a user's own p: "0.5,0,0,0,0,0.5"
+
+
+def parse_semivalue(semivalue: str) -> tuple[str, Any]:
+    """A `--semivalue` value, parsed once: ("shapley" | "banzhaf" | "loo", None), ("size", K)
+    or ("p", [p_0, ..., p_(n-1)]) for a user's own size distribution. ConfigError if none."""
+    m = _SEMIVALUE_RE.match(semivalue)
+    if m is not None:
+        return ("size", int(m.group(2))) if m.group(2) is not None else (semivalue, None)
+    if _P_VECTOR_RE.match(semivalue):
+        return "p", [float(x) for x in semivalue.split(",")]
+    raise ConfigError(
+        "--semivalue",
+        f"unknown semivalue {semivalue!r}; allowed: shapley, banzhaf, loo, size-K, "
+        "or p_0,...,p_(n-1) (comma-separated coalition-size weights summing to 1)",
+    )
+
+
+def semivalue_p(semivalue: str, n: int):
+    """The size distribution p (n,) of a semivalue flag value."""
+    kind, arg = parse_semivalue(semivalue)
+    if kind == "p":
+        return weights(arg, n)
+    if kind == "size":
+        return weights("size", n, size=arg)
+    return weights(kind, n)

@@ -18,10 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mbca_jax import networks as nets
-from mbca_jax import normalization as norm
-from mbca_jax import ppo
 from mbca_jax.envs import EnvState, MultiAgentEnv
+from mbca_jax.learn import networks as nets
+from mbca_jax.learn import normalization as norm
+from mbca_jax.learn import ppo
 
 Array = jax.Array
 

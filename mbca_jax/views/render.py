@@ -1,10 +1,10 @@
 """Render a rollout of a run's trained actors to MP4 or GIF.
 
-    python -m mbca_jax.render RUN_DIR --out rollout.mp4 [--seed-index 0] [--steps 300]
+    python -m mbca_jax.views.render RUN_DIR --out rollout.mp4 [--seed-index 0] [--steps 300]
         [--width 480 --height 320] [--fps 20] [--camera track]
 
 One env is rolled out with the final actors of seed `--seed-index` (deterministic: the
-actors' means; local observations normalised as in mbca_jax.evaluate) by the MJX env under
+actors' means; local observations normalised as in mbca_jax.views.evaluate) by the MJX env under
 jit + lax.scan; the physics states (qpos, qvel) of every step are then drawn on the host with
 mujoco.Renderer on the env's MjModel, with the step, reward and running episode return written
 on each frame. Frame t shows the state the agents acted in at step t; its caption counts the
@@ -26,9 +26,10 @@ from typing import Any
 
 import numpy as np
 
-from mbca_jax import xla_flags
-from mbca_jax.cache import enable_compile_cache
-from mbca_jax.runs import OneLineParser, ViewError, check_out
+from mbca_jax.envs.build import from_config
+from mbca_jax.run import xla_flags
+from mbca_jax.run.cache import enable_compile_cache
+from mbca_jax.views.loading import OneLineParser, ViewError, check_out
 
 __all__ = ["render_run", "open_renderer", "render_frames", "caption", "write_video", "main"]
 
@@ -243,7 +244,8 @@ def render_run(
     return being that of the first episode (cut at `steps`)."""
     import jax
 
-    from mbca_jax import evaluate, runs
+    from mbca_jax.views import evaluate
+    from mbca_jax.views import loading as runs
 
     if not os.path.isfile(os.path.join(run_dir, "actors.msgpack")):
         runs.read_config(run_dir)  # names a missing run first
@@ -257,7 +259,7 @@ def render_run(
     steps = steps or cfg.episode_length
     if steps < 1:
         raise ViewError(f"--steps must be >= 1, got {steps}")
-    env = cfg.make_env()
+    env = from_config(cfg)
     model = env.mj_model
     cam = make_camera(model, camera)
     renderer, backend = open_renderer(model, height, width)  # fails fast, before compiling
@@ -307,7 +309,7 @@ def render_run(
 
 def build_parser() -> OneLineParser:
     p = OneLineParser(
-        prog="python -m mbca_jax.render",
+        prog="python -m mbca_jax.views.render",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

@@ -1,10 +1,10 @@
 """Per-agent credit of a trained policy's rollout: a heatmap of each agent's credit over time
 above the agents' actions over time.
 
-    python -m mbca_jax.credit_view RUN_DIR --out credit.png [--steps 200] [--seed-index 0]
+    python -m mbca_jax.views.credit_view RUN_DIR --out credit.png [--steps 200] [--seed-index 0]
 
-The final TrainState is restored from RUN_DIR/checkpoints as `mbca_jax.train.run` restores it;
-one env is rolled out with the actors' means (as mbca_jax.render does) and the credit of its
+The final TrainState is restored from RUN_DIR/checkpoints as `mbca_jax.run.runner.run` restores it;
+one env is rolled out with the actors' means (as mbca_jax.views.render does) and the credit of its
 (state, action) pairs is computed by the trainer's own phases (`prepare`, then `credit`) with
 the run's model, critic and normalisers:
 
@@ -29,9 +29,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mbca_jax import xla_flags
-from mbca_jax.cache import enable_compile_cache
-from mbca_jax.runs import OneLineParser, ViewError, check_out, save_figure
+from mbca_jax.run import xla_flags
+from mbca_jax.run.cache import enable_compile_cache
+from mbca_jax.views.loading import OneLineParser, ViewError, check_out, save_figure
 
 __all__ = ["CreditView", "compute_credit", "plot_credit", "credit_view", "main"]
 
@@ -80,7 +80,7 @@ def _batch(roll, b_cls):
 def _kind(cfg) -> str:
     if not cfg.credit_base.values_coalitions:
         return "MAPPO's shared GAE advantage (the same for every agent)"
-    from mbca_jax.runs import semivalue_name
+    from mbca_jax.views.loading import semivalue_name
 
     m = (
         "exact"
@@ -98,7 +98,9 @@ def compute_credit(
     import jax
     import jax.numpy as jnp
 
-    from mbca_jax import runs, train
+    from mbca_jax import algorithm
+    from mbca_jax.learn.rollout import Batch
+    from mbca_jax.views import loading as runs
 
     cfg = runs.train_config(run_dir)
     if not 0 <= seed_index < cfg.seeds:
@@ -107,12 +109,12 @@ def compute_credit(
         raise ViewError(f"--steps must be >= 1, got {steps}")
     # Raw credits: no advantage normalisation; all states in one pass (credit_chunk only
     # bounds memory). Neither changes the TrainState's structure.
-    trainer = train.make_trainer(dataclasses.replace(cfg, adv_norm=False, credit_chunk=0))
+    trainer = algorithm.make_trainer(dataclasses.replace(cfg, adv_norm=False, credit_chunk=0))
     env = trainer.env
     ts = runs.seed_slice(runs.restore_train_state(run_dir, trainer), seed_index)
     key_roll, key_credit = jax.random.split(jax.random.PRNGKey(seed))
     roll = runs.rollout(cfg, env, ts.actor, ts.obs_stats, steps, key_roll)
-    batch = _batch(roll, train.Batch)
+    batch = _batch(roll, Batch)
     n = env.n_agents
 
     @jax.jit
@@ -203,7 +205,7 @@ def credit_view(
 ) -> dict:
     """Computes the credit of a rollout of RUN_DIR and writes `out` (figure) and the .npz
     beside it. Returns {out, npz, steps, agents, method}."""
-    from mbca_jax import runs
+    from mbca_jax.views import loading as runs
 
     runs.read_config(run_dir)  # a missing run is named before anything else
     check_out(out, _FORMATS)
@@ -216,7 +218,7 @@ def credit_view(
 
 def build_parser() -> OneLineParser:
     p = OneLineParser(
-        prog="python -m mbca_jax.credit_view",
+        prog="python -m mbca_jax.views.credit_view",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, ClassVar, NamedTuple
 
-from mbca_jax.config import ConfigError
+from mbca_jax.errors import ConfigError
 
 __all__ = [
     "Paper", "Q", "Shared", "Extension", "Horizon", "PredictedTermination", "RewardOnly",
@@ -155,7 +155,7 @@ class Extension:
 
 def _modes():
     """credit_modes, whose pieces the extensions apply (imported late: it imports this)."""
-    from mbca_jax import credit_modes
+    from mbca_jax.credit import modes as credit_modes
 
     return credit_modes
 

@@ -1,7 +1,7 @@
 """How close the learned credit of a trained run is to the credit the simulator itself
 would give: a diagnostic of model error (why does a method underperform?).
 
-    python -m mbca_jax.credit_fidelity RUN_DIR [--out fidelity.json] [--seed-index 0]
+    python -m mbca_jax.views.credit_fidelity RUN_DIR [--out fidelity.json] [--seed-index 0]
 
 The final TrainState of RUN_DIR (a `--credit model` or `--credit q` run) collects one
 iteration of data as in training (its envs, its sampling policy). At every (t, env) every
@@ -38,9 +38,9 @@ from typing import Any
 
 import numpy as np
 
-from mbca_jax import xla_flags
-from mbca_jax.cache import enable_compile_cache
-from mbca_jax.runs import OneLineParser, ViewError, check_out
+from mbca_jax.run import xla_flags
+from mbca_jax.run.cache import enable_compile_cache
+from mbca_jax.views.loading import OneLineParser, ViewError, check_out
 
 __all__ = ["agreement", "credit_fidelity", "kept_mean", "main", "on_recording"]
 
@@ -124,7 +124,7 @@ def _exact_config(run_dir: str, cfg, seed_index: int):
 
 def _summary(cfg, env, res: dict) -> dict[str, Any]:
     """The result dict of `credit_fidelity` from the measured arrays `res`."""
-    from mbca_jax import runs
+    from mbca_jax.views import loading as runs
 
     return {
         "env": cfg.env,
@@ -154,8 +154,10 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
     import jax
     import jax.numpy as jnp
 
-    from mbca_jax import runs, semivalues, train
-    from mbca_jax.config import semivalue_p
+    from mbca_jax import algorithm
+    from mbca_jax.credit import semivalues
+    from mbca_jax.credit.semivalues import semivalue_p
+    from mbca_jax.views import loading as runs
 
     cfg = runs.train_config(run_dir)
     exact = _exact_config(run_dir, cfg, seed_index)
@@ -164,7 +166,7 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
     if cfg.credit_base.fits_model:
         parts["reward_only"] = (0.0, "none")
     trainers = {
-        name: train.make_trainer(dataclasses.replace(exact, credit_bootstrap=boot))
+        name: algorithm.make_trainer(dataclasses.replace(exact, credit_bootstrap=boot))
         for name, (_, boot) in parts.items()
     }
     trainer = trainers["full"]
@@ -254,7 +256,7 @@ def table(res: dict[str, Any]) -> str:
 
 def build_parser() -> OneLineParser:
     p = OneLineParser(
-        prog="python -m mbca_jax.credit_fidelity",
+        prog="python -m mbca_jax.views.credit_fidelity",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

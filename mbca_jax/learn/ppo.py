@@ -15,12 +15,12 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from mbca_jax.config import ADV_NORM_SCOPES
-
 Array = jax.Array
 PyTree = Any
 
 _LOG_2PI = math.log(2.0 * math.pi)
+
+ADV_NORM_SCOPES = ("agent", "team")  # advantage normalisation: per agent, or over the team
 
 
 def gaussian_log_prob(

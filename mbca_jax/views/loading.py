@@ -2,7 +2,7 @@
 method labels, a deterministic one-env rollout of the trained actors and the restored
 TrainState.
 
-    from mbca_jax import runs
+    from mbca_jax.views import loading as runs
     cfg = runs.read_config("runs/x")                 # config.json as a dict
     recs = runs.read_metrics("runs/x")               # metrics.jsonl as a list of dicts
     runs.run_label(cfg)                              # "MB-Shapley (m1)", "MAPPO", "Q-Shapley"
@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from mbca_jax.config import OneLineParser  # re-exported: the views' parsers
+from mbca_jax.envs.build import agent_labels  # re-exported: the views' labels
+from mbca_jax.errors import OneLineParser  # re-exported: the views' parsers
 
 __all__ = [
     "ViewError",
@@ -89,7 +90,7 @@ def semivalue_name(semivalue: str) -> str:
 def run_label(cfg: dict[str, Any]) -> str:
     """Method name of a run's config: "MB-Shapley (m1)", "MB-Banzhaf (exact)", "Q-Shapley",
     "MAPPO"."""
-    from mbca_jax.credit_extensions import base_of
+    from mbca_jax.credit.extensions import base_of
 
     base = base_of(cfg.get("credit", "model"))
     return base.label(
@@ -132,11 +133,6 @@ def check_out(out: str, suffixes: tuple[str, ...]) -> str:
 
 
 # -- labels -----------------------------------------------------------------------------------
-def agent_labels(env) -> list[str]:
-    """One label per agent: its joints' names joined by '+' (N,)."""
-    return ["+".join(j) for j in env.agent_joints]
-
-
 def action_labels(env) -> list[list[str]]:
     """(N, A) joint name driven by each action slot ('' for padding)."""
     import mujoco
@@ -164,9 +160,9 @@ def seed_slice(tree: Any, index: int) -> Any:
 
 
 def rollout(cfg, env, actor, obs_stats, steps: int, key: Any):
-    """`mbca_jax.rollout.rollout`: ONE env for `steps` steps with the actors' means (no seed
+    """`mbca_jax.learn.rollout.rollout`: ONE env for `steps` steps with the actors' means (no seed
     axis in `actor`, `obs_stats`) -> a `Rollout` of numpy arrays."""
-    from mbca_jax import rollout as rollout_lib
+    from mbca_jax.learn import rollout as rollout_lib
 
     return rollout_lib.rollout(cfg, env, actor, obs_stats, steps, key)
 
@@ -177,7 +173,7 @@ def restore_train_state(run_dir: str, trainer) -> Any:
     `mbca_jax.train.run` does (into the structure of `trainer.init_seeds`)."""
     import jax
 
-    from mbca_jax.checkpoint import Checkpointer
+    from mbca_jax.run.checkpoint import Checkpointer
 
     directory = os.path.join(run_dir, "checkpoints")
     if not os.path.isdir(directory):

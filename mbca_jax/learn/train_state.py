@@ -8,9 +8,9 @@ from typing import Any, NamedTuple
 import jax
 from flax import struct
 
-from mbca_jax import networks as nets
-from mbca_jax import normalization as norm
 from mbca_jax.envs import EnvState
+from mbca_jax.learn import networks as nets
+from mbca_jax.learn import normalization as norm
 
 __all__ = ["TrainState", "Derived"]
 

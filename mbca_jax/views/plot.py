@@ -1,6 +1,6 @@
 """Learning curves of one or more runs, overlaid.
 
-    python -m mbca_jax.plot RUN_DIR [RUN_DIR ...] --out curves.png [--labels a,b] [--smooth K]
+    python -m mbca_jax.views.plot RUN_DIR [RUN_DIR ...] --out curves.png [--labels a,b] [--smooth K]
 
 Reads each RUN_DIR/metrics.jsonl and config.json (written by python -m mbca_jax.train) and
 draws six panels against env steps (per seed): episode return (mean ± std over seeds), mean
@@ -8,7 +8,7 @@ draws six panels against env steps (per seed): episode return (mean ± std over 
 a log scale where all their values are positive. Runs are labelled from their config
 ("MB-Shapley (m1)", "Q-Shapley", "MAPPO") unless --labels is given. From Python:
 
-    from mbca_jax.plot import plot_runs
+    from mbca_jax.views.plot import plot_runs
     plot_runs(["runs/a", "runs/b"], "curves.png", labels=["A", "B"])
 """
 
@@ -24,7 +24,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mbca_jax.runs import (  # noqa: E402
+from mbca_jax.views.loading import (  # noqa: E402
     OneLineParser,
     ViewError,
     check_out,
@@ -187,7 +187,7 @@ def draw_runs(
 
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(
-        prog="python -m mbca_jax.plot",
+        prog="python -m mbca_jax.views.plot",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

@@ -1,4 +1,4 @@
-"""What the fused optimizer steps share (fused_actor_step, fused_critic_step): each minibatch step
+"""What the fused optimizer steps share (kernels.actor_step, kernels.critic_step): each minibatch step
 of a fit as three Pallas kernels instead of XLA's ~40-56 (benchmarks/kernel_profile.py, H100).
 
   1. a gradient kernel, grid (N, nb), of the fit's own (forward, loss, backward of net i on row

@@ -18,12 +18,14 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from mbca_jax import parallel, sizes, tracking
+from mbca_jax import kernels
 from mbca_jax.algorithm import PHASES, Trainer, make_trainer
-from mbca_jax.checkpoint import Checkpointer
-from mbca_jax.config import ConfigError, TrainConfig, parse_semivalue
-from mbca_jax.runs import agent_labels
-from mbca_jax.train_state import TrainState
+from mbca_jax.config import ConfigError, TrainConfig
+from mbca_jax.credit.semivalues import parse_semivalue
+from mbca_jax.envs.build import agent_labels
+from mbca_jax.learn.train_state import TrainState
+from mbca_jax.run import parallel, sizes, tracking
+from mbca_jax.run.checkpoint import Checkpointer
 
 __all__ = ["RunError", "run", "default_out", "load_run_config", "save_actors"]
 
@@ -365,7 +367,7 @@ def run(
     from OUT's last checkpoint and rewrites metrics.jsonl from there (same numbers as an
     uninterrupted run). Progress goes to `log` (default: stdout, with a progress bar when
     stdout is a terminal, plain lines otherwise). `devices` > 1 shards the seeds and envs over
-    that many devices (mbca_jax.parallel); None uses as many of them as the batch divides into.
+    that many devices (mbca_jax.run.parallel); None uses as many of them as the batch divides into.
     `on_chunk(ts, record)` is called after each chunk is logged, with its TrainState (seed axis
     leading), e.g. to evaluate the actors as training goes.
     `env` is the robot of a `cfg` validated with it (`cfg.checked_env()`); without it, `cfg`
@@ -387,7 +389,9 @@ def run(
             tracking.check_wandb()
     except (ConfigError, ImportError) as e:
         raise RunError(str(e)) from None
-    cfg = cfg.on_backend(jax.default_backend(), jax.device_count())  # what config.json records
+    cfg = kernels.resolve(
+        cfg, jax.default_backend(), jax.device_count()
+    )  # what config.json records
     _prepare_out(cfg, out, resume)
     trainer = make_trainer(cfg, env)
     if num_devices > 1:
@@ -402,7 +406,7 @@ def run(
     else:
         ts, start_chunk = trainer.init_seeds(jax.random.PRNGKey(cfg.seed)), 0
     say(_header(cfg, env, out, num_devices))
-    for note in cfg.advice(env.n_agents, jax.default_backend()):
+    for note in sizes.advice(cfg, env.n_agents, jax.default_backend()):
         say(f"note: {note}")
     tc = time.time()
     compiled = trainer.chunk.lower(ts).compile()

@@ -1,9 +1,9 @@
 """The critic's regression epochs with each optimizer step as three Pallas kernels (Alg. 1 lines
 17-18): `_grad_kernel` (grid (1, nb): forward and backward of 0.5 (V(s) - y)^2 on row block j)
-and fused_fit's reduction and Adam kernels.
+and kernels.fit's reduction and Adam kernels.
 
 The arithmetic is that of `algorithm._critic_loss` + `optax.chain(clip_by_global_norm, adam)`
-over the same minibatches (`fused_fit.epochs`): the caller passes the critic's inputs (the
+over the same minibatches (`kernels.fit.epochs`): the caller passes the critic's inputs (the
 normalised states, where `obs_norm`) and targets (the λ-returns, in the critic's units where
 `value_norm`: (G - mean) / std, the same loss as (V std + mean) / std - G / std).
 
@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
-from mbca_jax import fused_fit as ff
+from mbca_jax.kernels import fit as ff
 
 Array = jax.Array
 

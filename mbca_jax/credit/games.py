@@ -23,7 +23,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from mbca_jax import semivalues
+from mbca_jax.credit import semivalues
 
 Array = jax.Array
 

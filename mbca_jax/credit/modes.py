@@ -32,12 +32,12 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from mbca_jax import credit as credit_lib
-from mbca_jax import credit_extensions as ext_lib
-from mbca_jax import networks as nets
-from mbca_jax import normalization as norm
-from mbca_jax.config import semivalue_p
-from mbca_jax.train_state import Derived, TrainState
+from mbca_jax.credit import extensions as ext_lib
+from mbca_jax.credit import games as credit_lib
+from mbca_jax.credit.semivalues import semivalue_p
+from mbca_jax.learn import networks as nets
+from mbca_jax.learn import normalization as norm
+from mbca_jax.learn.train_state import Derived, TrainState
 
 Array = jax.Array
 ValueFn = Callable[[Array], Array]  # V(s): (..., S) -> (...), raw returns
