@@ -32,8 +32,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import kernel_profile as kp  # noqa: E402
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+import profiler as kp  # noqa: E402  (the trace reading)
 from records import load, save, stamp  # noqa: E402
 from semivalue_kernels import timeit  # noqa: E402
 

@@ -1,9 +1,10 @@
 """The benchmark scripts: the throughput comparison (compare.py: ratios only within one run,
-records keyed by the trainer settings they were measured at), the collection and kernel
-profiles, cost growth, the semivalue kernels, the fits' steps, physics fidelity and scaling,
-and the CPU path of each end to end."""
+records keyed by the trainer settings they were measured at), the profiler's three modes
+(profiler.py --by phase|stage|kernel), cost growth, the semivalue kernels, the fits' steps,
+physics fidelity and scaling, and the CPU path of each end to end."""
 
 import importlib
+import importlib.util
 import json
 import os
 import sys
@@ -11,7 +12,8 @@ import sys
 import pytest
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.join(os.path.dirname(HERE), "benchmarks"))
+BENCH = os.path.join(os.path.dirname(HERE), "benchmarks")
+sys.path.insert(0, BENCH)
 compare = importlib.import_module("compare")
 tt = importlib.import_module("trainer_throughput")
 
@@ -130,24 +132,61 @@ def test_brax_env_takes_mbca_jax_physics_and_a_given_solver():
         brax_ppo.make_env("ant", "mujoco")
 
 
-def test_collect_profile_samples_what_collect_samples_on_cpu(tmp_path, monkeypatch):
-    """collect_profile.py, CI-sized: its log-prob stage samples the actions `rollout.collect`
-    samples (same keys, same log-probs: the stages time collect's own work); `main` writes
-    one record with each stage's ratio to raw (timings given, the four stages compile ~2 min
-    on a slow 2-core CPU)."""
+def _profile():
+    """benchmarks/profiler.py (named apart from the standard library's `profile`, which a
+    benchmarks/profile.py would shadow for every script there)."""
+    import profiler
+
+    return profiler
+
+
+# profiler.py's CPU paths share one configuration, so the phases compiled by one are read from
+# the compilation cache by the next
+TINY_PROFILE = ["--env", "halfcheetah", "--n-envs", "2", "--rollout-length", "3",
+                "--model-minibatch-size", "6", "--repeats", "1"]  # fmt: skip
+PHASES = ["collect", "prepare", "model fit", "credit", "actor", "critic"]
+
+
+def test_profile_by_phase_on_cpu(tmp_path, capsys):
+    """profiler.py --by phase, CI-sized: each phase timed alone, their sum, the fused iteration
+    and raw stepping of the same 2 envs x 3 steps, in the table and in one record."""
+    prof = _profile()
+    out = tmp_path / "pp.json"
+    rec = prof.main(["--by", "phase", *TINY_PROFILE, "--label", "x", "--out", str(out)])
+    assert list(rec["phases_s"]) == PHASES and all(t > 0 for t in rec["phases_s"].values())
+    assert rec["sum_s"] == pytest.approx(sum(rec["phases_s"].values()))
+    assert rec["iteration_s"] > 0 and rec["raw_stepping_s"] > 0
+    assert (rec["env"], rec["n_envs"], rec["rollout_length"], rec["label"]) == (
+        "halfcheetah", 2, 3, "x"
+    )  # fmt: skip
+    assert (rec["credit"], rec["samples"], rec["model_minibatch_size"]) == ("model", 1, 6)
+    assert {"card", "jax", "date", "ppo_minibatches", "fit_kernels"} <= set(rec)
+    assert json.loads(out.read_text()) == [rec]
+    printed = capsys.readouterr().out
+    assert "halfcheetah 2 envs x 3 steps, credit=model M=1" in printed and "by phase" in printed
+    rows = {line.split()[0] for line in printed.splitlines() if line.endswith(" %")}
+    assert rows == {"collect", "prepare", "model", "credit", "actor", "critic"}
+    assert "fused iteration" in printed and "raw stepping of the same 2 x 3 steps" in printed
+
+
+def test_profile_by_stage_samples_what_collect_samples_on_cpu(tmp_path, monkeypatch, capsys):
+    """profiler.py --by stage, CI-sized: its log-prob stage samples the actions
+    `rollout.collect` samples (same keys, same log-probs: the stages time collect's own
+    work); `main` prints a row per stage and writes one record with each stage's ratio to raw
+    (timings given, the four stages compile ~2 min on a slow 2-core CPU)."""
     import jax
     import numpy as np
 
-    cp = importlib.import_module("collect_profile")
     from mbca_jax.config import TrainConfig
     from mbca_jax.train import make_trainer
 
+    prof = _profile()
     cfg = TrainConfig(env="halfcheetah", num_envs=2, rollout_length=3, seeds=1, total_steps=1,
                       model_minibatch_size=6)  # fmt: skip
     tr = make_trainer(cfg)
     ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
-    fns = cp.stage_fns(tr, ts)
-    assert tuple(fns) == cp.STAGES
+    fns = prof.stage_fns(tr, ts)
+    assert tuple(fns) == prof.STAGES
     key = jax.random.PRNGKey(1)
     ((end, _), batch), (state, logp) = (
         jax.jit(fns[k])(ts.env, key) for k in ("collect", "log-prob")
@@ -156,21 +195,31 @@ def test_collect_profile_samples_what_collect_samples_on_cpu(tmp_path, monkeypat
     np.testing.assert_allclose(logp, batch.log_prob, rtol=1e-6)
     np.testing.assert_allclose(state.global_obs, end.global_obs, rtol=1e-6)
 
-    times = dict(zip(cp.STAGES, (0.5, 0.6, 0.7, 0.8), strict=True))
-    monkeypatch.setattr(cp, "profile", lambda cfg, repeats, rounds: times)
+    times = dict(zip(prof.STAGES, (0.5, 0.6, 0.7, 0.8), strict=True))
+    monkeypatch.setattr(prof, "profile_stages", lambda cfg, repeats, rounds: times)
     out = tmp_path / "cp.json"
-    rec = cp.main(["--env", "ant", "--n-envs", "8", "--label", "x", "--out", str(out)])
+    argv = ["--by", "stage", "--env", "ant", "--n-envs", "8", "--label", "x", "--out", str(out)]
+    rec = prof.main(argv)
     assert rec["stages_s"] == times and rec["env"] == "ant" and rec["label"] == "x"
+    assert (rec["n_envs"], rec["rollout_length"], rec["rounds"]) == (8, 16, 3)
     assert rec["ratio_to_raw"] == pytest.approx(
         {"raw": 1.0, "policy": 0.5 / 0.6, "log-prob": 0.5 / 0.7, "collect": 0.5 / 0.8}
     )
     assert json.loads(out.read_text()) == [rec]
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()[2:]]
+    assert rows == [  # stage, ms/call, env-steps/s of 8 x 16 steps, x raw
+        ["raw", "500.00", "256", "1.00"],
+        ["policy", "600.00", "213", "0.83"],
+        ["log-prob", "700.00", "183", "0.71"],
+        ["collect", "800.00", "160", "0.62"],
+    ]
 
 
-def test_kernel_profile_reads_a_gpu_trace_streams_only():
-    """kernel_profile: a GPU trace's kernels are the complete events on the device's stream
-    threads (not its derived 'XLA Ops' rows, not the host); busy time counts overlaps once."""
-    kp = importlib.import_module("kernel_profile")
+def test_profile_by_kernel_reads_a_gpu_trace_streams_only():
+    """profiler.py --by kernel: a GPU trace's kernels are the complete events on the device's
+    stream threads (not its derived 'XLA Ops' rows, not the host); busy time counts overlaps
+    once."""
+    kp = _profile()
     meta = lambda pid, tid, kind, name: {"ph": "M", "pid": pid, "tid": tid, "name": kind,
                                          "args": {"name": name}}  # fmt: skip
     ev = lambda pid, tid, name, ts, dur: {"ph": "X", "pid": pid, "tid": tid, "name": name,
@@ -197,20 +246,22 @@ def test_kernel_profile_reads_a_gpu_trace_streams_only():
              "loop_add_fusion_4": "elementwise", "DeviceRadixSortOnesweepKernel": "sort",
              "fit_reduce": "pallas-fit", "actor_ppo_grads": "pallas-fit", "mystery": "other"}  # fmt: skip
     assert {n: kp.kind_of(n) for n in names} == names
+    table = kp.kernel_table({"gemm call": {"wall_ms": 1.0, "steps": 3, **s}})
+    assert table.splitlines()[1].split() == ["gemm", "call", "1.00", "3", "3", "1.0", "0.00",
+                                             "0.36", "1.3"]  # fmt: skip
 
 
-def test_kernel_profile_counts_each_phases_thunks_on_cpu(tmp_path):
-    """kernel_profile.py, CI-sized, on the CPU: raw stepping and every phase run kernels, each
-    optimizer step of the actors' and critic's fits at least one; one record is written and
-    each traced call's trace kept. (The fused iteration, one more compile, is left out with
-    --calls; an unknown name is refused.)"""
+def test_profile_by_kernel_counts_each_phases_thunks_on_cpu(tmp_path, capsys):
+    """profiler.py --by kernel, CI-sized, on the CPU: raw stepping and every phase run kernels,
+    each optimizer step of the actors' and critic's fits at least one; a table row per call,
+    one record written and each traced call's trace kept. (The fused iteration, one more
+    compile, is left out with --calls; an unknown name is refused.)"""
     from mbca_jax.config import TrainConfig
 
-    kp = importlib.import_module("kernel_profile")
+    kp = _profile()
     out, traces = tmp_path / "kp.json", tmp_path / "traces"
-    names = ["raw stepping", "collect", "prepare", "model fit", "credit", "actor", "critic"]
-    argv = ["--env", "halfcheetah", "--n-envs", "2", "--rollout-length", "3",
-            "--model-minibatch-size", "6", "--repeats", "1", "--trace-dir", str(traces),
+    names = ["raw stepping", *PHASES]
+    argv = ["--by", "kernel", *TINY_PROFILE, "--trace-dir", str(traces),
             "--calls", ",".join(names), "--out", str(out)]  # fmt: skip
     rec = kp.main(argv)
     ph = rec["phases"]
@@ -229,8 +280,13 @@ def test_kernel_profile_counts_each_phases_thunks_on_cpu(tmp_path):
             p["kernels"]
         )
     assert json.loads(out.read_text()) == [rec]
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[1].split()[:3] == ["phase", "wall", "ms"]
+    for line, name in zip(printed[2:9], names, strict=True):  # name, wall ms, steps, kernels
+        assert line.startswith(name) and int(line[len(name) :].split()[2]) == ph[name]["kernels"]
+    assert any(line.startswith("actor per step: ") for line in printed)
     with pytest.raises(ValueError, match="unknown calls"):
-        kp.profile(TrainConfig(env="halfcheetah"), 1, only=["actor", "actors"])
+        kp.profile_kernels(TrainConfig(env="halfcheetah"), 1, only=["actor", "actors"])
 
 
 def test_cost_growth_counts_coalitions_and_reuses_points(tmp_path, monkeypatch):
@@ -393,23 +449,6 @@ def test_scaling_cpu_path(tmp_path, monkeypatch):
     assert rec["steps_per_sec"] == pytest.approx(16 / rec["seconds_per_iteration"])
 
 
-def test_stream_probe_cpu_path(tmp_path, capsys):
-    probe = importlib.import_module("stream_probe")
-    out = str(tmp_path / "s.json")
-    cases = "chain;mm unrolled: seq;fit unrolled: par in scan, vmapped"
-    with pytest.raises(SystemExit):  # names are checked before anything compiles
-        probe.main(["--small", "--cases", "chain;nope", "--out", out])
-    assert "unknown --cases ['nope']" in capsys.readouterr().err and not os.path.exists(out)
-    probe.main(["--small", "--repeats", "1", "--cases", "mm unrolled: seq", "--out", out])
-    rec = probe.main(["--small", "--repeats", "1", "--cases", cases, "--out", out])
-    with open(out) as f:
-        stored = json.load(f)
-    assert len(stored) == 2 and stored[-1]["cases"] == rec["cases"]  # appended, not replaced
-    assert list(rec["cases"]) == cases.split(";")
-    for r in rec["cases"].values():
-        assert "error" not in r and r["ms"] > 0 and r["annotated"] is False  # off a GPU: none
-
-
 def test_time_to_score_reads_the_first_point_at_each_target():
     tts = importlib.import_module("time_to_score")
     curve = [[10.0, 100, -5.0], [20.0, 200, 3.0], [30.0, 300, 2.0], [40.0, 400, 9.0]]
@@ -450,3 +489,20 @@ def test_time_to_score_cpu_path(tmp_path, monkeypatch):
     assert brax["seconds"] == brax["curve"][0][0]  # any return reaches -1e9 at the first point
     assert rows[1]["target_return"] == pytest.approx(0.9 * rows[1]["curve"][-1][2])
     assert png.stat().st_size > 1000
+
+
+def test_physics_impl_cpu_rows_and_a_warp_row_that_says_why(tmp_path):
+    """physics_impl.py on the CPU: MJX-JAX's row measures stepping; without warp-lang (or an
+    NVIDIA GPU) the warp row has no rate and says why, so a GPU-less run still ends."""
+    pi = importlib.import_module("physics_impl")
+    out = tmp_path / "p.json"
+    pi.main(["--envs", "swimmer", "--impls", "jax,warp", "--n-envs", "2", "--steps", "2",
+             "--repeats", "1", "--out", str(out)])  # fmt: skip
+    jax_row, warp_row = json.loads(out.read_text())
+    assert (jax_row["env"], jax_row["impl"], jax_row["n_envs"]) == ("swimmer", "jax", 2)
+    assert jax_row["env_steps_per_s"] > 0 and jax_row["compile_s"] > 0
+    assert jax_row["frame_skip"] == 4 and "_qpos" not in jax_row
+    if pi.warp_version() is None:
+        assert warp_row["env_steps_per_s"] is None and "warp" in warp_row["error"].lower()
+    for key in ("card", "jax", "date", "warp"):
+        assert key in jax_row and key in warp_row

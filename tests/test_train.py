@@ -691,34 +691,29 @@ def test_auto_ppo_minibatches_are_about_64_transitions_4_to_32_dividing_the_batc
 
 
 def test_advice_flags_a_slow_model_fit_and_huge_ppo_minibatches_only():
+    assert sizes.advice(TrainConfig()) == []  # CPU defaults: 16 minibatches of 64, PPO's of 64
     assert (
-        sizes.advice(sizes, TrainConfig()) == []
-    )  # CPU defaults: 16 minibatches of 64, PPO's of 64
-    assert (
-        sizes.advice(
-            sizes, TrainConfig(num_envs=4096, rollout_length=16, model_minibatch_size=8192)
-        )
-        == []
+        sizes.advice(TrainConfig(num_envs=4096, rollout_length=16, model_minibatch_size=8192)) == []
     )
     # 65,536 transitions, model minibatches of 64, 4 PPO minibatches (the default before auto)
     big = TrainConfig(num_envs=4096, rollout_length=16, num_minibatches=4)
-    model_note, ppo_note = sizes.advice(sizes, big)
+    model_note, ppo_note = sizes.advice(big)
     assert "4,096 sequential optimizer steps" in model_note
     assert "--model-minibatch-size 8192" in model_note
     assert "minibatches of 16,384" in ppo_note and "--num-minibatches 32" in ppo_note
     tuned = {"num_minibatches": 32, "model_minibatch_size": 8192}
-    assert sizes.advice(sizes, TrainConfig(num_envs=4096, rollout_length=16, **tuned)) == []
+    assert sizes.advice(TrainConfig(num_envs=4096, rollout_length=16, **tuned)) == []
     shared = TrainConfig(num_envs=4096, rollout_length=16, credit="shared", num_minibatches=32)
-    assert sizes.advice(sizes, shared) == []  # MAPPO fits no model
+    assert sizes.advice(shared) == []  # MAPPO fits no model
     assert (
-        sizes.advice(sizes, TrainConfig(num_envs=128, rollout_length=16, num_minibatches=4)) == []
+        sizes.advice(TrainConfig(num_envs=128, rollout_length=16, num_minibatches=4)) == []
     )  # 512
-    (proxy,) = sizes.advice(sizes, TrainConfig(num_envs=256, rollout_length=16, num_minibatches=4))
+    (proxy,) = sizes.advice(TrainConfig(num_envs=256, rollout_length=16, num_minibatches=4))
     assert "minibatches of 1,024" in proxy and "--num-minibatches 32" in proxy
-    (odd,) = sizes.advice(sizes, TrainConfig(num_envs=100, rollout_length=30, num_minibatches=1))
+    (odd,) = sizes.advice(TrainConfig(num_envs=100, rollout_length=30, num_minibatches=1))
     assert "--num-minibatches 30" in odd  # 3,000 transitions: the largest divisor <= 32
     pallas = TrainConfig(fit_kernels="pallas")
-    assert sizes.advice(pallas, backend="gpu") == [] and sizes.advice(sizes, pallas) == []
+    assert sizes.advice(pallas, backend="gpu") == [] and sizes.advice(pallas) == []
     (interpret,) = sizes.advice(pallas, backend="cpu")
     assert "interpret mode" in interpret and "--fit-kernels xla" in interpret
 
@@ -736,7 +731,7 @@ def test_advice_flags_a_credit_pass_that_may_exhaust_memory():
     chunked = dataclasses.replace(big, credit_chunk=16384)
     assert sizes.credit_layer_gb(chunked, 8) == pytest.approx(sizes.credit_layer_gb(big, 8) / 16)
     assert (
-        sizes.advice(chunked, 8) == [] and sizes.advice(sizes, big) == []
+        sizes.advice(chunked, 8) == [] and sizes.advice(big) == []
     )  # no agent count: no memory check
     assert sizes.advice(dataclasses.replace(big, num_envs=4096), 8) == []
     # seeds multiply the pass (vmapped): 5 seeds x 4096 envs exact on Ant is flagged

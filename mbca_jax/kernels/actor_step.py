@@ -1,7 +1,7 @@
 """The actors' PPO epochs with each optimizer step as three Pallas kernels (Alg. 1 lines 14-16).
 
 XLA runs one PPO step of the stacked actors (forward, backward of the clipped surrogate, global
-norm clipping, Adam) as ~50 kernels of about 2 us (benchmarks/kernel_profile.py, H100); here
+norm clipping, Adam) as ~50 kernels of about 2 us (benchmarks/profiler.py --by kernel, H100); here
 it is `_grad_kernel` (grid (N, nb): agent i's forward and backward on row block j) and
 kernels.fit's reduction and Adam kernels.
 

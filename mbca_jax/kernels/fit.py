@@ -1,5 +1,5 @@
 """What the fused optimizer steps share (kernels.actor_step, kernels.critic_step): each minibatch step
-of a fit as three Pallas kernels instead of XLA's ~40-56 (benchmarks/kernel_profile.py, H100).
+of a fit as three Pallas kernels instead of XLA's ~40-56 (benchmarks/profiler.py --by kernel, H100).
 
   1. a gradient kernel, grid (N, nb), of the fit's own (forward, loss, backward of net i on row
      block j): partial gradients (N, nb, ...) per parameter leaf and partial statistics (N, nb);

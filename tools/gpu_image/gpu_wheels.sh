@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Download the wheels that the GPU machine lacks (it has jax, flax, optax, chex, orbax, numpy, scipy,
 # matplotlib, but no mujoco, mujoco-mjx or brax) into ./.whl of the current repo, for Python 3.12 x86-64.
-# Usage, from the project root:   bash benchmarks/gpu_wheels.sh [extra==version ...]
+# Usage, from the project root:   bash tools/gpu_image/gpu_wheels.sh [extra==version ...]
 # Then name ".whl" among the paths that travel with the GPU command and begin its command with the
 # line this script prints. The versions are pyproject.toml's pins (and brax's own needs).
 set -euo pipefail
