@@ -27,7 +27,7 @@ from mbca_jax.envs import DEFAULT_PARTITION, PARTITIONS, SOLVER_DEFAULTS, load_m
 # semantics; only the machine code is slower.
 _jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
 
-ROBOTS = ("halfcheetah", "ant", "swimmer")
+ROBOTS = ("halfcheetah", "ant", "swimmer", "hopper", "walker2d")
 B = 48  # batch size of every jitted step (also the number of teacher-forced steps)
 # An uneven custom partition: agent 1 has two padded action slots. The same env also checks
 # truncation (episode_length=5), which saves one compile.
@@ -174,8 +174,12 @@ def _c_rollout(m, qpos, qvel, ctrls, n_frames):
 
 # Seeds of the teacher-forced comparison. With ant's seed 3 the C trajectory stays healthy
 # (torso z in [0.5, 0.84]) for all 48 steps, so no row is lost to an auto-reset (seeds 0-2 leave
-# [0.2, 1.0]: Brax's ant torso has no collision geometry and can sink below the floor).
-TF_SEED = {"halfcheetah": 0, "ant": 3, "swimmer": 0}
+# [0.2, 1.0]: Brax's ant torso has no collision geometry and can sink below the floor). Under
+# random actions the hopper falls within 11-32 steps (seeds 0-7, MuJoCo C); with its seed 4 the
+# first 32 rows stay healthy (the rest start fallen, terminate and are left out); walker2d's
+# seed 0 stays healthy for all 48.
+TF_SEED = {"halfcheetah": 0, "ant": 3, "swimmer": 0, "hopper": 4, "walker2d": 0}
+TF_MIN_ROWS = {"hopper": 30}  # B for the others
 
 
 def _teacher_forced_errors(robot: Robot, step, seed: int):
@@ -222,17 +226,16 @@ def test_loading_a_robot_prints_no_known_mujoco_warning(capfd, tmp_path, monkeyp
 
 
 def test_solver_defaults():
-    # The env runs Newton with 4 line-search steps and 2 iterations (HalfCheetah, Swimmer) or 4
-    # (Ant); MuJoCo C's reference (load_model) keeps the XML's (4 or, Swimmer, 8 iterations; 50
-    # line-search steps).
+    # The env runs Newton with 4 line-search steps and 2 iterations (HalfCheetah, Swimmer,
+    # Hopper) or 4 (Ant, Walker2d); MuJoCo C's reference (load_model) keeps the XML's (4 or,
+    # Swimmer, 8 iterations; 50 line-search steps).
+    its_of = {"halfcheetah": 2, "ant": 4, "swimmer": 2, "hopper": 2, "walker2d": 4}
     assert SOLVER_DEFAULTS == {
-        "halfcheetah": {"solver_iterations": 2, "ls_iterations": 4},
-        "ant": {"solver_iterations": 4, "ls_iterations": 4},
-        "swimmer": {"solver_iterations": 2, "ls_iterations": 4},
+        n: {"solver_iterations": its, "ls_iterations": 4} for n, its in its_of.items()
     }
     for name in ROBOTS:
         env = make(name)
-        its = {"halfcheetah": 2, "ant": 4, "swimmer": 2}[name]
+        its = its_of[name]
         assert (env.mj_model.opt.iterations, env.mj_model.opt.ls_iterations) == (its, 4)
         ref = load_model(name)
         xml_its = 8 if name == "swimmer" else 4
@@ -246,8 +249,11 @@ def test_one_step_matches_mujoco_c(robot):
     # than 1e-3 in qpos (worst 0.2 / 0.05): contact onsets, where 2 Newton iterations do not
     # converge. MuJoCo C itself with 2 iterations leaves C with 4 at exactly these steps, so
     # this is the solver setting, not MJX. Hence the median.
+    # Hopper at 2 iterations (its default) and walker2d at 4 (its default): median qpos / qvel
+    # error 9.9e-9 / 5.0e-7 and 1.1e-7 / 1.3e-5, worst qpos 1.1e-7 and 1.9e-6; walker2d at 2
+    # has Ant's heavy tail (19% of steps above 1e-3, worst 0.05), hence its 4.
     err_q, err_v = _teacher_forced_errors(robot, robot.step, TF_SEED[robot.name])
-    assert len(err_q) == B  # no episode ended: every step is compared
+    assert len(err_q) >= TF_MIN_ROWS.get(robot.name, B)  # rows whose episode did not end
     assert np.median(err_q) < 1e-4, np.median(err_q)
     assert np.median(err_v) < 1e-3, np.median(err_v)
 
@@ -302,6 +308,9 @@ def test_free_run_matches_mujoco_c(robot):
 
 MAPPING_CASES = [(n, p) for n in ROBOTS for p in PARTITIONS[n]] + [("halfcheetah", PAD_PARTITION)]
 MAPPING_IDS = [f"{n}-{p if isinstance(p, str) else 'uneven'}" for n, p in MAPPING_CASES]
+# Stepped (one compile each): all but Ant's 2x4d, the same 8 actuators as its 2x4 regrouped,
+# whose slots test_partition_covers_every_actuator_once maps without stepping.
+STEPPED = [i for i, c in enumerate(MAPPING_CASES) if c != ("ant", "2x4d")]
 
 
 def _mapping_env(name, partition):
@@ -333,7 +342,9 @@ def test_hand_checked_mappings():
     np.testing.assert_array_equal(np.asarray(ant.actions_to_ctrl(a)), np.eye(8)[2])
 
 
-@pytest.mark.parametrize("name,partition", MAPPING_CASES, ids=MAPPING_IDS)
+@pytest.mark.parametrize(
+    "name,partition", [MAPPING_CASES[i] for i in STEPPED], ids=[MAPPING_IDS[i] for i in STEPPED]
+)
 def test_agent_drives_and_observes_its_own_joints(name, partition):
     """+1 on one action slot for one step (all others 0) from a settled state moves that slot's
     own joint most; every agent observes its own joints' qpos and qvel; obs padding is 0."""
@@ -390,7 +401,7 @@ def test_partition_covers_every_actuator_once(name, partition):
             a[i, k] = 1.0
             np.testing.assert_array_equal(np.asarray(env.actions_to_ctrl(a)), np.eye(m.nu)[u])
     assert env.act_dim == max(len(a) for a in env.agent_actuators)
-    horizontal = {"halfcheetah": 1, "ant": 2, "swimmer": 2}[name]  # root x (and y) left out
+    horizontal = {"ant": 2, "swimmer": 2}.get(name, 1)  # root x (and y) left out
     assert env.state_dim == (m.nq - horizontal) + m.nv
 
 
@@ -630,7 +641,7 @@ def test_truncation_at_episode_length():
 
 def test_rewards(robot):
     env, m = robot.env, robot.env.mj_model
-    x = _qadr(m, {"halfcheetah": "rootx", "ant": "root", "swimmer": "slider1"}[robot.name])
+    x = _qadr(m, {"ant": "root", "swimmer": "slider1"}.get(robot.name, "rootx"))
     rng = np.random.default_rng(7)
     acts = rng.uniform(-1.5, 1.5, (B, env.n_agents, env.act_dim)).astype(np.float32)
     start = _tile(robot.settled, B)
@@ -639,9 +650,15 @@ def test_rewards(robot):
     assert keep.sum() >= B // 2
     velocity = (np.asarray(out.data.qpos[:, x]) - np.asarray(start.data.qpos[:, x])) / env.dt
     ctrl = (np.clip(acts, -1, 1) ** 2 * env.action_mask).sum(axis=(1, 2))
-    # each task's weights (Gymnasium v5, as Brax's): forward 1, control cost 0.1 / 0.5 / 1e-4,
-    # healthy reward 0 / 1 / 0
-    healthy, w = {"halfcheetah": (0.0, 0.1), "ant": (1.0, 0.5), "swimmer": (0.0, 1e-4)}[robot.name]
+    # each task's weights (Gymnasium v5, as Brax's): forward 1, control cost 0.1 / 0.5 / 1e-4 /
+    # 1e-3 / 1e-3, healthy reward 0 / 1 / 0 / 1 / 1 (the kept rows did not end: healthy)
+    healthy, w = {
+        "halfcheetah": (0.0, 0.1),
+        "ant": (1.0, 0.5),
+        "swimmer": (0.0, 1e-4),
+        "hopper": (1.0, 1e-3),
+        "walker2d": (1.0, 1e-3),
+    }[robot.name]
     want = velocity + healthy - w * ctrl
     np.testing.assert_allclose(np.asarray(out.reward)[keep], want[keep], rtol=1e-4, atol=1e-4)
     forward = np.asarray(env.forward_reward(out.reward, jnp.asarray(acts)))
@@ -753,3 +770,153 @@ def test_swimmer_never_terminates_truncates_and_names_its_partitions():
     assert np.abs(qvel).max() <= 0.1 and np.abs(qvel).max() > 0.09  # uniform, not normal
     with pytest.raises(ValueError, match="unknown partition '3x1' for swimmer; allowed: 2x1"):
         make("swimmer", partition="3x1")
+
+
+def test_hopper_terminates_when_unhealthy_apart_from_truncation():
+    """Hopper-v5's health rule (gymnasium/envs/mujoco/hopper_v5.py): the torso's height above
+    the floor in (0.7, inf), its angle in (-0.2, 0.2) and every other state entry (qpos
+    without x and z, qvel) in (-100, 100), open ranges; an unhealthy step terminates (not
+    truncated, auto-resets) and pays no healthy reward (v5), a healthy one pays 1. With
+    episode_length 11 the settled state's next step also truncates the healthy rows: both
+    ends in one batch, kept apart."""
+    robot = _robot("hopper")
+    env, step = _stepper("hopper", episode_length=11)
+    m = env.mj_model
+    x, z, angle = (_qadr(m, j) for j in ("rootx", "rootz", "rooty"))
+    start = robot.settled
+    assert int(start.step_count) == 10 and env.terminates
+    assert env.layout.z_offset == pytest.approx(1.25)  # Brax's rootz has no ref: z = qpos + 1.25
+    rows = []
+    # tilted forward / back beyond 0.2; airborne at 150 m/s (only the state range breaks);
+    # 500 m along x (x is not part of the state: healthy); unchanged (healthy).
+    for edit in ({angle: 0.3}, {angle: -0.3}, {z: 0.1, "vx": 150.0}, {x: 500.0}, {}):
+        qpos, qvel = start.data.qpos.copy(), start.data.qvel.copy()
+        for k, val in edit.items():
+            if k == "vx":
+                qvel[_vadr(m, "rootx")] = val
+            elif k == z:
+                qpos[z] += val
+            else:
+                qpos[k] = val
+        rows.append(start.replace(data=start.data.replace(qpos=qpos, qvel=qvel)))
+    batch = _stack(rows)
+    acts = np.zeros((len(rows), env.n_agents, env.act_dim), np.float32)
+    out = _run(step, batch, acts)
+    term, trunc, done = (np.asarray(x_) for x_ in (out.terminated, out.truncated, out.done))
+    np.testing.assert_array_equal(term, [True, True, True, False, False])
+    np.testing.assert_array_equal(trunc, [False, False, False, True, True])
+    np.testing.assert_array_equal(done, [True] * 5)
+    # Rewards: x-velocity (MuJoCo C, same start and zero actions) + 1 only on healthy steps.
+    velocity = []
+    for r in rows:
+        q_c, _, _ = _c_rollout(
+            load_model("hopper"), r.data.qpos, r.data.qvel, np.zeros((1, m.nu)), env.n_frames
+        )
+        velocity.append((q_c[1, x] - q_c[0, x]) / env.dt)
+    velocity = np.array(velocity)
+    np.testing.assert_allclose(out.reward, velocity + ~term, rtol=1e-4, atol=2e-2)
+    forward = env.forward_reward(out.reward, jnp.asarray(acts), out.terminated)
+    np.testing.assert_allclose(forward, velocity, rtol=1e-4, atol=2e-2)
+    # The health rule on global states agrees with the step's, and its ranges are open.
+    np.testing.assert_array_equal(np.asarray(env.healthy_state(out.next_global_obs)), ~term)
+    state = list(env.layout.state_index)
+    gz, ga, gv = state.index(z), state.index(angle), state.index(m.nq + _vadr(m, "thigh_joint"))
+    probes = {
+        (ga, 0.2): False,
+        (ga, -0.2): False,
+        (ga, 0.199): True,
+        (gz, 0.7 - 1.25): False,  # at the floor's 0.7
+        (gz, 0.71 - 1.25): True,
+        (gz, 150.0): True,  # no upper height, and z is not in the state range
+        (gv, 100.0): False,
+        (gv, -99.9): True,
+        (gv, np.nan): False,
+    }
+    probe = np.stack([np.asarray(out.next_global_obs[4])] * len(probes))
+    for i, (k, val) in enumerate(probes):
+        probe[i, k] = val
+    np.testing.assert_array_equal(np.asarray(env.healthy_state(probe)), list(probes.values()))
+    below, above = (np.asarray(b) for b in env.height_outside(probe))
+    np.testing.assert_array_equal(below, [k == (gz, 0.7 - 1.25) for k in probes])
+    assert not above.any()
+    # Every row auto-reset: qpos0 + U(±5e-3); the ended episodes were 11 steps long.
+    assert np.abs(np.asarray(out.data.qpos) - m.qpos0).max() <= 5e-3 + 1e-6
+    np.testing.assert_array_equal(np.asarray(out.step_count), [0] * 5)
+    np.testing.assert_array_equal(np.asarray(out.episode_length), [11] * 5)
+
+
+def test_walker2d_health_rule():
+    """Walker2d-v5's: the torso's height in (0.8, 2.0) and its angle in (-1, 1), open; no state
+    range (any finite velocity is healthy)."""
+    robot = _robot("walker2d")
+    env, m = robot.env, robot.env.mj_model
+    state = list(env.layout.state_index)
+    gz, ga = state.index(_qadr(m, "rootz")), state.index(_qadr(m, "rooty"))
+    gv = state.index(m.nq + _vadr(m, "thigh_left_joint"))
+    base = np.asarray(robot.reset(jax.random.PRNGKey(0)).global_obs)
+    probes = {
+        (ga, 1.0): False,
+        (ga, -0.999): True,
+        (gz, 0.8 - 1.25): False,
+        (gz, 2.0 - 1.25): False,
+        (gz, 1.99 - 1.25): True,
+        (gv, 1e4): True,
+        (gv, np.inf): False,
+    }
+    probe = np.stack([base] * len(probes))
+    for i, (k, val) in enumerate(probes):
+        probe[i, k] = val
+    assert env.terminates and bool(env.healthy_state(base))
+    np.testing.assert_array_equal(np.asarray(env.healthy_state(probe)), list(probes.values()))
+    below, above = (np.asarray(b) for b in env.height_outside(probe))
+    np.testing.assert_array_equal(below, [k == (gz, 0.8 - 1.25) for k in probes])
+    np.testing.assert_array_equal(above, [k == (gz, 2.0 - 1.25) for k in probes])
+
+
+# MaMuJoCo's partitions (gymnasium_robotics/envs/multiagent_mujoco/obsk.py,
+# get_parts_and_edges), by joint name; within an agent ours lists its joints in tree order.
+MAMUJOCO = {
+    ("halfcheetah", "6x1"): [["bthigh"], ["bshin"], ["bfoot"], ["fthigh"], ["fshin"], ["ffoot"]],
+    ("halfcheetah", "2x3"): [["bthigh", "bshin", "bfoot"], ["fthigh", "fshin", "ffoot"]],
+    ("ant", "4x2"): [[f"hip_{k}", f"ankle_{k}"] for k in (1, 2, 3, 4)],
+    ("ant", "2x4"): [
+        ["hip_1", "ankle_1", "hip_2", "ankle_2"],
+        ["hip_3", "ankle_3", "hip_4", "ankle_4"],
+    ],
+    ("ant", "2x4d"): [
+        ["hip_1", "ankle_1", "hip_4", "ankle_4"],
+        ["hip_2", "ankle_2", "hip_3", "ankle_3"],
+    ],
+    ("swimmer", "2x1"): [["rot2"], ["rot3"]],
+    ("hopper", "3x1"): [["thigh_joint"], ["leg_joint"], ["foot_joint"]],
+    ("walker2d", "2x3"): [
+        ["foot_joint", "leg_joint", "thigh_joint"],
+        ["foot_left_joint", "leg_left_joint", "thigh_left_joint"],
+    ],
+}
+
+
+def test_presets_are_mamujocos_partitions_and_bad_names_are_refused():
+    for (name, preset), parts in MAMUJOCO.items():
+        got = make(name, partition=preset).agent_joints
+        assert [set(a) for a in got] == [set(p) for p in parts], (name, preset, got)
+    assert make("walker2d", partition="2x3").agent_joints[0] == (
+        "thigh_joint",
+        "leg_joint",
+        "foot_joint",
+    )
+    assert make("Walker2d").name == make("walker").name == "walker2d"  # MaMuJoCo's label, too
+    assert make("Hopper", partition="3x1").n_agents == 3
+    assert make("walker2d").n_agents == 6  # default: one agent per joint (6x1)
+    for name, bad, allowed in (("hopper", "2x3", "3x1"), ("walker2d", "3x1", "6x1, 2x3")):
+        with pytest.raises(ValueError, match=f"^unknown partition '{bad}' for {name}; allowed: "):
+            make(name, partition=bad)
+        try:
+            make(name, partition=bad)
+        except ValueError as e:
+            assert str(e) == (
+                f"unknown partition '{bad}' for {name}; allowed: {allowed} "
+                "or a list of lists of joint names"
+            )
+    with pytest.raises(ValueError, match=r"a healthy angle range needs a root with one hinge"):
+        make("ant", healthy_angle_range=(-1.0, 1.0))

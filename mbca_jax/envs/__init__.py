@@ -4,6 +4,7 @@
 >>> env = make("ant", partition="4x2")        # one agent per leg
 >>> back, front = ["bthigh", "bshin", "bfoot"], ["fthigh", "fshin", "ffoot"]
 >>> env = make("halfcheetah", partition=[back, front])  # same as partition="2x3"
+>>> env = make("walker2d", partition="2x3")   # one agent per leg (MaMuJoCo's Walker2d 2x3)
 """
 
 from __future__ import annotations
@@ -31,7 +32,20 @@ __all__ = [
     "solver_defaults",
 ]
 
-# Brax's MuJoCo models and rewards (brax/envs/half_cheetah.py, ant.py, swimmer.py).
+# Brax's MuJoCo models (brax/envs/assets/*.xml) with their tasks' rewards, termination and reset
+# (brax/envs/half_cheetah.py, ant.py, swimmer.py; Hopper and Walker2d as Gymnasium's v5 tasks,
+# gymnasium/envs/mujoco/hopper_v5.py, walker2d_v5.py, whose weights Brax's hopper.py and
+# walker2d.py share; docs/GUIDE.md's table lists each).
+_PLANAR_V5 = TaskSpec(
+    ctrl_cost_weight=1e-3,
+    healthy_reward=1.0,
+    terminate_when_unhealthy=True,
+    healthy_open=True,
+    healthy_reward_on_termination=False,
+    reset_noise_scale=5e-3,
+    frame_skip=4,
+    qvel_noise="uniform",
+)
 _SPECS: dict[str, tuple[str, TaskSpec]] = {
     "halfcheetah": ("half_cheetah.xml", TaskSpec(ctrl_cost_weight=0.1)),
     "ant": (
@@ -44,22 +58,48 @@ _SPECS: dict[str, tuple[str, TaskSpec]] = {
         ),
     ),
     "swimmer": ("swimmer.xml", TaskSpec(ctrl_cost_weight=1e-4, frame_skip=4, qvel_noise="uniform")),
+    "hopper": (
+        "hopper.xml",
+        dataclasses.replace(
+            _PLANAR_V5,
+            healthy_z_range=(0.7, float("inf")),
+            healthy_angle_range=(-0.2, 0.2),
+            healthy_state_range=(-100.0, 100.0),
+        ),
+    ),
+    "walker2d": (
+        "walker2d.xml",
+        dataclasses.replace(
+            _PLANAR_V5, healthy_z_range=(0.8, 2.0), healthy_angle_range=(-1.0, 1.0)
+        ),
+    ),
 }
 ENVS = tuple(_SPECS)
-_ALIASES = {"half_cheetah": "halfcheetah", "cheetah": "halfcheetah"}
-PARTITIONS = {"halfcheetah": ("6x1", "2x3"), "ant": ("8x1", "4x2", "2x4"), "swimmer": ("2x1",)}
-DEFAULT_PARTITION = {"halfcheetah": "6x1", "ant": "8x1", "swimmer": "2x1"}
+_ALIASES = {"half_cheetah": "halfcheetah", "cheetah": "halfcheetah", "walker": "walker2d"}
+# MaMuJoCo's names (gymnasium_robotics/envs/multiagent_mujoco/obsk.py), each derived from the
+# model (partition.preset_partition); the one-agent-per-joint presets are ours.
+PARTITIONS = {
+    "halfcheetah": ("6x1", "2x3"),
+    "ant": ("8x1", "4x2", "2x4", "2x4d"),
+    "swimmer": ("2x1",),
+    "hopper": ("3x1",),
+    "walker2d": ("6x1", "2x3"),
+}
+DEFAULT_PARTITION = {n: p[0] for n, p in PARTITIONS.items()}  # one agent per actuated joint
 
 # Each robot's solver settings unless overridden: Newton with 4 line-search steps and 2
-# iterations (HalfCheetah) or 4 (Ant). Both match MuJoCo C with the models' own settings (4
-# iterations, 50 line-search steps) to float32 in one step (docs/GUIDE.md "Physics settings",
-# tests/test_envs.py::test_matches_mujoco_c); on Ant at 2 iterations no method walks in the
-# paper's 10 M steps, at 4 MAPPO does (experiments/RESULTS.md, "Paper scale on 4 solver
-# iterations").
+# iterations (HalfCheetah, Swimmer, Hopper) or 4 (Ant, Walker2d). Each matches MuJoCo C with the
+# models' own settings (4 or 8 iterations, 50 line-search steps) to float32 in one step
+# (docs/GUIDE.md "Physics settings", tests/test_envs.py::test_one_step_matches_mujoco_c); on
+# Ant at 2 iterations no method walks in the paper's 10 M steps, at 4 MAPPO does
+# (experiments/RESULTS.md, "Paper scale on 4 solver iterations"); Walker2d at 2 leaves C by
+# more than 1e-3 in qpos on a fifth of the teacher-forced steps (worst 0.05), at 4 by < 2e-6.
 SOLVER_DEFAULTS = {
     "halfcheetah": {"solver_iterations": 2, "ls_iterations": 4},
     "ant": {"solver_iterations": 4, "ls_iterations": 4},
     "swimmer": {"solver_iterations": 2, "ls_iterations": 4},
+    "hopper": {"solver_iterations": 2, "ls_iterations": 4},
+    "walker2d": {"solver_iterations": 4, "ls_iterations": 4},
 }
 
 _OPTIONS = (
@@ -75,6 +115,8 @@ _OPTIONS = (
     "healthy_reward",
     "terminate_when_unhealthy",
     "healthy_z_range",
+    "healthy_angle_range",
+    "healthy_state_range",
     "forward_reward_weight",
 )
 
@@ -126,14 +168,16 @@ def make(
     """A multi-agent robot.
 
     Args:
-      name: "halfcheetah", "ant" or "swimmer".
-      partition: a preset ("6x1", "2x3" for halfcheetah; "8x1", "4x2", "2x4" for ant), or a
-        list of lists of joint names (one list per agent). Default: one agent per joint.
+      name: "halfcheetah", "ant", "swimmer", "hopper" or "walker2d".
+      partition: a preset (`PARTITIONS`: "6x1", "2x3" for halfcheetah; "8x1", "4x2", "2x4",
+        "2x4d" for ant; "2x1" swimmer; "3x1" hopper; "6x1", "2x3" walker2d), or a list of
+        lists of joint names (one list per agent). Default: one agent per joint.
       **options: obs_depth (1), root_obs (True), contact_forces (False), episode_length
-        (1000), n_frames (the task's frame skip: 5, Swimmer 4), solver_iterations and ls_iterations (`SOLVER_DEFAULTS`:
-        HalfCheetah 2 / 4, Ant 4 / 4), reset_noise_scale (0.1), ctrl_cost_weight,
-        healthy_reward, terminate_when_unhealthy, healthy_z_range, forward_reward_weight (the
-        task's defaults).
+        (1000), n_frames (the task's frame skip: 5, Swimmer, Hopper and Walker2d 4),
+        solver_iterations and ls_iterations (`SOLVER_DEFAULTS`: Ant 4 / 4, the others 2 / 4),
+        reset_noise_scale, ctrl_cost_weight, healthy_reward, terminate_when_unhealthy,
+        healthy_z_range, healthy_angle_range, healthy_state_range, forward_reward_weight (the
+        task's defaults, `task_spec(name)`).
     """
     name = canonical_name(name)
     unknown = sorted(set(options) - set(_OPTIONS))
@@ -169,6 +213,8 @@ def make(
             "healthy_reward",
             "terminate_when_unhealthy",
             "healthy_z_range",
+            "healthy_angle_range",
+            "healthy_state_range",
             "forward_reward_weight",
         )
         if k in opts

@@ -1,5 +1,5 @@
-"""Multi-agent MJX locomotion: Brax's HalfCheetah and Ant models and rewards, one agent per
-set of actuated joints.
+"""Multi-agent MJX locomotion: Brax's HalfCheetah, Ant, Swimmer, Hopper and Walker2d models with
+Gymnasium's v5 rewards, one agent per set of actuated joints.
 
 `MultiAgentEnv.reset(key) -> EnvState` and `MultiAgentEnv.step(state, actions) -> EnvState`
 are pure, jit- and vmap-able functions of a single environment (vmap them for a batch).
@@ -70,7 +70,18 @@ class TaskSpec:
     ctrl_cost_weight: float = 0.1
     healthy_reward: float = 0.0
     terminate_when_unhealthy: bool = False
+    # The health rule: a finite state with (where the task has the range) the root's height
+    # above the floor, the angle of its one hinge (planar robots' pitch) and every other entry
+    # of the global state (qpos without the root's horizontal position and height, qvel) inside
+    # these ranges; open ranges (lo < x < hi, Gymnasium's Hopper and Walker2d) or closed ones
+    # (lo <= x <= hi, Brax's Ant).
     healthy_z_range: tuple[float, float] | None = None
+    healthy_angle_range: tuple[float, float] | None = None
+    healthy_state_range: tuple[float, float] | None = None
+    healthy_open: bool = False
+    # Whether the step that terminates still pays the healthy reward (Brax's Ant) or only
+    # healthy steps do (Gymnasium v5: healthy_reward · is_healthy).
+    healthy_reward_on_termination: bool = True
     reset_noise_scale: float = 0.1
     frame_skip: int = 5  # physics steps per control step
     qvel_noise: str = "normal"  # reset velocities: scale * N(0, 1), or "uniform" in ±scale
@@ -116,9 +127,17 @@ class MultiAgentEnv:
         self._obs_index = np.maximum(layout.obs_index, 0)
         self._obs_mask = layout.obs_index >= 0
         self._act_mask = layout.action_mask.astype(np.float32)
-        # Position of the root's height in the global state (-1: none).
-        where_z = np.flatnonzero(np.asarray(layout.state_index) == layout.z_qpos)
+        # Positions of the root's height and angle in the global state (-1: none), and of the
+        # rest (what healthy_state_range bounds), also as indices into concat(qpos, qvel).
+        state_index = np.asarray(layout.state_index)
+        where_z = np.flatnonzero(state_index == layout.z_qpos)
         self._z_state = int(where_z[0]) if where_z.size else -1
+        where_angle = np.flatnonzero(state_index == layout.angle_qpos)
+        self._angle_state = int(where_angle[0]) if where_angle.size else -1
+        self._rest_state = np.array([i for i in range(len(state_index)) if i != self._z_state])
+        self._rest_source = state_index[self._rest_state]
+        if task.healthy_angle_range is not None and self._angle_state < 0:
+            raise ValueError(f"{name}: a healthy angle range needs a root with one hinge joint")
 
     # -- shapes -----------------------------------------------------------------------------
     n_agents = property(lambda self: self.layout.n_agents)
@@ -231,12 +250,24 @@ class MultiAgentEnv:
         a_real = jnp.where(self._act_mask > 0, jnp.clip(actions, -1.0, 1.0), 0.0)
         return self.task.ctrl_cost_weight * jnp.sum(jnp.square(a_real), axis=(-2, -1))
 
-    def forward_reward(self, reward: jax.Array, actions: jax.Array) -> jax.Array:
+    def forward_reward(
+        self, reward: jax.Array, actions: jax.Array, terminated: jax.Array | None = None
+    ) -> jax.Array:
         """forward_reward_weight · x-velocity, recovered from step rewards (...,) and the
         actions (..., N, A) given to `step`: reward − healthy reward + control cost. Exact for
-        every finite step of these tasks (a terminating task pays its healthy reward also on
-        the step that ends it; a non-terminating one is taken as healthy)."""
-        return reward - self.task.healthy_reward + self.ctrl_cost(actions)
+        every finite step of these tasks (a non-terminating one is taken as healthy) given
+        `terminated` (...,) where the task pays no healthy reward on the step that terminates
+        (Gymnasium v5's Hopper, Walker2d); without it every step is taken as paid."""
+        healthy = self.task.healthy_reward
+        if terminated is not None and not self._pays_on_termination:
+            healthy = jnp.where(terminated, 0.0, healthy)
+        return reward - healthy + self.ctrl_cost(actions)
+
+    @property
+    def _pays_on_termination(self) -> bool:
+        """Whether every step pays the healthy reward, the terminating one included."""
+        t = self.task
+        return bool(t.terminate_when_unhealthy and t.healthy_reward_on_termination)
 
     @property
     def _has_height_range(self) -> bool:
@@ -245,18 +276,52 @@ class MultiAgentEnv:
 
     @property
     def terminates(self) -> bool:
-        """Whether an unhealthy state ends the episode (Ant: torso height out of range)."""
-        return bool(self.task.terminate_when_unhealthy and self._has_height_range)
+        """Whether an unhealthy state ends the episode (Ant: torso height out of range;
+        Hopper, Walker2d: also the torso's angle, Hopper's other state entries)."""
+        t = self.task
+        ranged = self._has_height_range or t.healthy_angle_range is not None
+        ranged = ranged or t.healthy_state_range is not None
+        return bool(t.terminate_when_unhealthy and ranged)
+
+    def _in_range(self, x: jax.Array, bounds: tuple[float, float]) -> jax.Array:
+        lo, hi = bounds
+        if self.task.healthy_open:
+            return (x > lo) & (x < hi)
+        return (x >= lo) & (x <= hi)
+
+    def _ranges_hold(self, z: jax.Array, angle: jax.Array, rest: jax.Array) -> jax.Array | None:
+        """The task's health ranges on the root's height qpos z (...,), its angle (...,) and
+        the rest of the global state (..., R) -> (...,) bool; None for a task without any."""
+        t = self.task
+        tests = []
+        if self._has_height_range:
+            tests.append(self._height_ok(z))
+        if t.healthy_angle_range is not None:
+            tests.append(self._in_range(angle, t.healthy_angle_range))
+        if t.healthy_state_range is not None:
+            tests.append(jnp.all(self._in_range(rest, t.healthy_state_range), axis=-1))
+        if not tests:
+            return None
+        ok = tests[0]
+        for more in tests[1:]:
+            ok = ok & more
+        return ok
 
     def healthy_state(self, global_state: jax.Array) -> jax.Array:
         """The task's health rule on global states (..., S) -> (...,) bool: finite and, where
-        the task has a healthy height range, the root's height inside it. On a true step that
-        stayed finite, `healthy_state(next_global_obs)` is `~terminated` (what `step` decides
-        from qpos); on a model's predicted state it is the termination the model predicts."""
+        the task has them, the root's height, its angle and the other entries inside their
+        healthy ranges (`TaskSpec`). On a true step that stayed finite,
+        `healthy_state(next_global_obs)` is `~terminated` (what `step` decides from qpos and
+        qvel); on a model's predicted state it is the termination the model predicts."""
         chex.assert_axis_dimension(global_state, -1, self.state_dim)
         healthy = jnp.all(jnp.isfinite(global_state), axis=-1)
-        if self._has_height_range:
-            healthy = healthy & self._height_ok(global_state[..., self._z_state])
+        ranges = self._ranges_hold(
+            global_state[..., self._z_state],
+            global_state[..., self._angle_state],
+            global_state[..., self._rest_state],
+        )
+        if ranges is not None:
+            healthy = healthy & ranges
         return healthy
 
     def height_outside(self, global_state: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -268,13 +333,19 @@ class MultiAgentEnv:
             none = jnp.zeros(global_state.shape[:-1], bool)
             return none, none
         lo, hi = self.task.healthy_z_range
-        z = global_state[..., self._z_state]
+        z = self._height(global_state[..., self._z_state])
+        if self.task.healthy_open:
+            return z <= lo, z >= hi
         return z < lo, z > hi
 
+    def _height(self, z: jax.Array) -> jax.Array:
+        """The root's height above the floor from its height qpos z (...,)."""
+        offset = self.layout.z_offset
+        return z if offset == 0.0 else z + jnp.float32(offset)
+
     def _height_ok(self, z: jax.Array) -> jax.Array:
-        """The root's height z (...,) inside the task's healthy range (both ends included)."""
-        lo, hi = self.task.healthy_z_range
-        return (z >= lo) & (z <= hi)
+        """The root's height qpos z (...,) inside the task's healthy range."""
+        return self._in_range(self._height(z), self.task.healthy_z_range)
 
     def step(self, state: EnvState, actions: jax.Array) -> EnvState:
         """One control step (`n_frames` physics steps) with actions (N, A); auto-resets."""
@@ -293,10 +364,15 @@ class MultiAgentEnv:
         ctrl_cost = self.ctrl_cost(actions)
         finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
         healthy = finite
-        if t.healthy_z_range is not None and lay.z_qpos >= 0:
-            healthy = healthy & self._height_ok(data.qpos[lay.z_qpos])
+        ranges = self._ranges_hold(
+            data.qpos[lay.z_qpos],
+            data.qpos[lay.angle_qpos],
+            jnp.concatenate([data.qpos, data.qvel])[self._rest_source],
+        )
+        if ranges is not None:
+            healthy = healthy & ranges
         healthy_reward = (
-            t.healthy_reward if t.terminate_when_unhealthy else t.healthy_reward * healthy
+            t.healthy_reward if self._pays_on_termination else t.healthy_reward * healthy
         )
         reward = t.forward_reward_weight * x_velocity + healthy_reward - ctrl_cost
         reward = jnp.where(finite, reward, 0.0)

@@ -51,6 +51,8 @@ class Layout:
     neighbours: tuple[tuple[str, ...], ...]  # joints (not own) each agent observes the qpos of
     x_qpos: int  # qpos address of the root's forward (x) position
     z_qpos: int  # qpos address of the root's height, -1 when the root has none
+    z_offset: float  # the root's height above the floor is qpos[z_qpos] + z_offset
+    angle_qpos: int  # qpos address of the root's one hinge (planar robots' pitch), -1: none
     source_size: int  # len(concat(qpos, qvel, cfrc_ext.ravel()))
 
     @property
@@ -119,6 +121,8 @@ def preset_partition(m: mujoco.MjModel, preset: str, env_name: str = "") -> list
     - ``Lxk`` with L = number of limbs: one agent per limb (subtree of a root child).
     - ``2xk`` when the robot has more than two limbs: the limbs grouped by the side of the
       body they lie on (sign of their lateral offset from the root, y), e.g. Ant's 2x4.
+    - ``2xkd`` likewise by the sign of their forward offset (x): MaMuJoCo's name for Ant's
+      "diagonal" pairs (legs 1 and 4 against 2 and 3).
     """
     actuated = sorted(_actuated_joints(m))
     root = _root_body(m)
@@ -134,16 +138,17 @@ def preset_partition(m: mujoco.MjModel, preset: str, env_name: str = "") -> list
     if len(limbs) > 2 and len(limbs) % 2 == 0:
         d = mujoco.MjData(m)
         mujoco.mj_forward(m, d)
-        sides: dict[bool, list[int]] = collections.defaultdict(list)
-        for b in sorted(limbs):
-            first = min(limbs[b])
-            offset = d.xpos[m.jnt_bodyid[first]] - d.xpos[root]
-            sides[bool(offset[1] > 0)].extend(limbs[b])
-        if len(sides) == 2 and len(sides[True]) == len(sides[False]):
-            candidates[f"2x{len(sides[True])}"] = [
-                sorted(sides[True]),
-                sorted(sides[False]),
-            ]
+        for axis, suffix in ((1, ""), (0, "d")):
+            sides: dict[bool, list[int]] = collections.defaultdict(list)
+            for b in sorted(limbs):
+                first = min(limbs[b])
+                offset = d.xpos[m.jnt_bodyid[first]] - d.xpos[root]
+                sides[bool(offset[axis] > 0)].extend(limbs[b])
+            if len(sides) == 2 and len(sides[True]) == len(sides[False]):
+                candidates[f"2x{len(sides[True])}{suffix}"] = [
+                    sorted(sides[True]),
+                    sorted(sides[False]),
+                ]
     if preset not in candidates:
         where = f" for {env_name}" if env_name else ""
         raise ValueError(
@@ -213,8 +218,19 @@ class _Root(NamedTuple):
     horizontal: set[int]  # qpos addresses of the root's horizontal position
     x_qpos: int
     z_qpos: int
+    z_offset: float
+    angle_qpos: int
     state_index: np.ndarray  # (S,) the global state's source indices
     root_state_index: np.ndarray  # the root's state (height, orientation, velocities)
+
+
+def _height_offset(m: mujoco.MjModel, root: int, z_qpos: int) -> float:
+    """The root body's height above the world origin minus qpos[z_qpos], at qpos0: 0 for a
+    free joint (its qpos is the position), the body's own offset for a slide joint without a
+    `ref` (Brax's planar robots: their torso starts at z = 1.25 with qpos 0)."""
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    return float(d.xpos[root][2] - m.qpos0[z_qpos])
 
 
 def _root(m: mujoco.MjModel) -> _Root:
@@ -240,6 +256,9 @@ def _root(m: mujoco.MjModel) -> _Root:
                 z_qpos = adr
     if x_qpos < 0:
         raise ValueError("the root has no joint along x: cannot measure forward velocity")
+    hinges = [j for j in root_joints if int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_HINGE)]
+    angle_qpos = int(m.jnt_qposadr[hinges[0]]) if len(hinges) == 1 else -1
+    z_offset = _height_offset(m, root, z_qpos) if z_qpos >= 0 else 0.0
     state_index = np.array(
         [q for q in range(nq) if q not in horizontal] + [nq + v for v in range(nv)]
     )
@@ -254,6 +273,8 @@ def _root(m: mujoco.MjModel) -> _Root:
         horizontal,
         x_qpos,
         z_qpos,
+        z_offset,
+        angle_qpos,
         state_index,
         np.array(root_q + root_v, dtype=np.int64),
     )
@@ -354,5 +375,7 @@ def derive_layout(
         neighbours=tuple(neighbours),
         x_qpos=root.x_qpos,
         z_qpos=root.z_qpos,
+        z_offset=root.z_offset,
+        angle_qpos=root.angle_qpos,
         source_size=m.nq + m.nv + 6 * m.nbody,
     )
