@@ -68,3 +68,31 @@ def test_mappo_learns_to_swim():
     assert np.all(rise > SWIM_MIN_RISE), (
         f"swimmer MAPPO, per chunk and seed:\n{np.round(per_chunk, 3)}"
     )
+
+
+# MAPPO on Hopper and Walker2d at LEARN's shapes (episodes of 100 steps), measured on a 2-core
+# AMD EPYC, 3 base keys x 2 seeds (each run ~5-10 s once compiled, ~25 s with the compile):
+# the mean reward per step of the last two chunks rose over the first chunk's by
+#   hopper   1.170 .. 1.299 (first chunk ~1.0), the mean episode return 168.6 .. 202.2 (from ~30)
+#   walker2d 1.068 .. 1.268 (first chunk ~0.3), the mean episode return 130.8 .. 150.1 (from ~7)
+# and with no learning (actor_lr=1e-9) by -0.036 .. 0.047 / -1.9 .. 2.0 (hopper) and
+# -0.023 .. 0.006 / -0.4 .. 0.5 (walker2d).
+# Every seed: about half the smallest rise measured, over 10 x the largest no-learning one.
+PLANAR_MIN_RISE = {"hopper": (0.6, 80.0), "walker2d": (0.5, 65.0)}  # per step, per episode
+
+
+@pytest.mark.parametrize("env", PLANAR_MIN_RISE)
+def test_mappo_learns_to_hop_and_walk(env):
+    cfg = dataclasses.replace(LEARN, env=env, credit="shared")
+    _, _, m = train_chunks(cfg, full_opt=True)
+    per_chunk = m["mean_reward"].mean(axis=2)  # (chunks, seeds)
+    returns = m["episode_return_sum"].sum(axis=2) / m["episodes"].sum(axis=2)
+    rise = per_chunk[-2:].mean(axis=0) - per_chunk[0]
+    return_rise = returns[-2:].mean(axis=0) - returns[0]
+    msg = (
+        f"{env} MAPPO, per chunk and seed: reward per step\n{np.round(per_chunk, 3)}\n"
+        f"episode return\n{np.round(returns, 1)}"
+    )
+    min_step, min_return = PLANAR_MIN_RISE[env]
+    assert np.all(rise > min_step), msg
+    assert np.all(return_rise > min_return), msg
