@@ -360,7 +360,9 @@ def _metrics(setup, ts, batch, adv, credit_abs, model_info, actor_info, critic_i
         "mean_reward": jnp.mean(batch.reward),
         # Ant's healthy reward alone earns ~1 per step standing still: forward motion on its
         # own says whether the robot walks.
-        "mean_forward_reward": jnp.mean(env.forward_reward(batch.reward, batch.action)),
+        "mean_forward_reward": jnp.mean(
+            env.forward_reward(batch.reward, batch.action, batch.terminated)
+        ),
         # Episodes ended per env step by the torso below / above the healthy range (Ant: a
         # fall, or leaving the range upwards); 0 for a task without one.
         "terminated_below": jnp.mean(batch.terminated & below),
