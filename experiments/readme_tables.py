@@ -105,6 +105,42 @@ def controls_tables() -> str:
     return "\n".join(controls_table.table(rs, env) for env in ROBOTS)
 
 
+# The README's throughput table: one benchmarks/compare.py call (its rows per env and env count)
+THROUGHPUT = os.path.join(ROOT, "benchmarks", "results", "trainer_throughput_fit_kernels_gpu.json")
+THROUGHPUT_COLUMNS = [("halfcheetah", 4096), ("ant", 4096), ("halfcheetah", 16384), ("ant", 16384)]
+THROUGHPUT_ROWS = [  # (row label, compare.py's method, ratios shown)
+    ("raw MJX stepping (the ceiling)", "raw", ()),
+    ("Brax PPO, same physics", "brax-ppo", ("raw",)),
+    ("MAPPO", "shared+pallas", ("raw", "brax")),
+    ("MB-Shapley M = 1", "model-1+pallas", ("raw", "brax")),
+]
+
+
+def throughput_table() -> str:
+    """The README's throughput table: env-steps/s of raw stepping, Brax PPO and the trainer at
+    figure 1's settings, with the ratios to raw stepping and Brax PPO of the same call."""
+    with open(THROUGHPUT) as f:
+        recs = {(r["env"], r["n_envs"], r["method"]): r for r in json.load(f)}
+    (card,) = {r["card"] for r in recs.values()}
+    names = {"halfcheetah": "HalfCheetah", "ant": "Ant"}
+    head = [f"{names[e]} 6x1, {n} envs" if e == "halfcheetah" else f"{names[e]} 8x1, {n} envs"
+            for e, n in THROUGHPUT_COLUMNS]  # fmt: skip
+    short = card.split()[1] if card.startswith("NVIDIA") else card
+    lines = [f"| {short}, env-steps/s (× raw, × Brax PPO) | " + " | ".join(head) + " |",
+             "|---" * (len(head) + 1) + "|"]  # fmt: skip
+    for label, method, ratios in THROUGHPUT_ROWS:
+        cells = []
+        for env, n in THROUGHPUT_COLUMNS:
+            r = recs[(env, n, method)]
+            sps = r["steps_per_sec"]
+            parts = {"raw": sps / r["raw_steps_per_sec"], "brax": sps / r["brax_ppo_steps_per_sec"]}
+            shown = ", ".join(f"{parts[k]:.2f} ×" for k in ratios)
+            cell = f"{sps:,.0f}" + (f" ({shown})" if shown else "")
+            cells.append(f"**{cell}**" if method.startswith("model") else cell)
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def flags_table() -> str:
     """docs/GUIDE.md's flag table: the trainer's --help as a table."""
     from mbca_jax.cli import flag_table
@@ -114,6 +150,7 @@ def flags_table() -> str:
 
 TABLES = {  # marker name -> (file, writer)
     "results-table": ("README.md", results_table),
+    "throughput-table": ("README.md", throughput_table),
     "flags-table": (os.path.join("docs", "GUIDE.md"), flags_table),
     "controls-table": (os.path.join("experiments", "RESULTS.md"), controls_tables),
 }

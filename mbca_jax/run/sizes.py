@@ -3,7 +3,8 @@ sizes that run slowly.
 
 Two checks, both one-line `ConfigError`s like every other bad value:
 
-* `check_int32` (with the config's own checks, `config.check_int32`): JAX indexes arrays with int32, so a seed batch (seeds x envs x steps), an
+* `check_int32` (`config.check_int32`, with the config's own checks): JAX indexes arrays with
+  int32, so a seed batch (seeds x envs x steps), an
   array of one iteration's data or one credit pass's hidden layer of more than 2^31 - 1
   elements cannot be built;
 * `check_memory`: a lower bound of what one chunk must hold at once (every env's physics
