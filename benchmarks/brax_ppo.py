@@ -45,8 +45,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-import records as results
 
+from mbca_jax.run import records as results
 from mbca_jax.run import xla_flags
 
 # Brax's published PPO settings (notebooks/training.ipynb, `train_fn` table).

@@ -60,12 +60,12 @@ sys.path.insert(0, os.path.dirname(HERE))
 import brax_ppo  # noqa: E402
 import env_throughput  # noqa: E402
 import trainer_throughput as tt  # noqa: E402
-from records import load, save  # noqa: E402
 
 from mbca_jax.config import TrainConfig  # noqa: E402
 from mbca_jax.envs import DEFAULT_PARTITION, solver_defaults  # noqa: E402
 from mbca_jax.run import xla_flags  # noqa: E402
 from mbca_jax.run.hardware import card_name  # noqa: E402
+from mbca_jax.run.records import load, save  # noqa: E402
 
 SETTINGS = ("seeds", "model_minibatch_size", "ppo_minibatches")  # a trainer record's (raw: None)
 KEY = ("card", "run", "env", "partition", "n_envs", "method", *SETTINGS)

@@ -20,10 +20,12 @@ import time
 
 import jax
 import mujoco
-import records
 
 from mbca_jax.envs import DEFAULT_PARTITION, make
-from mbca_jax.run import xla_flags  # noqa: E402
+from mbca_jax.run import (
+    records,
+    xla_flags,  # noqa: E402
+)
 
 
 def make_rollout(env, steps: int):

@@ -35,7 +35,6 @@ import optax
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import profiler as kp  # noqa: E402  (the trace reading)
-from records import load, save, stamp  # noqa: E402
 from semivalue_kernels import timeit  # noqa: E402
 
 from mbca_jax import algorithm, envs  # noqa: E402
@@ -47,6 +46,7 @@ from mbca_jax.learn import networks as nets  # noqa: E402
 from mbca_jax.learn import ppo  # noqa: E402
 from mbca_jax.run import xla_flags  # noqa: E402
 from mbca_jax.run.hardware import card_name  # noqa: E402
+from mbca_jax.run.records import load, save, stamp  # noqa: E402
 
 DEFAULT_OUT = os.path.join(os.path.dirname(__file__), "results", "fit_steps_gpu.json")
 FITS = ("actor", "critic")
@@ -103,7 +103,9 @@ def critic_problem(cfg: TrainConfig, env, rows: int, warps: int, key: jax.Array)
 def measure(
     env_name: str, n_envs: int, fit: str, rows: int, warps: int, repeats: int, profile: bool
 ) -> dict:
-    cfg = TrainConfig(env=env_name, partition=DEFAULT_PARTITION[env_name], num_envs=n_envs, seeds=1)
+    cfg = TrainConfig(
+        env=env_name, partition=DEFAULT_PARTITION[env_name], num_envs=n_envs, num_seeds=1
+    )
     env = envs.make(cfg.env, partition=cfg.partition)
     make = actor_problem if fit == "actor" else critic_problem
     xla, pallas, (data, params, opt) = make(cfg, env, rows, warps, jax.random.PRNGKey(0))

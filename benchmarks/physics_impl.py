@@ -33,10 +33,11 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import records  # noqa: E402
-
 from mbca_jax import envs  # noqa: E402
-from mbca_jax.run import xla_flags  # noqa: E402
+from mbca_jax.run import (
+    records,  # noqa: E402
+    xla_flags,  # noqa: E402
+)
 from mbca_jax.run.hardware import card_name  # noqa: E402
 
 

@@ -55,13 +55,15 @@ from typing import Any
 import env_throughput
 import jax
 import jax.numpy as jnp
-import records
 
 from mbca_jax.config import TrainConfig
 from mbca_jax.learn import networks as nets
 from mbca_jax.learn import ppo, rollout  # noqa: E402
 from mbca_jax.learn.train_state import TrainState
-from mbca_jax.run import xla_flags  # noqa: E402
+from mbca_jax.run import (
+    records,
+    xla_flags,  # noqa: E402
+)
 from mbca_jax.run.hardware import card_name
 from mbca_jax.train import Trainer, make_trainer
 
@@ -89,11 +91,11 @@ def config(args: argparse.Namespace) -> TrainConfig:
         rollout_length=args.rollout_length,
         credit=args.credit,
         semivalue=args.semivalue,
-        samples=args.samples,
+        num_samples=args.samples,
         model_minibatch_size=min(args.model_minibatch_size, args.n_envs * args.rollout_length),
         num_minibatches=args.num_minibatches,
         fit_kernels=args.fit_kernels,
-        seeds=1,
+        num_seeds=1,
         total_steps=1,
     )
 

@@ -20,10 +20,10 @@ import time
 import jax
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import records as results  # noqa: E402
 from trainer_throughput import measure  # noqa: E402
 
 from mbca_jax.config import TrainConfig  # noqa: E402
+from mbca_jax.run import records as results  # noqa: E402
 from mbca_jax.run import xla_flags  # noqa: E402
 from mbca_jax.run.hardware import card_name  # noqa: E402
 
@@ -51,8 +51,8 @@ def main() -> None:
     base = TrainConfig(
         env=args.env,
         credit=args.credit,
-        samples=args.samples,
-        seeds=args.seeds,
+        num_samples=args.samples,
+        num_seeds=args.seeds,
         rollout_length=args.rollout_length,
         iterations_per_chunk=args.iterations,
         model_minibatch_size=args.model_minibatch_size,

@@ -28,11 +28,10 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from records import load, save  # noqa: E402
-
 from mbca_jax.credit import semivalues as sv  # noqa: E402
 from mbca_jax.run import xla_flags  # noqa: E402
 from mbca_jax.run.hardware import card_name, cpu_model  # noqa: E402
+from mbca_jax.run.records import load, save  # noqa: E402
 
 STATE_DIM = {6: 17, 8: 27}
 GAMMA = 0.99

@@ -36,16 +36,15 @@ import jax
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import records as results  # noqa: E402
-
 from mbca_jax.config import TrainConfig  # noqa: E402
 from mbca_jax.learn import rollout  # noqa: E402
 from mbca_jax.run import config_file, xla_flags  # noqa: E402
+from mbca_jax.run import records as results  # noqa: E402
 from mbca_jax.run.hardware import card_name  # noqa: E402
 
 TARGETS = ("brax-final", "mappo-90")
 # The CI smoke: tiny sizes on a CPU (the numbers mean nothing; the path is what runs).
-SMOKE = dict(seeds=1, num_envs=4, rollout_length=8, total_steps=64, iterations_per_chunk=1,
+SMOKE = dict(num_seeds=1, num_envs=4, rollout_length=8, total_steps=64, iterations_per_chunk=1,
              episode_length=16, model_minibatch_size=16, num_minibatches=2, ppo_epochs=1,
              critic_epochs=1, actor_hidden=(8,), critic_hidden=(8,), dynamics_hidden=(16,),
              reward_hidden=(16,))  # fmt: skip
@@ -81,7 +80,7 @@ def time_trainer(cfg: TrainConfig, eval_envs: int, eval_every: int, eval_steps: 
         return rollout.episode_returns(cfg, env, actor, stats, key, num_envs=eval_envs, steps=steps)
 
     evaluate = jax.jit(jax.vmap(one_seed))
-    keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 12345), cfg.seeds)
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 12345), cfg.num_seeds)
     curve: list[list[float]] = []
     t0 = time.perf_counter()
 
@@ -202,7 +201,7 @@ def main() -> None:
             else:
                 cfg = trainer_config(env, method, count, args.cpu_smoke)
                 if args.seeds:
-                    cfg = dataclasses.replace(cfg, seeds=args.seeds).validate()
+                    cfg = dataclasses.replace(cfg, num_seeds=args.seeds).validate()
                 timed[method] = time_trainer(cfg, args.eval_envs, args.eval_every, args.eval_steps)
             curve = timed[method]["curve"]
             print(f"{env} {method}: {len(curve)} evaluations, last {curve[-1] if curve else None}")

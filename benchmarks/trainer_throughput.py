@@ -62,7 +62,7 @@ def base_config(
     return TrainConfig(
         env=env,
         partition=partition,
-        seeds=seeds,
+        num_seeds=seeds,
         num_envs=n_envs,
         rollout_length=rollout_length,
         iterations_per_chunk=iterations,
@@ -109,7 +109,7 @@ def method_config(base: TrainConfig, method: str) -> TrainConfig:
     base = dataclasses.replace(base, fit_kernels="pallas" if method.endswith(PALLAS) else "xla")
     if credit == "shared":
         return dataclasses.replace(base, credit="shared")
-    return dataclasses.replace(base, credit=credit, samples=samples)
+    return dataclasses.replace(base, credit=credit, num_samples=samples)
 
 
 def program_mem_gb(compiled: Any) -> float | None:
@@ -167,7 +167,7 @@ def measure(
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t)
     dt = min(times)
-    steps = cfg.seeds * cfg.steps_per_iteration * cfg.iterations_per_chunk
+    steps = cfg.num_seeds * cfg.steps_per_iteration * cfg.iterations_per_chunk
     return {
         "steps_per_sec": steps / dt,
         "compile_s": compile_s,
@@ -198,7 +198,7 @@ def record(cfg: TrainConfig, method: str, r: dict[str, Any]) -> dict[str, Any]:
     part = part if isinstance(part, str) else json.dumps(part)
     return {
         **key_fields(cfg.env, part, cfg.num_envs, method),
-        "seeds": cfg.seeds,
+        "seeds": cfg.num_seeds,
         "rollout_length": cfg.rollout_length,
         "iterations_per_chunk": cfg.iterations_per_chunk,
         "model_minibatch_size": cfg.model_minibatch_size,
@@ -224,7 +224,8 @@ def fmt(rec: dict[str, Any]) -> str:
 def main() -> None:
     xla_flags.for_this_process()  # before the first JAX computation
     import env_throughput
-    import records as results
+
+    from mbca_jax.run import records as results
 
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter

@@ -25,6 +25,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from plot_figures import BASE_SEED, run_card, summarise  # noqa: E402
 from study_table import DEFAULTS, mann_whitney_greater, settings  # noqa: E402
 
+from mbca_jax.config import renamed  # noqa: E402
+
 
 def _runs(paths: list[str]) -> list[tuple[dict, dict]]:
     """(file, run) of every run, each run's log points cut at the env steps that every run of
@@ -35,7 +37,7 @@ def _runs(paths: list[str]) -> list[tuple[dict, dict]]:
             result = json.load(f)
         pairs += [(result, run) for run in result.get("runs", []) if run.get("metrics")]
     keys = [
-        (res["env"], settings({**DEFAULTS, "env": res["env"], **run["config"]}))
+        (res["env"], settings({**DEFAULTS, "env": res["env"], **renamed(run["config"])}))
         for res, run in pairs
     ]
     reached: dict[tuple, int] = {}
@@ -53,7 +55,7 @@ def arms(paths: list[str]) -> list[dict]:
     seed-weighted means of the other columns), at the env steps all arms reached."""
     out: dict[tuple, dict] = {}
     for result, run in _runs(paths):
-        cfg = {**DEFAULTS, "env": result["env"], **run["config"]}
+        cfg = {**DEFAULTS, "env": result["env"], **renamed(run["config"])}
         s = summarise(run, result["figure"], result["env"], run_card(run, result))
         key = (result["env"], settings(cfg), BASE_SEED.sub("", run["label"]))
         arm = out.setdefault(

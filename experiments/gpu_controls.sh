@@ -3,7 +3,7 @@
 # its own on the one GPU at the same time (their learning does not depend on the others; the
 # card's idle time between small kernels is shared out). Arms (ARMS, space-separated):
 #   mappo      MAPPO
-#   share      MB-Shapley's semivalue shared out on MAPPO's advantage (--credit-on-gae B; SHARE
+#   share      MB-Shapley's semivalue shared out on MAPPO's advantage (--credit-share-beta B; SHARE
 #              gives its fields, default the reward part, --credit-bootstrap none)
 #   share-full, share-reward  the share-out of the full value v(C), of its reward part
 #   ctrl-cost  the same share-out of each agent's own control cost (--credit-control ctrl-cost)
@@ -19,7 +19,7 @@ ARMS=${ARMS:-mappo share ctrl-cost noise}
 SEEDS=${SEEDS:-8}
 BASE_SEED=${BASE_SEED:-1000}
 BETA=${BETA:-1.0}
-SHARE=${SHARE-credit_on_gae=$BETA credit_bootstrap=none}  # the share-out of the controls (Ant: the reward part)
+SHARE=${SHARE-credit_share_beta=$BETA credit_bootstrap=none}  # the share-out of the controls (Ant: the reward part)
 SET=${SET-solver_iterations=4 ls_iterations=4}  # SET= for the robot's own solver
 NUM_ENVS=${NUM_ENVS:-1024}
 TOTAL_STEPS=${TOTAL_STEPS:-10485760}
@@ -35,8 +35,8 @@ arm_fields() {
     case $1 in
         mappo) echo "MAPPO|" ;;
         share) echo "MB-Shapley|$SHARE" ;;
-        share-full) echo "MB-Shapley|credit_on_gae=$BETA" ;;
-        share-reward) echo "MB-Shapley|credit_on_gae=$BETA credit_bootstrap=none" ;;
+        share-full) echo "MB-Shapley|credit_share_beta=$BETA" ;;
+        share-reward) echo "MB-Shapley|credit_share_beta=$BETA credit_bootstrap=none" ;;
         ctrl-cost) echo "MB-Shapley|$SHARE credit_control=ctrl-cost" ;;
         noise) echo "MB-Shapley|$SHARE credit_control=noise" ;;
         *) echo "unknown arm $1" >&2; exit 2 ;;

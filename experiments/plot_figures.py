@@ -33,6 +33,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from mbca_jax.config import renamed  # noqa: E402
+
 
 def seed_curves(metrics: list[dict], key: str = "episode_return_per_seed"):
     """env_steps (P,), values (P, S) with NaN where a seed finished no episode."""
@@ -77,7 +79,7 @@ def summarise(run: dict, figure: str, env: str, card: str, file: str | None = No
     steps = [m["env_steps"] for m in run["metrics"]]
     tail = tail_points(len(steps))
     final, auc = seed_scores(run["metrics"])
-    cfg = run["config"]
+    cfg = renamed(run["config"])  # a record saved before the renames reads as today's
     abs_a = [m["mean_abs_action"] for m in run["metrics"]]
     return {
         "figure": figure,
@@ -86,8 +88,8 @@ def summarise(run: dict, figure: str, env: str, card: str, file: str | None = No
         "method": run["label"],
         "credit": cfg["credit"],
         "semivalue": None if cfg["credit"] == "shared" else cfg["semivalue"],
-        "samples": None if cfg["credit"] == "shared" else cfg["samples"],
-        "seeds": cfg["seeds"],
+        "samples": None if cfg["credit"] == "shared" else cfg["num_samples"],
+        "seeds": cfg["num_seeds"],
         "env_steps": int(steps[-1]),
         "final_return_mean": float(np.nanmean(final)),
         "final_return_std": float(np.nanstd(final)),
@@ -136,11 +138,13 @@ def steps_per_episode(metrics: list[dict], tail: int, cfg: dict) -> float | None
     """Env steps per ended episode over the last `tail` log points: each point's env steps of
     all seeds (its chunk) over the whole episodes ended in it; in steady state, the mean episode
     length. None where no episode ended or the config lacks the batch."""
-    need = ("num_envs", "rollout_length", "iterations_per_chunk", "seeds")
+    need = ("num_envs", "rollout_length", "iterations_per_chunk", "num_seeds")
     last = metrics[-tail:]
     if any(k not in cfg for k in need) or not all(m.get("episodes") for m in last):
         return None
-    per_point = cfg["num_envs"] * cfg["rollout_length"] * cfg["iterations_per_chunk"] * cfg["seeds"]
+    per_point = (
+        cfg["num_envs"] * cfg["rollout_length"] * cfg["iterations_per_chunk"] * cfg["num_seeds"]
+    )
     return float(per_point * len(last) / sum(m["episodes"] for m in last))
 
 

@@ -38,7 +38,7 @@ import jax
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from scales import SCALES, scale_sizes  # noqa: E402
 
-from mbca_jax.config import ConfigError, TrainConfig  # noqa: E402
+from mbca_jax.config import ConfigError, TrainConfig, renamed  # noqa: E402
 from mbca_jax.envs.build import from_config
 from mbca_jax.run import xla_flags  # noqa: E402
 from mbca_jax.run.hardware import card_name  # noqa: E402
@@ -60,6 +60,7 @@ def parse_sets(pairs: list[str]) -> dict:
     out = {}
     for kv in pairs:
         k, sep, v = kv.partition("=")
+        k = next(iter(renamed({k: None}, "--set")))  # an old field name, with a warning
         if not sep or k not in fields:
             raise SystemExit(f"--set {kv!r}: expected field=value with a TrainConfig field")
         try:
@@ -102,7 +103,7 @@ def figure_methods(figure: str, n_agents: int) -> dict[str, dict]:
         return {**out, "MB-Shapley": METHODS["MB-Shapley"], "MB-Banzhaf": METHODS["MB-Banzhaf"]}
     if figure == "samples":
         return {
-            f"{name} M={'exact' if m == 0 else m}": {**METHODS[name], "samples": m}
+            f"{name} M={'exact' if m == 0 else m}": {**METHODS[name], "num_samples": m}
             for name in ("MB-Shapley", "MB-Banzhaf")
             for m in (1, 3, 5, 0)
         }

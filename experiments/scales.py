@@ -5,7 +5,7 @@ from __future__ import annotations
 
 SCALES = {
     "gpu": dict(
-        seeds=5,
+        num_seeds=5,
         total_steps=10_000_000,
         num_envs=4096,
         rollout_length=16,
@@ -13,7 +13,7 @@ SCALES = {
         model_minibatch_size=2048,
     ),
     "proxy": dict(
-        seeds=2,
+        num_seeds=2,
         total_steps=500_000,
         num_envs=256,
         rollout_length=16,
@@ -21,7 +21,7 @@ SCALES = {
         model_minibatch_size=512,
     ),
     "cpu": dict(
-        seeds=3,
+        num_seeds=3,
         total_steps=200_000,
         num_envs=16,
         rollout_length=64,

@@ -39,7 +39,7 @@ from plot_figures import BASE_SEED, run_card, seed_scores  # noqa: E402
 from scales import SCALES as RUN_SCALES  # noqa: E402
 from scales import scale_sizes  # noqa: E402
 
-from mbca_jax.config import FIELD_GROUPS, TrainConfig  # noqa: E402
+from mbca_jax.config import FIELD_GROUPS, TrainConfig, renamed  # noqa: E402
 from mbca_jax.envs import solver_defaults  # noqa: E402
 
 # What makes a credit method; a MAPPO run differs from the row's method only in these: the
@@ -52,7 +52,7 @@ CREDIT_FIELDS = frozenset(FIELD_GROUPS["credit"]) | {"adv_norm_scope"}
 IGNORED_FIELDS = frozenset(
     {
         "seed",
-        "seeds",
+        "num_seeds",
         "out",
         "checkpoint_every",
         "keep_checkpoints",
@@ -159,7 +159,7 @@ def load_rows(paths: list[str], scale: str) -> list[dict]:
                 continue  # not a trainer run (credit_fidelity.py's records)
             if not run.get("metrics"):
                 continue
-            cfg = {**DEFAULTS, "env": result["env"], **run["config"]}
+            cfg = {**DEFAULTS, "env": result["env"], **renamed(run["config"])}
             other_batch = cfg["num_envs"] != batch["num_envs"] and not any_batch
             if other_batch or run["metrics"][-1]["env_steps"] < min_steps:
                 continue

@@ -4,4 +4,4 @@ Importing the package changes no environment variable or XLA flag; its command l
 flags they run with (`mbca_jax.run.xla_flags.for_this_process`).
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

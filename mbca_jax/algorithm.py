@@ -432,7 +432,7 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
     cfg = kernels.resolve(cfg, jax.default_backend(), jax.device_count())  # --fit-kernels auto
     setup = make_setup(cfg, env)
     bind = lambda f: functools.partial(f, setup)
-    init_seeds = lambda key: jax.vmap(bind(init))(jax.random.split(key, cfg.seeds))
+    init_seeds = lambda key: jax.vmap(bind(init))(jax.random.split(key, cfg.num_seeds))
     chunk_fn = jax.vmap(bind(chunk))
     return Trainer(
         config=cfg,

@@ -10,10 +10,11 @@ import argparse
 import dataclasses
 import json
 import re
+import sys
 from collections.abc import Sequence
 from typing import Any
 
-from mbca_jax.config import TrainConfig
+from mbca_jax.config import RENAMED, TrainConfig
 from mbca_jax.errors import ConfigError, OneLineParser
 
 __all__ = ["build_parser", "parse_args", "flag_table"]
@@ -41,34 +42,47 @@ def _hidden_arg(s: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
 
 
+def _field_argument(f: dataclasses.Field, default: Any) -> dict[str, Any]:
+    """argparse's keywords for TrainConfig field `f`: its type and its help with the default
+    written in (argparse's own would all read None: the flags default to None, "not given")."""
+    kw: dict[str, Any] = {"help": f.metadata["help"], "dest": f.name, "default": None}
+    if isinstance(default, bool):
+        kw["action"] = argparse.BooleanOptionalAction
+    elif f.name == "partition":
+        kw["type"] = _partition_arg
+    elif isinstance(default, tuple):
+        kw["type"] = _hidden_arg
+    elif isinstance(default, int | float):
+        kw["type"] = type(default)
+    if isinstance(default, tuple):
+        kw["help"] += f" (default: {','.join(map(str, default))})"
+    elif default is not None and f.name != "partition":  # (--out says its default in words)
+        kw["help"] += f" (default: {default})"
+    return kw
+
+
 def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentParser:
+    """The trainer's parser: a flag per TrainConfig field (and its spelling before a rename,
+    hidden), then --config, --resume and the run's own switches."""
     p = OneLineParser(
         prog=prog,
         description="Train decentralised actors on a multi-agent MJX robot with model-based "
         "semivalue credit assignment (MB-Shapley/Banzhaf/Loo), Q-Shapley or MAPPO.",
-    )  # defaults are written into each help text (argparse's own would all read None)
+    )
     defaults = TrainConfig()
     for f in dataclasses.fields(TrainConfig):
-        flag = "--" + f.name.replace("_", "-")
-        d = getattr(defaults, f.name)
-        kw: dict[str, Any] = {"help": f.metadata["help"], "dest": f.name, "default": None}
-        if isinstance(d, bool):
-            kw["action"] = argparse.BooleanOptionalAction
-            kw["help"] += f" (default: {d})"
-        elif f.name == "partition":
-            kw["type"] = _partition_arg
-        elif isinstance(d, tuple):
-            kw["type"] = _hidden_arg
-            kw["help"] += f" (default: {','.join(map(str, d))})"
-        elif isinstance(d, int):
-            kw["type"] = int
-            kw["help"] += f" (default: {d})"
-        elif isinstance(d, float):
-            kw["type"] = float
-            kw["help"] += f" (default: {d})"
-        elif d is not None:  # (--out says its default in words)
-            kw["help"] += f" (default: {d})"
-        p.add_argument(flag, **kw)
+        kw = _field_argument(f, getattr(defaults, f.name))
+        p.add_argument("--" + f.name.replace("_", "-"), **kw)
+        old = next((o for o, n in RENAMED.items() if n == f.name), None)
+        if old is not None:  # the spelling before the rename, for one release
+            p.add_argument("--" + old.replace("_", "-"), **{**kw, "dest": f"_old_{old}",
+                                                           "help": argparse.SUPPRESS})  # fmt: skip
+    _run_arguments(p)
+    return p
+
+
+def _run_arguments(p: argparse.ArgumentParser) -> None:
+    """--config, --resume and the switches of a run that are not TrainConfig fields."""
     from mbca_jax.run import config_file
 
     names = ", ".join(config_file.shipped())
@@ -114,7 +128,6 @@ def build_parser(prog: str = "python -m mbca_jax.train") -> argparse.ArgumentPar
         help="also log the run to Weights & Biases project PROJECT (files under OUT/wandb; "
         "WANDB_MODE=offline keeps them on disk); needs the wandb extra: pip install -e '.[wandb]'",
     )
-    return p
 
 
 def flag_table() -> str:
@@ -122,7 +135,7 @@ def flag_table() -> str:
     does): the text of --help, for docs/GUIDE.md (`experiments/readme_tables.py` writes it)."""
     rows = ["| flag | default | what it does |", "|---|---|---|"]
     for action in build_parser()._actions:
-        if not action.option_strings or action.dest == "help":
+        if not action.option_strings or action.dest == "help" or action.help == argparse.SUPPRESS:
             continue
         flag = " / ".join(f"`{o}`" for o in action.option_strings)
         field = next((f for f in dataclasses.fields(TrainConfig) if f.name == action.dest), None)
@@ -151,6 +164,16 @@ def parse_args(
         for f in dataclasses.fields(TrainConfig)
         if getattr(ns, f.name) is not None
     }
+    for old, new in RENAMED.items():  # the old spellings, with a deprecation line
+        value = getattr(ns, f"_old_{old}")
+        if value is None:
+            continue
+        old_flag, new_flag = ("--" + n.replace("_", "-") for n in (old, new))
+        if new in given:
+            parser.error(f"{old_flag} and {new_flag} are one flag: give {new_flag}")
+        sys.stderr.write(f"{parser.prog}: warning: {old_flag} is now {new_flag} "
+                         "(the old spelling goes in the next release)\n")  # fmt: skip
+        given[new] = value
     try:
         if ns.config is not None:  # the file's fields, the flags given over them
             given = {**config_file.load_fields(ns.config), **given}

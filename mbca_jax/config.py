@@ -11,6 +11,7 @@ advice on slow settings `run.sizes.advice`.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Any
 
 from mbca_jax.credit.semivalues import parse_semivalue, semivalue_p
@@ -18,7 +19,30 @@ from mbca_jax.errors import ConfigError
 from mbca_jax.kernels import FIT_KERNELS, PALLAS_ROWS
 from mbca_jax.learn.ppo import ADV_NORM_SCOPES
 
-__all__ = ["TrainConfig", "ConfigError", "FIELD_GROUPS", "INT32_MAX", "check_int32"]
+__all__ = ["TrainConfig", "ConfigError", "FIELD_GROUPS", "RENAMED", "renamed", "INT32_MAX",
+           "check_int32"]  # fmt: skip
+
+# Fields renamed in 0.2 (old name -> new): the old spellings are read, with a warning, from flags
+# and run files, and silently from a saved config.json, until the release after.
+RENAMED = {"seeds": "num_seeds", "samples": "num_samples", "credit_on_gae": "credit_share_beta"}
+
+
+def renamed(fields: dict[str, Any], where: str | None = None) -> dict[str, Any]:
+    """`fields` with the old names of `RENAMED` replaced by the new ones; `where` (e.g. a run
+    file's path) warns once per old name (FutureWarning), None reads them silently. Both
+    spellings of one field: ConfigError."""
+    out = dict(fields)
+    for old, new in RENAMED.items():
+        if old not in out:
+            continue
+        if new in out:
+            raise ConfigError("--" + new.replace("_", "-"), f"{where}: both {old} and {new}")
+        if where is not None:
+            warnings.warn(f"{where}: {old} is now {new} (the old name goes in the next release)",
+                          FutureWarning, stacklevel=2)  # fmt: skip
+        out[new] = out.pop(old)
+    return out
+
 
 CREDITS = ("model", "q", "shared")
 DEFAULT_ACTIONS = ("zeros", "mean")
@@ -26,7 +50,12 @@ CREDIT_TRACES = ("grand", "shared")
 CREDIT_TERMINATIONS = ("observed", "model")
 CREDIT_GRANDS = ("model", "observed")
 CREDIT_BOOTSTRAPS = ("value", "none")
-CREDIT_CONTROLS = ("none", "ctrl-cost", "noise", "oracle")  # control arms of --credit-on-gae's φ
+CREDIT_CONTROLS = (
+    "none",
+    "ctrl-cost",
+    "noise",
+    "oracle",
+)  # control arms of --credit-share-beta's φ
 
 
 def _field(default: Any, help: str) -> Any:
@@ -84,7 +113,7 @@ class TrainConfig:
         "shapley | banzhaf | loo | size-K (all weight on coalitions of size K) | p_0,...,p_(n-1):"
         " your own coalition-size distribution (n numbers >= 0 summing to 1)",
     )
-    samples: int = _field(
+    num_samples: int = _field(
         1, "coalitions sampled per agent and state; 0 = exact (all 2^n coalitions)"
     )
     credit_chunk: int = _field(
@@ -138,10 +167,10 @@ class TrainConfig:
         "beyond the paper: v(C)'s bootstrap. value: f_r(s, ã) + γ V(s + f_s(s, ã)), the paper's; "
         "none: f_r(s, ã) alone, the one-step reward part, which tracks the simulator's credit far"
         " better than the full value does (experiments/RESULTS.md, Credit fidelity) but sees one "
-        "step only: meant for --credit-on-gae, where GAE carries the future (model credit, "
+        "step only: meant for --credit-share-beta, where GAE carries the future (model credit, "
         "horizon 1, termination observed)",
     )
-    credit_on_gae: float = _field(
+    credit_share_beta: float = _field(
         0.0,
         "beyond the paper: β > 0 makes each agent's advantage MAPPO's shared GAE advantage plus β"
         " times its semivalue relative to the team's mean, A^GAE + β (φ_i - mean_j φ_j): the team"
@@ -151,7 +180,7 @@ class TrainConfig:
     )
     credit_control: str = _field(
         "none",
-        "a control arm for --credit-on-gae B (what the learned model's credit adds): ctrl-cost "
+        "a control arm for --credit-share-beta B (what the learned model's credit adds): ctrl-cost "
         "replaces the semivalue φ_i by the agent's own control cost c_i = -w Σ a_i² (the task's "
         "weight w, the applied actions; no model is fitted), so A_i = A^GAE + B (c_i - mean_j "
         "c_j), a model-free shaping; noise keeps the model's φ but permutes it across the batch's"
@@ -219,7 +248,7 @@ class TrainConfig:
     fit_kernels: str = _field(
         "auto",
         "how each optimizer step of the actors' PPO and the critic's regression runs: xla (XLA's "
-        "kernels, ~40-55 per step), pallas (three Pallas kernels each, "
+        "kernels, dozens per step), pallas (three Pallas kernels each, "
         "mbca_jax/kernels/actor_step.py and critic_step.py: the same arithmetic in fewer, "
         "faster steps on a GPU (benchmarks/README.md); one device only; on a CPU in Pallas' "
         "interpret mode, slow) or auto "
@@ -233,7 +262,7 @@ class TrainConfig:
         (32, 32, 32), "critic hidden layer sizes (paper: 32,32,32)"
     )
     # Scale and output
-    seeds: int = _field(2, "independent seeds trained together (vmapped) in one program")
+    num_seeds: int = _field(2, "independent seeds trained together (vmapped) in one program")
     seed: int = _field(0, "base random seed")
     num_envs: int = _field(64, "parallel environments per seed")
     rollout_length: int = _field(16, "env steps collected per environment per iteration")
@@ -305,7 +334,7 @@ class TrainConfig:
         """Coalitions valued per state by the credit pass: 2^n exact, 2·n·M sampled, 0 shared."""
         if not self.credit_base.values_coalitions:
             return 0
-        return 2**n_agents if self.samples == 0 else 2 * n_agents * self.samples
+        return 2**n_agents if self.num_samples == 0 else 2 * n_agents * self.num_samples
 
     @property
     def credit_pass_states(self) -> int:
@@ -337,6 +366,7 @@ class TrainConfig:
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> TrainConfig:
         names = {f.name for f in dataclasses.fields(cls)}
+        d = renamed(d)
         unknown = sorted(set(d) - names)
         if unknown:
             raise ConfigError("--resume", f"config.json has unknown fields {unknown}")
@@ -388,9 +418,9 @@ FIELD_GROUPS: dict[str, tuple[str, ...]] = {
         "solver_iterations", "ls_iterations", "ctrl_cost_scale",
     ),
     "credit": (
-        "credit", "semivalue", "samples", "credit_chunk", "default_action", "credit_horizon",
+        "credit", "semivalue", "num_samples", "credit_chunk", "default_action", "credit_horizon",
         "credit_lambda", "credit_trace", "credit_termination", "credit_grand", "credit_bootstrap",
-        "credit_on_gae", "credit_control",
+        "credit_share_beta", "credit_control",
         "model_lr", "model_epochs", "model_minibatch_size", "dynamics_hidden", "reward_hidden",
         "q_hidden",
     ),
@@ -401,7 +431,7 @@ FIELD_GROUPS: dict[str, tuple[str, ...]] = {
         "fit_kernels", "actor_hidden", "critic_hidden",
     ),
     "run": (
-        "seeds", "seed", "num_envs", "rollout_length", "total_steps", "iterations_per_chunk",
+        "num_seeds", "seed", "num_envs", "rollout_length", "total_steps", "iterations_per_chunk",
         "out", "checkpoint_every", "keep_checkpoints",
     ),
 }  # fmt: skip
@@ -450,7 +480,7 @@ def _check_run(c: TrainConfig) -> None:
             "--num-envs": c.num_envs,
             "--rollout-length": c.rollout_length,
             "--total-steps": c.total_steps,
-            "--seeds": c.seeds,
+            "--num-seeds": c.num_seeds,
             "--iterations-per-chunk": c.iterations_per_chunk,
             "--checkpoint-every": c.checkpoint_every,
             "--keep-checkpoints": c.keep_checkpoints,
@@ -520,9 +550,11 @@ def _check_credit_options(c: TrainConfig) -> None:
     _one_of("--credit-termination", c.credit_termination, CREDIT_TERMINATIONS)
     _one_of("--credit-grand", c.credit_grand, CREDIT_GRANDS)
     _one_of("--credit-bootstrap", c.credit_bootstrap, CREDIT_BOOTSTRAPS)
-    if not (isinstance(c.credit_on_gae, int | float) and 0.0 <= c.credit_on_gae < float("inf")):
+    if not (
+        isinstance(c.credit_share_beta, int | float) and 0.0 <= c.credit_share_beta < float("inf")
+    ):
         raise ConfigError(
-            "--credit-on-gae", f"must be a finite number >= 0, got {c.credit_on_gae!r}"
+            "--credit-share-beta", f"must be a finite number >= 0, got {c.credit_share_beta!r}"
         )
     _one_of("--credit-control", c.credit_control, CREDIT_CONTROLS, "control ")
     credit_extensions.from_config(c)  # each extension against the credit and the others
@@ -536,9 +568,9 @@ def _check_credit_options(c: TrainConfig) -> None:
 def _check_credit(c: TrainConfig) -> None:
     _one_of("--credit", c.credit, CREDITS, "credit ")
     parse_semivalue(c.semivalue)
-    if not isinstance(c.samples, int) or c.samples < 0:
+    if not isinstance(c.num_samples, int) or c.num_samples < 0:
         raise ConfigError(
-            "--samples", f"must be 0 (exact) or a positive integer, got {c.samples!r}"
+            "--num-samples", f"must be 0 (exact) or a positive integer, got {c.num_samples!r}"
         )
     _check_credit_options(c)
     _positive_ints(
@@ -592,9 +624,9 @@ def _check_robot(c: TrainConfig, env: Any) -> None:
         raise ConfigError(
             "--semivalue", f"size-K needs 0 <= K <= n_agents - 1 = {n - 1} for this partition"
         )
-    if c.samples == 0 and n > 12 and c.credit_base.values_coalitions:
+    if c.num_samples == 0 and n > 12 and c.credit_base.values_coalitions:
         raise ConfigError(
-            "--samples", f"exact enumeration (0) of 2^{n} coalitions is too costly; use M >= 1"
+            "--num-samples", f"exact enumeration (0) of 2^{n} coalitions is too costly; use M >= 1"
         )
     check_int32(c, n, env.obs_dim)
 
@@ -622,7 +654,7 @@ def check_int32(cfg: TrainConfig, n_agents: int, obs_dim: int) -> None:
     """ConfigError where an array of one chunk would have more than 2^31 - 1 elements: the
     seeds' transitions of one iteration (their local observations the largest), or one credit
     pass's hidden layer (states x coalitions per state x width)."""
-    batch = cfg.seeds * cfg.steps_per_iteration
+    batch = cfg.num_seeds * cfg.steps_per_iteration
     if batch * max(1, n_agents * obs_dim) > INT32_MAX:
         raise ConfigError(
             "--num-envs" if cfg.num_envs >= cfg.rollout_length else "--rollout-length",
@@ -630,11 +662,11 @@ def check_int32(cfg: TrainConfig, n_agents: int, obs_dim: int) -> None:
             f"{obs_dim} observations exceed 2^31 - 1 elements per array (JAX's int32 "
             "indexing): use fewer envs, steps or seeds",
         )
-    layer = cfg.seeds * cfg.credit_pass_states * cfg.coalition_values_per_state(n_agents)
+    layer = cfg.num_seeds * cfg.credit_pass_states * cfg.coalition_values_per_state(n_agents)
     if layer * cfg.credit_width > INT32_MAX:
         raise ConfigError(
             "--credit-chunk",
             f"one credit pass values {layer:,} coalitions at once ({cfg.credit_width} units wide), "
             "more than 2^31 - 1 elements per hidden layer: give --credit-chunk a smaller "
-            "divisor of num_envs x rollout_length (or fewer --samples)",
+            "divisor of num_envs x rollout_length (or fewer --num-samples)",
         )

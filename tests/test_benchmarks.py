@@ -181,7 +181,7 @@ def test_profile_by_stage_samples_what_collect_samples_on_cpu(tmp_path, monkeypa
     from mbca_jax.train import make_trainer
 
     prof = _profile()
-    cfg = TrainConfig(env="halfcheetah", num_envs=2, rollout_length=3, seeds=1, total_steps=1,
+    cfg = TrainConfig(env="halfcheetah", num_envs=2, rollout_length=3, num_seeds=1, total_steps=1,
                       model_minibatch_size=6)  # fmt: skip
     tr = make_trainer(cfg)
     ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
@@ -298,7 +298,7 @@ def test_cost_growth_counts_coalitions_and_reuses_points(tmp_path, monkeypatch):
     calls = []
 
     def fake_measure(cfg, warmup, repeats):
-        calls.append((cfg.partition, cfg.credit, cfg.samples))
+        calls.append((cfg.partition, cfg.credit, cfg.num_samples))
         return {"steps_per_sec": 1e3, "seconds_per_iteration": 0.01 * (1 + len(calls))}
 
     monkeypatch.setattr(cg.tt, "measure", fake_measure)
@@ -413,23 +413,6 @@ def test_fit_steps_cpu_path(tmp_path, monkeypatch):
         assert r["speedup"] == pytest.approx(r["xla_ms"] / r["pallas_ms"])
         assert r["kernels"]["xla"]["kernels_per_step"] > 0
         assert r["kernels"]["pallas"]["busy_ms"] > 0
-
-
-def test_physics_fidelity_cpu_path(tmp_path, monkeypatch):
-    """physics_fidelity.py, CI-sized (HalfCheetah, 10 control steps, the model's own solver
-    4 / 50): one record in which MJX follows MuJoCo C, one step from C's states and free-running
-    for 10 steps, as closely as in the recorded 200-step rows (|dq| 1.2e-5 and 7.7e-6 there;
-    the 1-iteration solver's are 0.15 and 0.09)."""
-    pf = importlib.import_module("physics_fidelity")
-    out = tmp_path / "pf.json"
-    argv = ["--steps", "10", "--settings", "4:50", "--envs", "halfcheetah", "--out", str(out)]
-    monkeypatch.setattr(sys, "argv", ["physics_fidelity.py", *argv])
-    pf.main()
-    (r,) = json.loads(out.read_text())
-    assert (r["env"], r["iterations"], r["ls_iterations"], r["steps"]) == ("halfcheetah", 4, 50, 10)
-    assert 0 <= r["one_step_qpos_err_median"] <= r["one_step_qpos_err_max"] < 1e-4
-    assert 0 <= r["free_run_qpos_err"]["10"] < 1e-3
-    assert abs(r["forward_velocity_mean_c"] - r["forward_velocity_mean_mjx"]) < 1e-2
 
 
 def test_scaling_cpu_path(tmp_path, monkeypatch):

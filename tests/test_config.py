@@ -14,7 +14,7 @@ from mbca_jax.run import runner
 # One bad value per group, each caught by its own group's check alone.
 BAD = {
     "environment": {
-        "env": "hopper",
+        "env": "unicycle",
         "episode_length": 0,
         "ctrl_cost_scale": -1.0,
         "obs_depth": -1,
@@ -23,14 +23,14 @@ BAD = {
     "credit": {
         "credit": "oracle",
         "semivalue": "owen",
-        "samples": -1,
+        "num_samples": -1,
         "credit_lambda": 2.0,
         "credit_grand": "both",
         "model_minibatch_size": 0,
         "q_hidden": (),
     },
     "ppo": {"gamma": 1.5, "clip_eps": 0.0, "actor_lr": 0.0, "entropy_coef": -1.0, "ppo_epochs": 0},
-    "run": {"num_envs": 0, "seeds": 0, "total_steps": -5, "keep_checkpoints": 0},
+    "run": {"num_envs": 0, "num_seeds": 0, "total_steps": -5, "keep_checkpoints": 0},
 }
 
 

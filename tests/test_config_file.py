@@ -26,7 +26,7 @@ def test_a_toml_file_flat_or_in_groups_with_flags_over_it(tmp_path, capsys):
     grouped.write_text(
         '[environment]\nenv = "ant"\npartition = [["hip_1", "ankle_1"], ["hip_2", "ankle_2"], '
         '["hip_3", "ankle_3"], ["hip_4", "ankle_4"]]\n[run]\nnum_envs = 8\n'
-        '[credit]\ncredit_on_gae = 0.5\ncredit_bootstrap = "none"\n'
+        '[credit]\ncredit_share_beta = 0.5\ncredit_bootstrap = "none"\n'
     )
     cfg = _parse(capsys, "--config", str(flat))
     assert (cfg.env, cfg.num_envs, cfg.gamma, cfg.actor_hidden) == ("ant", 8, 1.0, (16, 16))
@@ -34,10 +34,35 @@ def test_a_toml_file_flat_or_in_groups_with_flags_over_it(tmp_path, capsys):
     cfg = _parse(capsys, "--config", str(flat), "--num-envs", "16", "--env", "halfcheetah")
     assert (cfg.env, cfg.num_envs) == ("halfcheetah", 16)  # the flags win
     cfg = _parse(capsys, "--config", str(grouped))
-    assert cfg.partition[0] == ("hip_1", "ankle_1") and cfg.credit_on_gae == 0.5
+    assert cfg.partition[0] == ("hip_1", "ankle_1") and cfg.credit_share_beta == 0.5
     as_json = tmp_path / "run.json"
-    as_json.write_text(json.dumps(TrainConfig(env="ant", seeds=3).to_json()))
-    assert _parse(capsys, "--config", str(as_json)) == TrainConfig(env="ant", seeds=3)
+    as_json.write_text(json.dumps(TrainConfig(env="ant", num_seeds=3).to_json()))
+    assert _parse(capsys, "--config", str(as_json)) == TrainConfig(env="ant", num_seeds=3)
+
+
+def test_renamed_fields_keep_their_old_spelling_for_one_release(tmp_path, capsys):
+    """--seeds, --samples and --credit-on-gae (now --num-seeds, --num-samples,
+    --credit-share-beta): as flags with one warning line each, in a run file with a
+    FutureWarning, in a saved config.json silently; both spellings of one field exit 2."""
+    new = TrainConfig(num_seeds=3, num_samples=2, credit_share_beta=0.5)
+    assert _parse(capsys, "--seeds", "3", "--samples", "2", "--credit-on-gae", "0.5") == new
+    warned = capsys.readouterr().err.strip().splitlines()
+    assert len(warned) == 3 and "--seeds is now --num-seeds" in warned[0]
+    assert "--credit-on-gae is now --credit-share-beta" in warned[2]
+    code, err = _parse(capsys, "--seeds", "3", "--num-seeds", "4")
+    assert code == 2 and len(err) == 1 and "--seeds and --num-seeds are one flag" in err[0]
+    old_file = tmp_path / "old.toml"
+    old_file.write_text("seeds = 3\n[credit]\nsamples = 2\ncredit_on_gae = 0.5\n")
+    with pytest.warns(FutureWarning, match="is now"):
+        assert _parse(capsys, "--config", str(old_file)) == new
+    saved = {**new.to_json(), "seeds": 3, "samples": 2, "credit_on_gae": 0.5}
+    for name in ("num_seeds", "num_samples", "credit_share_beta"):
+        del saved[name]
+    assert TrainConfig.from_json(saved) == new
+    both = tmp_path / "both.toml"
+    both.write_text("seeds = 3\nnum_seeds = 4\n")
+    code, err = _parse(capsys, "--config", str(both))
+    assert code == 2 and len(err) == 1 and "both seeds and num_seeds" in err[0]
 
 
 @pytest.mark.parametrize(
@@ -71,7 +96,7 @@ def test_a_missing_file_names_the_shipped_configs(capsys):
 # One tiny chunk of every shipped configuration: its own robot, credit and physics, the
 # smallest batch and networks (distinct programs: four).
 TINY_SIZES = dict(
-    seeds=1, num_envs=4, rollout_length=8, episode_length=10, iterations_per_chunk=1,
+    num_seeds=1, num_envs=4, rollout_length=8, episode_length=10, iterations_per_chunk=1,
     total_steps=32, num_minibatches=2, ppo_epochs=1, critic_epochs=1, model_minibatch_size=16,
     actor_hidden=(8,), critic_hidden=(8,), dynamics_hidden=(16,), reward_hidden=(16,),
     q_hidden=(16,),

@@ -30,7 +30,7 @@ def test_each_flag_is_its_extension_and_says_what_it_needs():
     assert exts == (ext.Horizon(3), ext.MeanDefault(), ext.Trace(0.5, shared=True))
     assert ext.data_needs(exts) == ext.DataNeeds(trace_lambda=0.5, horizon=3, mean_default=True)
     assert ext.model_game_options(exts) == ext.ModelGame(horizon=3)
-    _, exts = _of(credit_bootstrap="none", credit_on_gae=1.0, credit_control="oracle")
+    _, exts = _of(credit_bootstrap="none", credit_share_beta=1.0, credit_control="oracle")
     assert exts == (ext.RewardOnly(), ext.Control("oracle"), ext.OnGae(1.0))  # φ, then shared out
     assert ext.data_needs(exts).env_state and not ext.model_game_options(exts).bootstrap
     _, exts = _of(credit_termination="model", credit_grand="observed")
@@ -50,8 +50,8 @@ def test_each_flag_is_its_extension_and_says_what_it_needs():
         (dict(credit="q", credit_bootstrap="none"), "--credit-bootstrap"),
         (dict(credit_grand="observed", credit_lambda=0.9), "--credit-grand"),
         (dict(credit="shared", credit_lambda=0.9), "--credit-lambda"),
-        (dict(credit="shared", credit_on_gae=1.0), "--credit-on-gae"),
-        (dict(credit_on_gae=1.0, credit_lambda=0.9), "--credit-on-gae"),
+        (dict(credit="shared", credit_share_beta=1.0), "--credit-share-beta"),
+        (dict(credit_share_beta=1.0, credit_lambda=0.9), "--credit-share-beta"),
         (dict(credit_control="noise"), "--credit-control"),
     ],
 )

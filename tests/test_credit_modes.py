@@ -123,7 +123,7 @@ def test_the_papers_model_credit_is_the_plain_composition():
     from mbca_jax.learn import normalization as norm
     from mbca_jax.learn.train_state import TrainState
 
-    cfg = dataclasses.replace(CFG, samples=0, dynamics_hidden=(16,), reward_hidden=(16,))
+    cfg = dataclasses.replace(CFG, num_samples=0, dynamics_hidden=(16,), reward_hidden=(16,))
     env = cfg.checked_env()
     setup = algorithm.make_setup(cfg, env)
     n, a_dim, s_dim = env.n_agents, env.act_dim, env.state_dim

@@ -615,3 +615,24 @@ def test_summary_records_of_two_files_with_the_same_method_both_stay(tmp_path, m
         ("study_b.json", 5.5),
     ]
     assert not (tmp_path / "study_a.png").exists()  # --no-plots
+
+
+def test_physics_fidelity_cpu_path(tmp_path, monkeypatch):
+    """physics_fidelity.py, CI-sized (HalfCheetah, 10 control steps, the model's own solver
+    4 / 50): one record in which MJX follows MuJoCo C, one step from C's states and free-running
+    for 10 steps, as closely as in the recorded 200-step rows (|dq| 1.2e-5 and 7.7e-6 there;
+    the 1-iteration solver's are 0.15 and 0.09)."""
+    spec = importlib.util.spec_from_file_location(
+        "physics_fidelity", os.path.join(_ROOT, "experiments", "physics_fidelity.py")
+    )
+    pf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(pf)
+    out = tmp_path / "pf.json"
+    argv = ["--steps", "10", "--settings", "4:50", "--envs", "halfcheetah", "--out", str(out)]
+    monkeypatch.setattr(sys, "argv", ["physics_fidelity.py", *argv])
+    pf.main()
+    (r,) = json.loads(out.read_text())
+    assert (r["env"], r["iterations"], r["ls_iterations"], r["steps"]) == ("halfcheetah", 4, 50, 10)
+    assert 0 <= r["one_step_qpos_err_median"] <= r["one_step_qpos_err_max"] < 1e-4
+    assert 0 <= r["free_run_qpos_err"]["10"] < 1e-3
+    assert abs(r["forward_velocity_mean_c"] - r["forward_velocity_mean_mjx"]) < 1e-2

@@ -119,7 +119,7 @@ def test_four_devices_split_seeds_and_envs(four_devices_report):
     r = four_devices_report
     assert r["devices"] == 4
     assert r["env_spec"] == str(P("seeds", "envs"))
-    assert r["env_shard_shape"] == [TINY.seeds // 2, TINY.num_envs // 2]  # 2 x 2 mesh
+    assert r["env_shard_shape"] == [TINY.num_seeds // 2, TINY.num_envs // 2]  # 2 x 2 mesh
     assert r["actor_shards"] == 4  # per-seed params: each seed on its own row of devices
 
 

@@ -57,9 +57,9 @@ def one_chunk_run(tmp_path_factory):
 
 
 BAD = [
-    (("--seeds", "0"), "--seeds"),
+    (("--num-seeds", "0"), "--num-seeds"),
     (("--total-steps", "-5"), "--total-steps"),
-    (("--samples", "-1"), "--samples"),
+    (("--num-samples", "-1"), "--num-samples"),
     (("--rollout-length", "0"), "--rollout-length"),
     (("--semivalue", "0.5,0.6,0,0,0,0"), "--semivalue"),  # p sums to 1.1
     (("--semivalue", "0.5,0.5"), "--semivalue"),  # 2 weights for 6 agents

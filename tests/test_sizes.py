@@ -25,10 +25,10 @@ def test_min_chunk_bytes_adds_envs_transitions_and_credit_layers():
     n, o, a, s = env.n_agents, env.obs_dim, env.act_dim, env.state_dim
     per_t = (2 * n * o + 2 * s + 2 * n * a + n + 7) * 4
     layer = CFG.steps_per_iteration * 2 * n * 128 * 4  # M = 1: 2n coalitions, 128 wide
-    want = CFG.seeds * (2 * 8 * sizes.env_state_bytes(env) + 32 * per_t + 2 * layer)
+    want = CFG.num_seeds * (2 * 8 * sizes.env_state_bytes(env) + 32 * per_t + 2 * layer)
     assert sizes.min_chunk_bytes(CFG, env) == want
     mappo = dataclasses.replace(CFG, credit="shared")  # no credit pass
-    assert sizes.min_chunk_bytes(mappo, env) == want - CFG.seeds * 2 * layer
+    assert sizes.min_chunk_bytes(mappo, env) == want - CFG.num_seeds * 2 * layer
 
 
 def test_check_memory_refuses_a_chunk_beyond_the_device(monkeypatch):
@@ -46,13 +46,13 @@ def test_check_int32_names_the_flag_of_the_array_too_large():
     env = CFG.checked_env()
     n, o = env.n_agents, env.obs_dim
     fits = (2**31 - 1) // (n * o)  # transitions per array at the limit
-    ok = dataclasses.replace(CFG, seeds=1, num_envs=fits, rollout_length=1, credit="shared")
+    ok = dataclasses.replace(CFG, num_seeds=1, num_envs=fits, rollout_length=1, credit="shared")
     sizes.check_int32(ok, n, o)
     with pytest.raises(ConfigError, match="--num-envs"):
         sizes.check_int32(dataclasses.replace(ok, num_envs=fits + 1), n, o)
     with pytest.raises(ConfigError, match="--rollout-length"):
         sizes.check_int32(dataclasses.replace(ok, num_envs=1, rollout_length=fits + 1), n, o)
-    exact = dataclasses.replace(CFG, seeds=1, samples=0, num_envs=2**14, rollout_length=8)
+    exact = dataclasses.replace(CFG, num_seeds=1, num_samples=0, num_envs=2**14, rollout_length=8)
     assert 2**14 * 8 * 2**8 * 128 > 2**31  # 256 coalitions per state, 128 wide
     with pytest.raises(ConfigError, match="--credit-chunk"):
         sizes.check_int32(exact, n, o)

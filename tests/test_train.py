@@ -42,7 +42,7 @@ CREDITS = ("model", "q", "shared")
 VARIANTS = {
     "loo-observed-grand": dict(credit="model", semivalue="loo", credit_grand="observed"),
     "model-team-adv-norm": dict(credit="model", adv_norm_scope="team"),
-    "ctrl-cost-control": dict(credit="model", credit_on_gae=1.0, credit_control="ctrl-cost"),
+    "ctrl-cost-control": dict(credit="model", credit_share_beta=1.0, credit_control="ctrl-cost"),
 }
 
 # Plumbing: the smallest networks and batches the checks need; episodes of 10 steps finish;
@@ -51,7 +51,7 @@ VARIANTS = {
 TINY = TrainConfig(
     env="ant",
     solver_iterations=2,
-    seeds=2,
+    num_seeds=2,
     num_envs=4,
     rollout_length=8,
     episode_length=10,
@@ -69,11 +69,11 @@ TINY = TrainConfig(
 )
 
 # Learning: halfcheetah with short episodes; library defaults (paper networks and learning
-# rates, samples=1 Shapley) except model_epochs=4 (4 passes of f_s/f_r or Q over each batch
+# rates, num_samples=1 Shapley) except model_epochs=4 (4 passes of f_s/f_r or Q over each batch
 # instead of 1: with 1 the model-based credit learns about half as fast here).
 LEARN = TrainConfig(
     env="halfcheetah",
-    seeds=2,
+    num_seeds=2,
     num_envs=16,
     rollout_length=64,
     episode_length=100,
@@ -142,7 +142,7 @@ def check_finite_metrics(trainer, ts, m, credit: str) -> None:
     cost, episodes finished, the final parameters finite."""
     cfg = trainer.config
     k = cfg.iterations_per_chunk
-    assert m["critic_loss"].shape == (cfg.num_chunks, cfg.seeds, k)
+    assert m["critic_loss"].shape == (cfg.num_chunks, cfg.num_seeds, k)
     for phase in train.PHASES:
         assert np.all(m[f"finite_{phase}"]), phase
     for key in ("critic_loss", "actor_loss", "approx_kl", "entropy", "mean_reward"):
@@ -214,8 +214,8 @@ def test_run_writes_config_metrics_checkpoints_and_actors(full_run):
     for r in recs:
         for field in REQUIRED_FIELDS:
             assert field in r, field
-        assert len(r["episode_return_per_seed"]) == RUN_CFG.seeds
-        assert len(r["mean_reward_per_seed"]) == RUN_CFG.seeds
+        assert len(r["episode_return_per_seed"]) == RUN_CFG.num_seeds
+        assert len(r["mean_reward_per_seed"]) == RUN_CFG.num_seeds
         assert np.mean(r["mean_reward_per_seed"]) == pytest.approx(r["mean_reward"], rel=1e-5)
         assert r["mean_reward_per_seed"][0] != r["mean_reward_per_seed"][1]
         assert 0 < r["mean_abs_action"] <= 1
@@ -234,7 +234,7 @@ def test_run_writes_config_metrics_checkpoints_and_actors(full_run):
     assert set(actors) == {"actor", "obs_stats"}
     n_agents = from_config(RUN_CFG).n_agents
     for leaf in jax.tree.leaves(actors["actor"]):
-        assert leaf.shape[:2] == (RUN_CFG.seeds, n_agents)
+        assert leaf.shape[:2] == (RUN_CFG.num_seeds, n_agents)
         assert np.all(np.isfinite(leaf))
 
 
@@ -310,8 +310,8 @@ def test_cli_help_documents_the_flags():
         "--partition",
         "--credit",
         "--semivalue",
-        "--samples",
-        "--seeds",
+        "--num-samples",
+        "--num-seeds",
         "--num-envs",
         "--total-steps",
         "--out",
@@ -557,7 +557,7 @@ def test_progress_bar_keeps_the_bar_below_the_log_lines():
 
 
 def test_actor_warmup_holds_the_actors_while_model_and_critic_learn():
-    cfg = dataclasses.replace(TINY, credit="model", seeds=1, actor_warmup_iterations=2)
+    cfg = dataclasses.replace(TINY, credit="model", num_seeds=1, actor_warmup_iterations=2)
     trainer = train.make_trainer(cfg)
     ts0 = trainer.init_seeds(jax.random.PRNGKey(0))
     ts1, _ = trainer.chunk(ts0)  # iterations 0, 1: warm-up
@@ -635,7 +635,7 @@ def test_value_norm_critic_regresses_normalised_returns():
     """--value-norm: the critic predicts the λ-return in units of its running stats (loss in
     those units) and `value` maps it back, so V(s) ≈ 500 + 50 z after 300 Adam steps where
     the raw-target critic (the default) is still far from 500."""
-    cfg = dataclasses.replace(TINY, credit="shared", seeds=1)
+    cfg = dataclasses.replace(TINY, credit="shared", num_seeds=1)
     got = {}
     for value_norm in (False, True):
         trainer = train.make_trainer(dataclasses.replace(cfg, value_norm=value_norm))
@@ -721,8 +721,8 @@ def test_advice_flags_a_slow_model_fit_and_huge_ppo_minibatches_only():
 def test_advice_flags_a_credit_pass_that_may_exhaust_memory():
     """The H100 case: Ant 8x1 exact credit at 16384 envs x 16 steps (256 coalitions x 262,144
     states x 128 units x 4 B = 34.4 GB a layer) ran out of memory; 4096 envs (8.6 GB) ran."""
-    tuned = {"num_minibatches": 128, "model_minibatch_size": 8192, "samples": 0}
-    big = TrainConfig(env="ant", seeds=1, num_envs=16384, rollout_length=16, **tuned)
+    tuned = {"num_minibatches": 128, "model_minibatch_size": 8192, "num_samples": 0}
+    big = TrainConfig(env="ant", num_seeds=1, num_envs=16384, rollout_length=16, **tuned)
     assert big.coalition_values_per_state(8) == 256
     assert sizes.credit_layer_gb(big, 8) == pytest.approx(256 * 262144 * 128 * 4 / 1e9)
     (note,) = sizes.advice(big, 8)
@@ -735,9 +735,9 @@ def test_advice_flags_a_credit_pass_that_may_exhaust_memory():
     )  # no agent count: no memory check
     assert sizes.advice(dataclasses.replace(big, num_envs=4096), 8) == []
     # seeds multiply the pass (vmapped): 5 seeds x 4096 envs exact on Ant is flagged
-    (seeds,) = sizes.advice(dataclasses.replace(big, num_envs=4096, seeds=5), 8)
+    (seeds,) = sizes.advice(dataclasses.replace(big, num_envs=4096, num_seeds=5), 8)
     assert "327,680 states" in seeds and "--credit-chunk 4096" in seeds
-    sampled = dataclasses.replace(big, samples=1)  # 2 n M = 16 coalitions: 2.1 GB
+    sampled = dataclasses.replace(big, num_samples=1)  # 2 n M = 16 coalitions: 2.1 GB
     assert sampled.coalition_values_per_state(8) == 16 and sizes.advice(sampled, 8) == []
     assert sizes.advice(dataclasses.replace(big, credit="shared"), 8) == []  # MAPPO values none
     q = dataclasses.replace(big, credit="q", q_hidden=(64,))  # Q's width, not the model's
@@ -838,7 +838,7 @@ def test_credit_lambda_adds_the_observed_trace_to_the_grand_coalition():
 
 
 def test_credit_on_gae_adds_the_semivalues_deviation_from_the_team_mean_to_gae():
-    """--credit-on-gae β: A_i = A^GAE + β (φ_i - mean_j φ_j), φ the plain semivalue credit on
+    """--credit-share-beta β: A_i = A^GAE + β (φ_i - mean_j φ_j), φ the plain semivalue credit on
     the same data and key and A^GAE MAPPO's shared advantage (its credit phase on that data);
     the agents' advantages sum to n A^GAE. Bad values and combinations are refused."""
     beta = 0.5
@@ -848,7 +848,7 @@ def test_credit_on_gae_adds_the_semivalues_deviation_from_the_team_mean_to_gae()
     ts, d = jax.jit(plain.phases["prepare"])(ts, _random_batch(plain, ts, 8))
     key = jax.random.PRNGKey(5)
     phi = np.asarray(jax.jit(plain.phases["credit"])(ts, key, d)[0], np.float64)
-    mixed_tr = train.make_trainer(dataclasses.replace(cfg, credit_on_gae=beta))
+    mixed_tr = train.make_trainer(dataclasses.replace(cfg, credit_share_beta=beta))
     mixed = np.asarray(jax.jit(mixed_tr.phases["credit"])(ts, key, d)[0], np.float64)
     mappo = train.make_trainer(dataclasses.replace(cfg, credit="shared"))
     gae = np.asarray(jax.jit(mappo.phases["credit"])(ts, key, d)[0], np.float64)
@@ -858,12 +858,12 @@ def test_credit_on_gae_adds_the_semivalues_deviation_from_the_team_mean_to_gae()
     np.testing.assert_allclose(mixed.sum(1), gae.sum(1), rtol=1e-4, atol=1e-4)
     assert np.abs(phi - phi.mean(1, keepdims=True)).max() > 1e-3  # the semivalue moved credit
     for bad in (
-        dict(credit_on_gae=-1.0),
-        dict(credit_on_gae=float("inf")),
-        dict(credit_on_gae=1.0, credit="shared"),
-        dict(credit_on_gae=1.0, credit_lambda=0.9),
+        dict(credit_share_beta=-1.0),
+        dict(credit_share_beta=float("inf")),
+        dict(credit_share_beta=1.0, credit="shared"),
+        dict(credit_share_beta=1.0, credit_lambda=0.9),
     ):
-        with pytest.raises(ConfigError, match="--credit-on-gae"):
+        with pytest.raises(ConfigError, match="--credit-share-beta"):
             dataclasses.replace(cfg, **bad).validate()
 
 
@@ -875,7 +875,7 @@ def test_credit_controls_replace_the_semivalue_inside_credit_on_gae():
     refused."""
     beta = 1.0
     cfg = dataclasses.replace(
-        TINY, credit="model", adv_norm=False, credit_on_gae=beta, credit_bootstrap="none"
+        TINY, credit="model", adv_norm=False, credit_share_beta=beta, credit_bootstrap="none"
     )
     share = train.make_trainer(cfg)
     ts = jax.jit(share.init)(jax.random.PRNGKey(3))
@@ -908,7 +908,10 @@ def test_credit_controls_replace_the_semivalue_inside_credit_on_gae():
     rows = [int(np.argmin(np.abs(dev - r).sum(1))) for r in got_dev]
     np.testing.assert_allclose(got_dev, dev[rows], rtol=1e-4, atol=1e-5)
     assert sorted(rows) == list(range(len(rows))) and rows != list(range(len(rows)))
-    for bad in (dict(credit_control="oracles"), dict(credit_control="oracle", credit_on_gae=0.0)):
+    for bad in (
+        dict(credit_control="oracles"),
+        dict(credit_control="oracle", credit_share_beta=0.0),
+    ):
         with pytest.raises(ConfigError, match="--credit-control"):
             dataclasses.replace(cfg, **bad).validate()
 
@@ -916,10 +919,10 @@ def test_credit_controls_replace_the_semivalue_inside_credit_on_gae():
 def test_credit_control_oracle_values_coalitions_by_the_simulators_own_step():
     """--credit-control oracle, leave-one-out, reward part: φ_i = r(s, a) - r(s, a with a_i at
     the default 0), each reward from stepping the recorded env state in the simulator (a
-    jitted single-env step per state and agent here); inside --credit-on-gae. No model is
+    jitted single-env step per state and agent here); inside --credit-share-beta. No model is
     fitted, and the full coalition's reward is the recorded one."""
     cfg = dataclasses.replace(
-        TINY, credit="model", semivalue="loo", adv_norm=False, credit_on_gae=1.0,
+        TINY, credit="model", semivalue="loo", adv_norm=False, credit_share_beta=1.0,
         credit_bootstrap="none", credit_control="oracle",
     )  # fmt: skip
     tr = train.make_trainer(cfg)

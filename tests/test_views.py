@@ -202,7 +202,7 @@ def test_render_bad_input(run_dir, tmp_path):
     with pytest.raises(runs.ViewError, match="--out"):
         render.render_run(run_dir, str(tmp_path / "r.avi"))
     with pytest.raises(runs.ViewError, match="--seed-index"):
-        render.render_run(run_dir, str(tmp_path / "r.gif"), seed_index=CFG.seeds)
+        render.render_run(run_dir, str(tmp_path / "r.gif"), seed_index=CFG.num_seeds)
     with pytest.raises(runs.ViewError, match="cameras"):
         render.render_run(run_dir, str(tmp_path / "r.gif"), camera="nope")
 
@@ -220,7 +220,7 @@ def test_evaluate_deterministic_actors(run_dir, capsys):
     first = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     with open(os.path.join(run_dir, "evaluation.json")) as f:
         assert json.load(f) == first
-    assert len(first["episode_return_per_seed"]) == CFG.seeds
+    assert len(first["episode_return_per_seed"]) == CFG.num_seeds
     assert np.isfinite(first["episode_return_per_seed"]).all()
     assert 0.0 < first["mean_abs_action"] <= 1.0  # tanh means, padded action slots excluded
     assert first["steps"] == STEPS and first["num_envs"] == 2
@@ -295,7 +295,7 @@ def test_credit_view_matches_the_trainers_semivalue_call(run_dir):
     p = semivalue_p(CFG.semivalue, trainer.env.n_agents)
     not_terminal = 1.0 - roll.terminated.astype(np.float32)
     want = jax.jit(
-        lambda k, s, a, nt: credit_lib.semivalue_credit(values, k, s, a, nt, p, CFG.samples)
+        lambda k, s, a, nt: credit_lib.semivalue_credit(values, k, s, a, nt, p, CFG.num_samples)
     )(key_credit, roll.state, a_env, not_terminal)
     got = credit_view.compute_credit(run_dir, STEPS).credit
     np.testing.assert_allclose(got, np.asarray(want), rtol=1e-4, atol=1e-6)

@@ -274,10 +274,10 @@ class Trace(Extension):
 @dataclasses.dataclass(frozen=True)
 class OnGae(Extension):
     """MAPPO's advantage plus β times each agent's semivalue minus the team's mean
-    (`--credit-on-gae B`)."""
+    (`--credit-share-beta B`)."""
 
     beta: float
-    flag: ClassVar[str] = "--credit-on-gae"
+    flag: ClassVar[str] = "--credit-share-beta"
 
     def check(self, base, exts):
         why = "a trace shared by every agent cancels in φ_i - mean_j φ_j"
@@ -299,7 +299,8 @@ class Control(Extension):
     def check(self, base, exts):
         if _has(exts, OnGae) is None:
             raise ConfigError(
-                self.flag, f"{self.kind} replaces the semivalue φ of --credit-on-gae B: give B > 0"
+                self.flag,
+                f"{self.kind} replaces the semivalue φ of --credit-share-beta B: give B > 0",
             )
 
     def data(self, needs):
@@ -329,8 +330,8 @@ def from_config(cfg: Any) -> tuple[Base, tuple[Extension, ...]]:
         exts.append(Trace(cfg.credit_lambda, shared=cfg.credit_trace == "shared"))
     if cfg.credit_control != "none":  # changes φ, so before OnGae shares it out
         exts.append(Control(cfg.credit_control))
-    if cfg.credit_on_gae > 0:
-        exts.append(OnGae(cfg.credit_on_gae))
+    if cfg.credit_share_beta > 0:
+        exts.append(OnGae(cfg.credit_share_beta))
     out = tuple(exts)
     for ext in out:
         ext.check(base, out)

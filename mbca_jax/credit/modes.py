@@ -308,7 +308,7 @@ def make(cfg: Any, env: Any) -> CreditMode:
             init, fit_loss, game = _q_init(cfg, env), _q_loss, q_game()
         for ext in exts:
             game = ext.game(game, ctx)
-        advantage = semivalue_advantage(game, p, cfg.samples, cfg.credit_chunk)
+        advantage = semivalue_advantage(game, p, cfg.num_samples, cfg.credit_chunk)
     for ext in exts:
         advantage = ext.advantage(advantage, ctx)
     return CreditMode(init, fit_loss, advantage, ext_lib.data_needs(exts))

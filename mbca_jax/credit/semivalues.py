@@ -32,14 +32,12 @@ K = 2*n*M and the masks are ordered ``masks.reshape(2, n, M, ...)``: [0, i, m] =
 
 Exact vs. sampled. Sampling costs 2*n*M coalition values per state, enumeration 2**n, and
 enumeration gives every agent's EXACT semivalue (no variance). HalfCheetah (n=6): exact = 64
-values vs 12*M (M=5: 60); Ant (n=8): 256 vs 16*M (M=5: 80). The cost is linear in K: measured by
-benchmarks/semivalue_kernels.py --quick (model + critic MLPs, 0.19 MFLOP per value, 4096
-states, 2-core Xeon CPU, f32, ~3.2 us per coalition value, ~2.3x the matmul floor):
-n=6: M=1 0.16 s, M=3 0.47 s, M=5 0.82 s, exact 0.84 s; n=8: M=1 0.21 s, M=3 0.64 s, M=5 1.09 s,
-exact 3.37 s. So for n=6 exact costs the same as M=5 sampling; for n=8 it costs as much as M=16;
-beyond n ~ 12 enumeration is unaffordable. ``exact`` itself is negligible next to the value
-computation (a (B, 2**n) @ (2**n, n) matmul, run at HIGHEST precision so marginal
-differences are not lost to TF32 on GPU); sampling adds ~3% (pairwise ranking of n keys).
+values vs 12*M (M=5: 60); Ant (n=8): 256 vs 16*M (M=5: 80). The cost is linear in K
+(benchmarks/semivalue_kernels.py; its measurements: benchmarks/README.md, "Semivalue
+kernels"), so for n=6 exact costs about as much as M=5 sampling, for n=8 as M=16, and beyond
+n ~ 12 enumeration is unaffordable. ``exact`` itself is small next to the value computation
+(a (B, 2**n) @ (2**n, n) matmul, run at HIGHEST precision so marginal differences are not lost
+to TF32 on GPU); sampling adds the pairwise ranking of n keys.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The actors' PPO epochs with each optimizer step as three Pallas kernels (Alg. 1 lines 14-16).
 
 XLA runs one PPO step of the stacked actors (forward, backward of the clipped surrogate, global
-norm clipping, Adam) as ~50 kernels of about 2 us (benchmarks/profiler.py --by kernel, H100); here
+norm clipping, Adam) as dozens of small kernels (benchmarks/README.md, "Kernels per phase"); here
 it is `_grad_kernel` (grid (N, nb): agent i's forward and backward on row block j) and
 kernels.fit's reduction and Adam kernels.
 
@@ -176,15 +176,8 @@ def actor_epochs(
         max_grad_norm=max_grad_norm, learn_std=not fixed_std, rows=rows, num_warps=num_warps,
         interpret=ff.default_interpret(interpret),
     )  # fmt: skip
-    o_p, a_p = widths[0], widths[-1]
-    agent_major = lambda x, width: ff.pad_to(jnp.moveaxis(x, 1, 0), (n_agents, batch, width))
-    packed = (
-        agent_major(data["obs"], o_p),
-        agent_major(data["action"], a_p),
-        data["logp"].T,
-        data["adv"].T,
-    )
-    mask = ff.pad_to(act_mask.astype(jnp.float32), (n_agents, a_p))
+    a_p = widths[-1]
+    packed, mask = _packed(data, act_mask, widths[0], a_p)
     adam = ff.adam_state(opt_state)
     to_leaves = lambda p: ff.pad_leaves([*ff.mlp_leaves(p.net), p.log_std])
     acc = (jnp.zeros((N_STATS, n_agents), jnp.float32), jnp.zeros((n_agents, a_p), jnp.float32))
@@ -200,13 +193,33 @@ def actor_epochs(
 
     n_steps = num_epochs * num_minibatches
     new_adam = adam._replace(count=adam.count + n_steps, mu=unpad(mu), nu=unpad(nu))
-    surr, kl, clipped = stats / n_steps  # per-step means, (N,) each
-    # the entropy is affine in log_std: its mean over steps is that of the mean log_std
-    ent = jnp.sum(mask * (0.5 + 0.5 * _LOG_2PI + log_std_sum / n_steps), axis=-1)
-    info = {
+    info = _info(stats / n_steps, log_std_sum / n_steps, mask, mb_size, entropy_coef)
+    return (unpad(new), ff.replace_adam(opt_state, new_adam)), info
+
+
+def _packed(data: dict[str, Array], act_mask: Array, o_p: int, a_p: int):
+    """The kernels' inputs: obs (N, B, O_p), action (N, B, A_p), logp and adv (N, B), agent
+    major and padded to the kernels' widths; and the padded action mask (N, A_p)."""
+    batch, n_agents = data["logp"].shape
+    agent_major = lambda x, width: ff.pad_to(jnp.moveaxis(x, 1, 0), (n_agents, batch, width))
+    packed = (
+        agent_major(data["obs"], o_p),
+        agent_major(data["action"], a_p),
+        data["logp"].T,
+        data["adv"].T,
+    )
+    return packed, ff.pad_to(act_mask.astype(jnp.float32), (n_agents, a_p))
+
+
+def _info(stats: Array, mean_log_std: Array, mask: Array, mb_size: int, entropy_coef: float):
+    """`update_actors`' info from the per-step means of the kernels' statistics (surrogate,
+    KL, clipped count; (3, N)) and of log_std (N, A_p): the entropy is affine in log_std, so
+    its mean over the steps is that of the mean log_std."""
+    surr, kl, clipped = stats
+    ent = jnp.sum(mask * (0.5 + 0.5 * _LOG_2PI + mean_log_std), axis=-1)
+    return {
         "actor_loss": -jnp.sum(surr) / mb_size - entropy_coef * jnp.sum(ent),
         "approx_kl": jnp.mean(kl) / mb_size,
         "clip_fraction": jnp.mean(clipped) / mb_size,
         "entropy": jnp.mean(ent),
     }
-    return (unpad(new), ff.replace_adam(opt_state, new_adam)), info

@@ -1,5 +1,5 @@
 """What the fused optimizer steps share (kernels.actor_step, kernels.critic_step): each minibatch step
-of a fit as three Pallas kernels instead of XLA's ~40-56 (benchmarks/profiler.py --by kernel, H100).
+of a fit as three Pallas kernels instead of XLA's dozens (benchmarks/README.md, "Kernels per phase").
 
   1. a gradient kernel, grid (N, nb), of the fit's own (forward, loss, backward of net i on row
      block j): partial gradients (N, nb, ...) per parameter leaf and partial statistics (N, nb);
@@ -222,12 +222,8 @@ def make_update(
         g, sq, acc_stats = out[:n_leaves], out[n_leaves], out[n_leaves + 1]
         new = adam(bc, sq, *g, *leaves, *mu, *nu)
         acc = (acc_stats, out[n_leaves + 2] if track else None)
-        return (
-            tuple(new[:n_leaves]),
-            tuple(new[n_leaves : 2 * n_leaves]),
-            tuple(new[2 * n_leaves :]),
-            acc,
-        )
+        k = n_leaves
+        return tuple(new[:k]), tuple(new[k : 2 * k]), tuple(new[2 * k :]), acc
 
     return update
 

@@ -1,7 +1,7 @@
 """JAX's persistent compilation cache, set up in one place for the CLIs, benchmarks and tests.
 
 A second run of the same configuration (or a resume) then loads its compiled programs from
-disk instead of compiling again (on CPU ~30-60 s per program). The CLIs use
+disk instead of compiling again (on a CPU, compiling is most of a short run's time). The CLIs use
 `$MBCA_JAX_CACHE` (default `~/.cache/mbca_jax/xla`); `MBCA_JAX_CACHE=` (empty) turns it off,
 and a cache already chosen through JAX's own `JAX_COMPILATION_CACHE_DIR` is left alone.
 """

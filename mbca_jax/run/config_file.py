@@ -15,7 +15,7 @@ import os
 import tomllib
 from typing import Any
 
-from mbca_jax.config import FIELD_GROUPS, ConfigError, TrainConfig
+from mbca_jax.config import FIELD_GROUPS, ConfigError, TrainConfig, renamed
 
 __all__ = ["CONFIG_DIR", "shipped", "resolve", "load_fields"]
 
@@ -66,8 +66,9 @@ def _flat(path: str, data: Any) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise ConfigError("--config", f"{path}: expected a table of TrainConfig fields")
     out: dict[str, Any] = {}
-    for key, value in data.items():
+    for key, value in renamed(data, path).items():
         if key in FIELD_GROUPS and isinstance(value, dict):
+            value = renamed(value, path)
             unknown = sorted(set(value) - set(FIELD_GROUPS[key]))
             if unknown:
                 raise ConfigError("--config", f"{path}: [{key}] has no fields {unknown}")

@@ -70,7 +70,7 @@ def plan(cfg: TrainConfig, num_devices: int) -> tuple[int, int]:
         raise ConfigError(
             "--devices", f"{num_devices} requested but only {available} device(s) are visible"
         )
-    return split_devices(cfg.seeds, cfg.num_envs, num_devices)
+    return split_devices(cfg.num_seeds, cfg.num_envs, num_devices)
 
 
 def make_mesh(cfg: TrainConfig, num_devices: int | None = None) -> Mesh:

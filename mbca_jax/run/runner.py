@@ -90,7 +90,7 @@ def default_out(cfg: TrainConfig) -> str:
         else cfg.semivalue
     )
     coalitions = cfg.credit_base.values_coalitions
-    tag = f"{cfg.credit}-{semivalue}-m{cfg.samples}" if coalitions else cfg.credit
+    tag = f"{cfg.credit}-{semivalue}-m{cfg.num_samples}" if coalitions else cfg.credit
     return os.path.join("runs", f"{cfg.env}-{tag}-{time.strftime('%Y%m%d-%H%M%S')}")
 
 
@@ -253,11 +253,11 @@ def _header(cfg: TrainConfig, env, out: str, num_devices: int) -> str:
         f"{cfg.env} {len(env.agent_joints)} agents ({', '.join(agent_labels(env))})"
         f", credit={cfg.credit}"
         + (
-            f" semivalue={cfg.semivalue} samples={cfg.samples}"
+            f" semivalue={cfg.semivalue} samples={cfg.num_samples}"
             if cfg.credit_base.values_coalitions
             else ""
         )
-        + f", {cfg.seeds} seed(s) x {cfg.num_envs} envs, {cfg.num_iterations} iterations"
+        + f", {cfg.num_seeds} seed(s) x {cfg.num_envs} envs, {cfg.num_iterations} iterations"
         f" of {cfg.steps_per_iteration} steps -> {cfg.num_iterations * cfg.steps_per_iteration:,}"
         f" env steps per seed, PPO {cfg.ppo_minibatches} minibatches x {cfg.ppo_epochs} epochs"
         f"; out={out}"
@@ -302,7 +302,7 @@ def _train_chunks(
     seconds). Returns the last good state, the last metrics record and the run's status."""
     t0, compile_s = times
     status, rec = "completed", {}
-    steps_per_chunk = cfg.steps_per_iteration * cfg.iterations_per_chunk * cfg.seeds
+    steps_per_chunk = cfg.steps_per_iteration * cfg.iterations_per_chunk * cfg.num_seeds
     run_t0 = time.time()
     with _StopFlag() as stop:
         for c in range(start_chunk, cfg.num_chunks):
@@ -345,6 +345,21 @@ def _train_chunks(
     return ts, rec, status
 
 
+def _checked(cfg: TrainConfig, env: Any, devices: int | None, wandb: str | None):
+    """(robot, device count) of a run, checked before anything is written, allocated or
+    compiled: the config against its robot (built here unless given), the memory one chunk
+    needs, the wandb extra if asked for; RunError naming what cannot run."""
+    try:
+        env = cfg.checked_env() if env is None else env
+        num_devices = _num_devices(cfg, devices)
+        sizes.check_memory(cfg, env, num_devices)
+        if wandb is not None:
+            tracking.check_wandb()
+    except (ConfigError, ImportError) as e:
+        raise RunError(str(e)) from None
+    return env, num_devices
+
+
 def run(
     cfg: TrainConfig,
     out: str | None = None,
@@ -363,7 +378,7 @@ def run(
     `wandb` under OUT/wandb with `wandb`).
 
     Returns a summary dict (out, final record, status, compile_s, and the config as it ran:
-    `fit_kernels="auto"` decided, `TrainConfig.on_backend`). With `resume`, continues
+    `fit_kernels="auto"` decided, `kernels.resolve`). With `resume`, continues
     from OUT's last checkpoint and rewrites metrics.jsonl from there (same numbers as an
     uninterrupted run). Progress goes to `log` (default: stdout, with a progress bar when
     stdout is a terminal, plain lines otherwise). `devices` > 1 shards the seeds and envs over
@@ -377,21 +392,8 @@ def run(
     log = log or (bar.line if bar else (lambda s: print(s, flush=True)))
     say = (lambda s: None) if quiet else log
     out = out or default_out(cfg)
-    if env is None:
-        try:
-            env = cfg.checked_env()
-        except ConfigError as e:
-            raise RunError(str(e)) from None
-    num_devices = _num_devices(cfg, devices)
-    try:  # before anything is written, allocated or compiled
-        sizes.check_memory(cfg, env, num_devices)
-        if wandb is not None:
-            tracking.check_wandb()
-    except (ConfigError, ImportError) as e:
-        raise RunError(str(e)) from None
-    cfg = kernels.resolve(
-        cfg, jax.default_backend(), jax.device_count()
-    )  # what config.json records
+    env, num_devices = _checked(cfg, env, devices, wandb)
+    cfg = kernels.resolve(cfg, jax.default_backend(), jax.device_count())  # as config.json says
     _prepare_out(cfg, out, resume)
     trainer = make_trainer(cfg, env)
     if num_devices > 1:

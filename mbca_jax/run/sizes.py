@@ -55,7 +55,7 @@ def min_chunk_bytes(cfg: TrainConfig, env: Any) -> int:
     envs = 2 * cfg.num_envs * env_state_bytes(env)
     batch = cfg.steps_per_iteration * per_transition
     layer = cfg.credit_pass_states * cfg.coalition_values_per_state(n) * cfg.credit_width * _F32
-    return cfg.seeds * (envs + batch + 2 * layer)
+    return cfg.num_seeds * (envs + batch + 2 * layer)
 
 
 def memory_limit(device: Any = None) -> tuple[int | None, str]:
@@ -80,7 +80,7 @@ def check_memory(cfg: TrainConfig, env: Any, num_devices: int = 1, device: Any =
     if limit is not None and need > limit:
         raise ConfigError(
             "--num-envs",
-            f"one chunk needs at least {need / 1e9:,.1f} GB per device ({cfg.seeds} seeds x "
+            f"one chunk needs at least {need / 1e9:,.1f} GB per device ({cfg.num_seeds} seeds x "
             f"{cfg.num_envs:,} envs x {cfg.rollout_length} steps), more than {what} "
             f"({limit / 1e9:,.1f} GB): use fewer envs, steps or seeds"
             + (", or --credit-chunk" if cfg.coalition_values_per_state(env.n_agents) else ""),
@@ -97,7 +97,7 @@ def credit_layer_gb(cfg: TrainConfig, n_agents: int) -> float:
     (`credit_chunk`, or the whole batch) x coalitions per state x the widest hidden layer of
     f_s, f_r (or Q), float32. The compiled program holds about two such layers
     (benchmarks/README.md, "Cost growth")."""
-    states = cfg.credit_pass_states * cfg.seeds
+    states = cfg.credit_pass_states * cfg.num_seeds
     return states * cfg.coalition_values_per_state(n_agents) * cfg.credit_width * 4 / 1e9
 
 
@@ -121,7 +121,7 @@ def advice(cfg: TrainConfig, n_agents: int | None = None, backend: str | None = 
         )
         notes.append(
             f"one credit pass values {cfg.coalition_values_per_state(n_agents):,} "
-            f"coalitions for each of {states * cfg.seeds:,} states at once (~{gb:.0f} GB "
+            f"coalitions for each of {states * cfg.num_seeds:,} states at once (~{gb:.0f} GB "
             "per hidden layer, about twice that in all), which may exhaust the accelerator's "
             f"memory; --credit-chunk {chunk} evaluates {chunk:,} states per seed at a time "
             f"(~{per_state * chunk:.1f} GB per layer)"

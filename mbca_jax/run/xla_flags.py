@@ -1,7 +1,7 @@
 """XLA flags that the package's programs set for their own process, never on import.
 
-XLA:CPU (jaxlib 0.10) deadlocks on MJX Ant stepped under vmap at >= ~384 envs: every thread
-parks and the first result never arrives (300 envs run). Its concurrency-optimised scheduler
+XLA:CPU (jaxlib 0.10) deadlocks on MJX Ant stepped under vmap at a few hundred envs: every
+thread parks and the first result never arrives (docs/GUIDE.md gives the sizes). Its concurrency-optimised scheduler
 is the cause; without it the same programs run at the same speed, while
 --xla_cpu_multi_thread_eigen=false does not help (docs/GUIDE.md, Implementation notes). XLA
 reads XLA_FLAGS when JAX creates its first backend, so a program calls `for_this_process()`

@@ -46,10 +46,10 @@ __all__ = ["agreement", "credit_fidelity", "kept_mean", "main", "on_recording"]
 
 # The replay runs the collection's batched step again, inside another program: on a CPU it
 # matches (the tests keep every state), but a GPU's fused collection rounds differently and
-# contacts grow that step by step (an H200's HalfCheetah replay left the recording in 23 % of its 65,536
-# states, Ant's in 6 % of 16,384). The full coalition steps each state inside yet another
-# batch shape (lax.map over states, vmap over coalitions); Ant's contacts can grow its
-# rounding to ~3e-3 in a step's reward on a CPU, ~2e-2 in HalfCheetah's on a GPU.
+# contacts grow that step by step, so a GPU replay keeps only part of the recording
+# (experiments/RESULTS.md, "Credit fidelity"). The full coalition steps each state inside yet
+# another batch shape (lax.map over states, vmap over coalitions), whose rounding contacts can
+# grow past REPLAY_TOL in a step's reward: hence the looser FULL_RTOL.
 REPLAY_TOL = 1e-3  # absolute, in reward units
 FULL_RTOL = 1e-2  # relative to max(1, |recorded reward|)
 MIN_KEPT = 0.5  # below this share of states kept, the measurement fails
@@ -94,7 +94,7 @@ def on_recording(replayed: Any, recorded: Any, tol: float = REPLAY_TOL) -> Any:
 
 def _exact_config(run_dir: str, cfg, seed_index: int):
     """The run's config as fidelity measures it: exact, raw (unnormalised) one-step credit.
-    A --credit-lambda, --credit-grand observed, --credit-bootstrap none or --credit-on-gae run
+    A --credit-lambda, --credit-grand observed, --credit-bootstrap none or --credit-share-beta run
     is measured on its one-step model semivalue (with the bootstrap): the trace, the observed
     v(N) and the GAE advantage are observed returns, the same for the learned and the
     simulator's credit; the reward part is measured on its own beside it."""
@@ -107,18 +107,18 @@ def _exact_config(run_dir: str, cfg, seed_index: int):
             f"{run_dir}: only one-step credit with the zero default action (default action "
             "zeros, horizon 1)"
         )
-    if not 0 <= seed_index < cfg.seeds:
-        raise ViewError(f"--seed-index {seed_index}: the run has {cfg.seeds} seed(s)")
+    if not 0 <= seed_index < cfg.num_seeds:
+        raise ViewError(f"--seed-index {seed_index}: the run has {cfg.num_seeds} seed(s)")
     return dataclasses.replace(
         cfg,
         adv_norm=False,
         credit_chunk=0,
-        samples=0,
+        num_samples=0,
         credit_lambda=0.0,
         credit_trace="grand",
         credit_grand="model",
         credit_bootstrap="value",
-        credit_on_gae=0.0,
+        credit_share_beta=0.0,
     )
 
 
@@ -144,6 +144,44 @@ def _summary(cfg, env, res: dict) -> dict[str, Any]:
         "full": agreement(*res["full"]),
         "reward_only": agreement(*res["reward_only"]) if "reward_only" in res else None,
     }
+
+
+def _replay(env: Any, start: Any, actions: Any) -> tuple[Any, Any]:
+    """The collection stepped again from its first states `start` (E, ...) with its actions
+    (T, E, N, A): each pre-step physics state, flattened to (B = T·E, ...), and the replay's
+    rewards (T, E)."""
+    import jax
+
+    v_step = jax.vmap(env.step)
+
+    def replay(state, a):
+        new = v_step(state, a)
+        return new, (state, new.reward)
+
+    _, (states, rewards) = jax.lax.scan(replay, start, actions)
+    flat = lambda x: x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])  # some leaves are empty
+    return jax.tree.map(flat, states), rewards
+
+
+def _coalition_steps(env: Any, states: Any, actions: Any, masks: Any) -> tuple[Any, Any, Any]:
+    """Every coalition's one simulator step from each state, the others' actions zero:
+    rewards (B, K), next global observations (B, K, S), terminated (B, K). lax.map over the
+    states, vmap over the coalitions (a doubly vmapped env.step is far slower on XLA:CPU); on a
+    GPU 256 states a step, since one at a time leaves it idle."""
+    import jax
+    import jax.numpy as jnp
+
+    def coalitions(state_a):
+        state, a = state_a
+
+        def one(mask):
+            new = env.step(state, jnp.where(mask[:, None], a, 0.0))
+            return new.reward, new.next_global_obs, new.terminated
+
+        return jax.vmap(one)(masks)
+
+    per_step = None if jax.default_backend() == "cpu" else 256
+    return jax.lax.map(coalitions, (states, actions), batch_size=per_step)
 
 
 def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[str, Any]:
@@ -174,37 +212,15 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
     ts = runs.seed_slice(runs.restore_train_state(run_dir, trainer), seed_index)
     p = jnp.asarray(semivalue_p(cfg.semivalue, n))
     masks = semivalues.all_coalitions(n)  # (K, N)
-    v_step = jax.vmap(env.step)
 
     @jax.jit
     def measure(ts, key):
         k_collect, k_credit = jax.random.split(key)
         _, batch = trainer.phases["collect"](ts, k_collect)
-
-        def replay(state, a):  # the same steps again, keeping each pre-step physics state
-            new = v_step(state, a)
-            return new, (state, new.reward)
-
-        _, (states, rewards) = jax.lax.scan(replay, ts.env, batch.action)
-        flat = lambda x: x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])  # some leaves are empty
-        states = jax.tree.map(flat, states)
+        states, rewards = _replay(env, ts.env, batch.action)
         on_track = on_recording(rewards, batch.reward).reshape(-1)  # (B,)
         ts_p, d = trainer.phases["prepare"](ts, batch)
-
-        def coalitions(state_a):  # every coalition's one step in the simulator, from one state
-            state, a = state_a
-
-            def one(mask):
-                new = env.step(state, jnp.where(mask[:, None], a, 0.0))
-                return new.reward, new.next_global_obs, new.terminated
-
-            return jax.vmap(one)(masks)
-
-        # lax.map over the states, vmap over the coalitions: the doubly vmapped env.step
-        # (32 states x 256 Ant coalitions) ran for over 8 minutes on XLA:CPU, this takes 1 s.
-        # On a GPU one state at a time leaves it idle: 256 states a step there.
-        per_step = None if jax.default_backend() == "cpu" else 256
-        r, s2, term = jax.lax.map(coalitions, (states, d.a_env), batch_size=per_step)
+        r, s2, term = _coalition_steps(env, states, d.a_env, masks)
         v2 = trainer.value(ts_p, s2)  # r, term (B, K); s2 (B, K, S)
         full_error = jnp.abs(r[:, -1] - d.r)  # mask 2^n-1 = all
         kept = on_track & (full_error <= FULL_RTOL * jnp.maximum(1.0, jnp.abs(d.r)))

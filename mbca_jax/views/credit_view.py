@@ -84,8 +84,8 @@ def _kind(cfg) -> str:
 
     m = (
         "exact"
-        if cfg.samples == 0
-        else f"{cfg.samples} sampled coalition{'s' * (cfg.samples > 1)} per agent and step"
+        if cfg.num_samples == 0
+        else f"{cfg.num_samples} sampled coalition{'s' * (cfg.num_samples > 1)} per agent and step"
     )
     return f"{semivalue_name(cfg.semivalue)} values of {cfg.credit_base.game_name} ({m})"
 
@@ -103,8 +103,8 @@ def compute_credit(
     from mbca_jax.views import loading as runs
 
     cfg = runs.train_config(run_dir)
-    if not 0 <= seed_index < cfg.seeds:
-        raise ViewError(f"--seed-index {seed_index}: the run has {cfg.seeds} seed(s)")
+    if not 0 <= seed_index < cfg.num_seeds:
+        raise ViewError(f"--seed-index {seed_index}: the run has {cfg.num_seeds} seed(s)")
     if steps < 1:
         raise ViewError(f"--steps must be >= 1, got {steps}")
     # Raw credits: no advantage normalisation; all states in one pass (credit_chunk only

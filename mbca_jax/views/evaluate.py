@@ -60,7 +60,7 @@ def evaluate(
     def one_seed(actor, stats, key):
         return rollout.episode_returns(cfg, env, actor, stats, key, num_envs=num_envs, steps=steps)
 
-    keys = jax.random.split(jax.random.PRNGKey(seed), cfg.seeds)
+    keys = jax.random.split(jax.random.PRNGKey(seed), cfg.num_seeds)
     ret, abs_a = jax.jit(jax.vmap(one_seed))(actor, obs_stats, keys)
     ret, abs_a = np.asarray(ret), np.asarray(abs_a)
     return {

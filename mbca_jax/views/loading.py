@@ -90,11 +90,13 @@ def semivalue_name(semivalue: str) -> str:
 def run_label(cfg: dict[str, Any]) -> str:
     """Method name of a run's config: "MB-Shapley (m1)", "MB-Banzhaf (exact)", "Q-Shapley",
     "MAPPO"."""
+    from mbca_jax.config import renamed
     from mbca_jax.credit.extensions import base_of
 
+    cfg = renamed(cfg)  # a config.json saved before the renames
     base = base_of(cfg.get("credit", "model"))
     return base.label(
-        semivalue_name(str(cfg.get("semivalue", "shapley"))), int(cfg.get("samples", 1))
+        semivalue_name(str(cfg.get("semivalue", "shapley"))), int(cfg.get("num_samples", 1))
     )
 
 

@@ -227,6 +227,38 @@ def write_video(path: str, frames: np.ndarray, fps: float) -> str:
 
 
 # -- the command ------------------------------------------------------------------------------
+def _captioned(frames: Any, title: str | None, reward: Any, ret: Any, ep: Any) -> np.ndarray:
+    """The frames (T, H, W, 3) with each step's caption: `title` (if any), the step and
+    episode, the step's reward and the episode's return so far."""
+    steps = len(frames)
+    return np.stack(
+        [
+            caption(
+                f,
+                ([title] if title else [])
+                + [
+                    f"t {t + 1}/{steps}" + (f"  ep {ep[t]}" if ep[-1] > 1 else ""),
+                    f"r {reward[t]:+.2f}  R {ret[t]:+.1f}",
+                ],
+            )
+            for t, f in enumerate(frames)
+        ]
+    )
+
+
+def _check_args(run_dir: str, out: str, width: int, height: int) -> None:
+    """ViewError, before anything is loaded, for a run without final actors (a missing run
+    named first), an `out` that cannot be written as a video, or too small a frame."""
+    from mbca_jax.views import loading as runs
+
+    if not os.path.isfile(os.path.join(run_dir, "actors.msgpack")):
+        runs.read_config(run_dir)  # names a missing run first
+        raise ViewError(f"{run_dir}: no actors.msgpack (is the run finished?)")
+    check_out(out, _FORMATS)
+    if width < 8 or height < 8:
+        raise ViewError(f"--width/--height must be >= 8, got {width}x{height}")
+
+
 def render_run(
     run_dir: str,
     out: str,
@@ -247,15 +279,10 @@ def render_run(
     from mbca_jax.views import evaluate
     from mbca_jax.views import loading as runs
 
-    if not os.path.isfile(os.path.join(run_dir, "actors.msgpack")):
-        runs.read_config(run_dir)  # names a missing run first
-        raise ViewError(f"{run_dir}: no actors.msgpack (is the run finished?)")
-    check_out(out, _FORMATS)
-    if width < 8 or height < 8:
-        raise ViewError(f"--width/--height must be >= 8, got {width}x{height}")
+    _check_args(run_dir, out, width, height)
     cfg, actor, obs_stats = evaluate.load_actors(run_dir)
-    if not 0 <= seed_index < cfg.seeds:
-        raise ViewError(f"--seed-index {seed_index}: the run has {cfg.seeds} seed(s)")
+    if not 0 <= seed_index < cfg.num_seeds:
+        raise ViewError(f"--seed-index {seed_index}: the run has {cfg.num_seeds} seed(s)")
     steps = steps or cfg.episode_length
     if steps < 1:
         raise ViewError(f"--steps must be >= 1, got {steps}")
@@ -276,20 +303,8 @@ def render_run(
     finally:
         renderer.close()
     ret, ep = episode_returns(roll.reward, roll.done)
-    label = runs.run_label(cfg.to_json())
-    frames = np.stack(
-        [
-            caption(
-                f,
-                ([f"{label}, seed {seed_index}"] if height >= 160 else [])
-                + [
-                    f"t {t + 1}/{steps}" + (f"  ep {ep[t]}" if ep[-1] > 1 else ""),
-                    f"r {roll.reward[t]:+.2f}  R {ret[t]:+.1f}",
-                ],
-            )
-            for t, f in enumerate(frames)
-        ]
-    )
+    title = f"{runs.run_label(cfg.to_json())}, seed {seed_index}" if height >= 160 else None
+    frames = _captioned(frames, title, roll.reward, ret, ep)
     fps = fps or 1.0 / env.dt
     try:
         write_video(out, frames, fps)

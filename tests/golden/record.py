@@ -42,7 +42,7 @@ CASES: dict[str, dict] = {
     "model_banzhaf_lambda_shared_trace": dict(
         credit="model", semivalue="banzhaf", credit_lambda=0.9, credit_trace="shared"
     ),
-    "model_credit_on_gae": dict(credit="model", credit_on_gae=1.0),
+    "model_credit_on_gae": dict(credit="model", credit_share_beta=1.0),
     "model_loo_observed_grand_termination_warmup_ctrl_fixed_std": dict(
         credit="model",
         semivalue="loo",

@@ -128,7 +128,7 @@ CMP="benchmarks/compare.py $PIN --skip-existing --out $TT"
         step 170 python3 benchmarks/semivalue_kernels.py --dtype bfloat16 --samples 1,0 \
             --out "$OUT/semivalue_kernels_bf16_gpu.json"
         step 40 python3 $CMP --n-envs 4096 --deadline-s "$(left 50)"
-        step 5 python3 benchmarks/physics_fidelity.py --steps 100 --settings 2:4,1:4 \
+        step 5 python3 experiments/physics_fidelity.py --steps 100 --settings 2:4,1:4 \
             --out "$OUT/physics_fidelity_gpu.json"
         ;;
     envcounts)
@@ -152,7 +152,7 @@ CMP="benchmarks/compare.py $PIN --skip-existing --out $TT"
         step 250 python3 benchmarks/semivalue_kernels.py --samples 0 --out "$OUT/semivalue_kernels_gpu.json"
         step 190 python3 benchmarks/semivalue_kernels.py --dtype bfloat16 --samples 1,0 \
             --out "$OUT/semivalue_kernels_bf16_gpu.json"
-        step 110 python3 benchmarks/physics_fidelity.py --steps 100 --settings 2:4,1:4 \
+        step 110 python3 experiments/physics_fidelity.py --steps 100 --settings 2:4,1:4 \
             --out "$OUT/physics_fidelity_gpu.json"
         step 5 python3 benchmarks/env_throughput.py --batch 1024,16384,65536 --steps 100 --solver 2:4 \
             --out "$OUT/env_throughput_gpu.json"
@@ -161,7 +161,7 @@ CMP="benchmarks/compare.py $PIN --skip-existing --out $TT"
         # 8192-minibatch MB-Shapley M=1 point at 4096 envs (with its raw and MAPPO points on
         # the same card), HalfCheetah's GPU physics-fidelity rows, then both robots at 2:4
         # with HIGHEST matmul precision (is TF32 the GPU's extra error?)
-        cp -n benchmarks/results/env_throughput_gpu.json benchmarks/results/physics_fidelity_gpu.json \
+        cp -n benchmarks/results/env_throughput_gpu.json experiments/results/physics_fidelity_gpu.json \
             "$OUT/" 2>/dev/null
         step 200 python3 benchmarks/env_throughput.py --envs ant --batch 1024,16384,65536 --steps 100 \
             --solver 2:4 --out "$OUT/env_throughput_gpu.json"
@@ -169,9 +169,9 @@ CMP="benchmarks/compare.py $PIN --skip-existing --out $TT"
             --methods shared,model-1 --n-envs 4096 --model-minibatch-size 8192 \
             --out "$MB8192" --deadline-s "$(left 120)"
         PF="$OUT/physics_fidelity_precision_gpu.json"
-        step 60 python3 benchmarks/physics_fidelity.py --steps 100 --settings 2:4,1:4 \
+        step 60 python3 experiments/physics_fidelity.py --steps 100 --settings 2:4,1:4 \
             --envs halfcheetah --out "$PF"
-        step 5 python3 benchmarks/physics_fidelity.py --steps 100 --settings 2:4 \
+        step 5 python3 experiments/physics_fidelity.py --steps 100 --settings 2:4 \
             --matmul-precision highest --append --out "$PF"
         ;;
     ant-vs-brax)  # ~9 min: Ant at 4096 envs back to back on one card (raw, Brax PPO on both

@@ -1,5 +1,5 @@
-"""The benchmarks' JSON result files: a list of records, rewritten whole after each
-measurement so a killed run keeps what it has."""
+"""The JSON result files of benchmarks/ and experiments/: a list of records, rewritten whole
+after each measurement so a killed run keeps what it has."""
 
 from __future__ import annotations
 

@@ -6,8 +6,8 @@ are stepped by MuJoCo C (`mujoco.mj_step`, float64, the XML's solver options) an
 against one C control step (teacher forcing; what a learner sees), and (b) the free-running
 trajectory error and the return over the horizon. Prints a table and writes JSON.
 
-    python benchmarks/physics_fidelity.py --steps 200 \
-        --out benchmarks/results/physics_fidelity_cpu.json
+    python experiments/physics_fidelity.py --steps 200 \
+        --out experiments/results/physics_fidelity_cpu.json
 """
 
 from __future__ import annotations
@@ -20,10 +20,12 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-import records
 
 from mbca_jax.envs import load_model, make
-from mbca_jax.run import xla_flags  # noqa: E402
+from mbca_jax.run import (
+    records,
+    xla_flags,  # noqa: E402
+)
 
 
 def c_rollout(m, qpos, qvel, ctrls, n_frames):
