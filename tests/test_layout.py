@@ -99,4 +99,3 @@ def test_no_import_cycle():
 
 def test_ppo_math_does_not_read_the_config():
     assert not {i for i in MODULES["mbca_jax.learn.ppo"] if i.startswith("mbca_jax.config")}
-
