@@ -28,7 +28,7 @@ from mbca_jax.envs.build import from_config
 # semantics; only the machine code is slower.
 _jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
 
-ROBOTS = ("halfcheetah", "ant", "swimmer", "hopper", "walker2d")
+ROBOTS = ("halfcheetah", "ant", "swimmer", "hopper", "walker2d", "reacher")
 B = 48  # batch size of every jitted step (also the number of teacher-forced steps)
 # An uneven custom partition: agent 1 has two padded action slots. The same env also checks
 # truncation (episode_length=5), which saves one compile.
@@ -179,7 +179,7 @@ def _c_rollout(m, qpos, qvel, ctrls, n_frames):
 # random actions the hopper falls within 11-32 steps (seeds 0-7, MuJoCo C); with its seed 4 the
 # first 32 rows stay healthy (the rest start fallen, terminate and are left out); walker2d's
 # seed 0 stays healthy for all 48.
-TF_SEED = {"halfcheetah": 0, "ant": 3, "swimmer": 0, "hopper": 4, "walker2d": 0}
+TF_SEED = {"halfcheetah": 0, "ant": 3, "swimmer": 0, "hopper": 4, "walker2d": 0, "reacher": 0}
 TF_MIN_ROWS = {"hopper": 30}  # B for the others
 
 
@@ -228,9 +228,9 @@ def test_loading_a_robot_prints_no_known_mujoco_warning(capfd, tmp_path, monkeyp
 
 def test_solver_defaults():
     # The env runs Newton with 4 line-search steps and 2 iterations (HalfCheetah, Swimmer,
-    # Hopper) or 4 (Ant, Walker2d); MuJoCo C's reference (load_model) keeps the XML's (4 or,
-    # Swimmer, 8 iterations; 50 line-search steps).
-    its_of = {"halfcheetah": 2, "ant": 4, "swimmer": 2, "hopper": 2, "walker2d": 4}
+    # Hopper, Reacher) or 4 (Ant, Walker2d); MuJoCo C's reference (load_model) keeps the XML's
+    # (4 or, Swimmer, 8 iterations, Reacher MuJoCo's default 100; 50 line-search steps).
+    its_of = {"halfcheetah": 2, "ant": 4, "swimmer": 2, "hopper": 2, "walker2d": 4, "reacher": 2}
     assert SOLVER_DEFAULTS == {
         n: {"solver_iterations": its, "ls_iterations": 4} for n, its in its_of.items()
     }
@@ -239,7 +239,7 @@ def test_solver_defaults():
         its = its_of[name]
         assert (env.mj_model.opt.iterations, env.mj_model.opt.ls_iterations) == (its, 4)
         ref = load_model(name)
-        xml_its = 8 if name == "swimmer" else 4
+        xml_its = {"swimmer": 8, "reacher": 100}.get(name, 4)
         assert (ref.opt.iterations, ref.opt.ls_iterations) == (xml_its, 50)
     assert make("ant", solver_iterations=3, ls_iterations=7).mj_model.opt.iterations == 3
 
@@ -402,8 +402,8 @@ def test_partition_covers_every_actuator_once(name, partition):
             a[i, k] = 1.0
             np.testing.assert_array_equal(np.asarray(env.actions_to_ctrl(a)), np.eye(m.nu)[u])
     assert env.act_dim == max(len(a) for a in env.agent_actuators)
-    horizontal = {"ant": 2, "swimmer": 2}.get(name, 1)  # root x (and y) left out
-    assert env.state_dim == (m.nq - horizontal) + m.nv
+    horizontal = {"ant": 2, "swimmer": 2, "reacher": 0}.get(name, 1)  # root x (and y) left out
+    assert env.state_dim == (m.nq - horizontal) + m.nv + env.task.task_obs
 
 
 def test_custom_partition_equals_preset():
@@ -640,25 +640,53 @@ def test_truncation_at_episode_length():
     np.testing.assert_allclose(s.episode_return[0], s.reward[0], rtol=1e-6)
 
 
+def _c_tip_to_target(m, qpos, qvel, ctrl, n_frames):
+    """MuJoCo C: xpos[fingertip] - xpos[target] after one control step (as MuJoCo leaves xpos
+    after mj_step: Gymnasium's get_body_com)."""
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = qpos, qvel
+    mujoco.mj_forward(m, d)
+    d.ctrl[:] = ctrl
+    for _ in range(n_frames):
+        mujoco.mj_step(m, d)
+    return d.body("fingertip").xpos - d.body("target").xpos
+
+
 def test_rewards(robot):
     env, m = robot.env, robot.env.mj_model
-    x = _qadr(m, {"ant": "root", "swimmer": "slider1"}.get(robot.name, "rootx"))
     rng = np.random.default_rng(7)
     acts = rng.uniform(-1.5, 1.5, (B, env.n_agents, env.act_dim)).astype(np.float32)
     start = _tile(robot.settled, B)
     out = _run(robot.step, start, acts)
     keep = ~np.asarray(out.done)
     assert keep.sum() >= B // 2
-    velocity = (np.asarray(out.data.qpos[:, x]) - np.asarray(start.data.qpos[:, x])) / env.dt
     ctrl = (np.clip(acts, -1, 1) ** 2 * env.action_mask).sum(axis=(1, 2))
+    if robot.name == "reacher":  # no forward reward: minus the fingertip's distance to the target
+        ctrls = np.asarray(jax.vmap(env.actions_to_ctrl)(jnp.asarray(acts)), np.float64)
+        c_model = load_model("reacher")
+        velocity = -np.array(
+            [
+                np.linalg.norm(
+                    _c_tip_to_target(
+                        c_model, start.data.qpos[r], start.data.qvel[r], ctrls[r], env.n_frames
+                    )
+                )
+                for r in range(B)
+            ]
+        )
+    else:
+        x = _qadr(m, {"ant": "root", "swimmer": "slider1"}.get(robot.name, "rootx"))
+        velocity = (np.asarray(out.data.qpos[:, x]) - np.asarray(start.data.qpos[:, x])) / env.dt
     # each task's weights (Gymnasium v5, as Brax's): forward 1, control cost 0.1 / 0.5 / 1e-4 /
-    # 1e-3 / 1e-3, healthy reward 0 / 1 / 0 / 1 / 1 (the kept rows did not end: healthy)
+    # 1e-3 / 1e-3 / 1 (Reacher), healthy reward 0 / 1 / 0 / 1 / 1 / 0 (the kept rows did not
+    # end: healthy)
     healthy, w = {
         "halfcheetah": (0.0, 0.1),
         "ant": (1.0, 0.5),
         "swimmer": (0.0, 1e-4),
         "hopper": (1.0, 1e-3),
         "walker2d": (1.0, 1e-3),
+        "reacher": (0.0, 1.0),
     }[robot.name]
     want = velocity + healthy - w * ctrl
     np.testing.assert_allclose(np.asarray(out.reward)[keep], want[keep], rtol=1e-4, atol=1e-4)
@@ -894,6 +922,7 @@ MAMUJOCO = {
         ["foot_joint", "leg_joint", "thigh_joint"],
         ["foot_left_joint", "leg_left_joint", "thigh_left_joint"],
     ],
+    ("reacher", "2x1"): [["joint0"], ["joint1"]],
 }
 
 
@@ -921,3 +950,66 @@ def test_presets_are_mamujocos_partitions_and_bad_names_are_refused():
             )
     with pytest.raises(ValueError, match=r"a healthy angle range needs a root with one hinge"):
         make("ant", healthy_angle_range=(-1.0, 1.0))
+
+
+def test_reacher_reaches_for_a_target_in_a_disk_and_never_terminates():
+    """Reacher-v5 (gymnasium/envs/mujoco/reacher_v5.py) on Brax's model: a fixed base (the
+    world body is the root; the target's slides, which no actuator drives, are the root's
+    state), the arm's qpos reset in qpos0 ± 0.1 and qvel in ± 0.005 (uniform), the target
+    uniformly in the disk of radius 0.2 at rest; every agent observes the target's position and
+    the fingertip-to-target vector, which also ends the global state; 50-step episodes, never
+    terminated; 2 physics steps per control step; no forward reward."""
+    robot = _robot("reacher")
+    env, m = robot.env, robot.env.mj_model
+    assert env.layout.x_qpos == env.layout.z_qpos == env.layout.angle_qpos == -1
+    assert not env.terminates and env.episode_length == 50
+    assert env.n_frames == 2 and env.dt == pytest.approx(0.02)
+    assert env.n_agents == 2 and env.agent_joints == (("joint0",), ("joint1",))
+    tx, ty = _qadr(m, "target_x"), _qadr(m, "target_y")
+    vx, vy = _vadr(m, "target_x"), _vadr(m, "target_y")
+    keys = jax.random.split(jax.random.PRNGKey(3), 256)
+    resets = jax.jit(jax.vmap(env.reset))(keys)
+    qpos, qvel = np.asarray(resets.data.qpos), np.asarray(resets.data.qvel)
+    radius = np.hypot(qpos[:, tx], qpos[:, ty])
+    assert radius.max() < 0.2 and radius.max() > 0.19
+    assert 0.4 < np.mean(radius < 0.2 / np.sqrt(2)) < 0.6  # uniform in area: half inside r/sqrt 2
+    assert (qvel[:, [vx, vy]] == 0).all()
+    arm_q, arm_v = qpos[:, [_qadr(m, "joint0"), _qadr(m, "joint1")]], np.delete(qvel, [vx, vy], 1)
+    assert np.abs(arm_q).max() <= 0.1 and np.abs(arm_q).max() > 0.09
+    assert np.abs(arm_v).max() <= 5e-3 and np.abs(arm_v).max() > 4.5e-3
+    # The observed tip-to-target vector at reset is the reset state's (MuJoCo C's kinematics).
+    src = env.layout.source_size - 3
+    assert env.layout.state_index[-3:].tolist() == [src, src + 1, src + 2]
+    for r in range(4):
+        d = mujoco.MjData(m)
+        d.qpos[:] = qpos[r]
+        mujoco.mj_kinematics(m, d)
+        want = d.body("fingertip").xpos - d.body("target").xpos
+        got = np.asarray(resets.global_obs[r, -3:])
+        np.testing.assert_allclose(got, want, atol=1e-6)
+        for i in range(env.n_agents):  # every agent: target position, tip-to-target
+            row = env.layout.obs_index[i].tolist()
+            np.testing.assert_array_equal(resets.obs[r, i, row.index(tx)], qpos[r, tx])
+            np.testing.assert_allclose(resets.obs[r, i, -3:], want, atol=1e-6)
+    # 50 steps of random actions: never terminated, truncated at 50, then a fresh target whose
+    # vector in the new episode's observation is fresh too.
+    step = _jit(jax.vmap(env.step))
+    s = _dev(_tile(robot.reset(jax.random.PRNGKey(5)), B))
+    rng = np.random.default_rng(0)
+    ends = []
+    for _ in range(50):
+        acts = rng.uniform(-1, 1, (B, env.n_agents, env.act_dim)).astype(np.float32)
+        s = step(s, _dev(acts))
+        ends.append((bool(s.terminated.any()), bool(s.truncated.all())))
+    assert ends == [(False, False)] * 49 + [(False, True)]
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(s.data.qpos[0])
+    mujoco.mj_kinematics(m, d)
+    want = d.body("fingertip").xpos - d.body("target").xpos
+    np.testing.assert_allclose(np.asarray(s.global_obs[0, -3:]), want, atol=1e-6)
+    assert np.abs(np.asarray(s.next_global_obs[0, -3:]) - want).max() > 1e-3  # the old episode's
+    # forward_reward on a task without one recovers the distance term: -|tip - target|.
+    dist = -np.linalg.norm(np.asarray(s.next_global_obs[:, -3:]), axis=1)
+    np.testing.assert_allclose(env.forward_reward(s.reward, _dev(acts)), dist, atol=1e-5)
+    with pytest.raises(ValueError, match="a forward reward needs a root with a joint along x"):
+        make("reacher", forward_reward_weight=1.0)

@@ -96,3 +96,26 @@ def test_mappo_learns_to_hop_and_walk(env):
     min_step, min_return = PLANAR_MIN_RISE[env]
     assert np.all(rise > min_step), msg
     assert np.all(return_rise > min_return), msg
+
+
+# MAPPO on Reacher at LEARN's shapes with Gymnasium's 50-step episodes, measured on a 2-core
+# AMD EPYC, 3 base keys x 2 seeds (each run ~35 s with the compile): the mean reward per step
+# of the last two chunks rose over the first chunk's (~-0.80) by 0.109 .. 0.333, the mean
+# episode return by 5.0 .. 16.4 (from ~-40); with no learning (actor_lr=1e-9) by -0.005 .. 0.022
+# and -0.6 .. 0.9. Every seed: about half the smallest rise measured.
+REACH_MIN_RISE = (0.05, 2.5)  # per step, per episode
+
+
+def test_mappo_learns_to_reach():
+    cfg = dataclasses.replace(LEARN, env="reacher", credit="shared", episode_length=50)
+    _, _, m = train_chunks(cfg, full_opt=True)
+    per_chunk = m["mean_reward"].mean(axis=2)  # (chunks, seeds)
+    returns = m["episode_return_sum"].sum(axis=2) / m["episodes"].sum(axis=2)
+    rise = per_chunk[-2:].mean(axis=0) - per_chunk[0]
+    return_rise = returns[-2:].mean(axis=0) - returns[0]
+    msg = (
+        f"reacher MAPPO, per chunk and seed: reward per step\n{np.round(per_chunk, 3)}\n"
+        f"episode return\n{np.round(returns, 1)}"
+    )
+    assert np.all(rise > REACH_MIN_RISE[0]), msg
+    assert np.all(return_rise > REACH_MIN_RISE[1]), msg

@@ -5,6 +5,7 @@
 >>> back, front = ["bthigh", "bshin", "bfoot"], ["fthigh", "fshin", "ffoot"]
 >>> env = make("halfcheetah", partition=[back, front])  # same as partition="2x3"
 >>> env = make("walker2d", partition="2x3")   # one agent per leg (MaMuJoCo's Walker2d 2x3)
+>>> env = make("reacher")                     # 2 agents: shoulder and elbow (MaMuJoCo's 2x1)
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ __all__ = [
 # Brax's MuJoCo models (brax/envs/assets/*.xml) with their tasks' rewards, termination and reset
 # (brax/envs/half_cheetah.py, ant.py, swimmer.py; Hopper and Walker2d as Gymnasium's v5 tasks,
 # gymnasium/envs/mujoco/hopper_v5.py, walker2d_v5.py, whose weights Brax's hopper.py and
-# walker2d.py share; docs/GUIDE.md's table lists each).
+# walker2d.py share; Reacher as reacher_v5.py, whose code's control weight is 1 where its
+# docstring says 0.1; docs/GUIDE.md's table lists each).
 _PLANAR_V5 = TaskSpec(
     ctrl_cost_weight=1e-3,
     healthy_reward=1.0,
@@ -73,6 +75,21 @@ _SPECS: dict[str, tuple[str, TaskSpec]] = {
             _PLANAR_V5, healthy_z_range=(0.8, 2.0), healthy_angle_range=(-1.0, 1.0)
         ),
     ),
+    "reacher": (
+        "reacher.xml",
+        TaskSpec(
+            forward_reward_weight=0.0,
+            ctrl_cost_weight=1.0,
+            reach_bodies=("fingertip", "target"),
+            distance_reward_weight=1.0,
+            target_radius=0.2,
+            reset_noise_scale=0.1,
+            qvel_noise="uniform",
+            qvel_noise_scale=5e-3,
+            frame_skip=2,
+            episode_length=50,
+        ),
+    ),
 }
 ENVS = tuple(_SPECS)
 _ALIASES = {"half_cheetah": "halfcheetah", "cheetah": "halfcheetah", "walker": "walker2d"}
@@ -84,11 +101,12 @@ PARTITIONS = {
     "swimmer": ("2x1",),
     "hopper": ("3x1",),
     "walker2d": ("6x1", "2x3"),
+    "reacher": ("2x1",),
 }
 DEFAULT_PARTITION = {n: p[0] for n, p in PARTITIONS.items()}  # one agent per actuated joint
 
 # Each robot's solver settings unless overridden: Newton with 4 line-search steps and 2
-# iterations (HalfCheetah, Swimmer, Hopper) or 4 (Ant, Walker2d). Each matches MuJoCo C with the
+# iterations (HalfCheetah, Swimmer, Hopper, Reacher) or 4 (Ant, Walker2d). Each matches MuJoCo C with the
 # models' own settings (4 or 8 iterations, 50 line-search steps) to float32 in one step
 # (docs/GUIDE.md "Physics settings", tests/test_envs.py::test_one_step_matches_mujoco_c); on
 # Ant at 2 iterations no method walks in the paper's 10 M steps, at 4 MAPPO does
@@ -100,6 +118,7 @@ SOLVER_DEFAULTS = {
     "swimmer": {"solver_iterations": 2, "ls_iterations": 4},
     "hopper": {"solver_iterations": 2, "ls_iterations": 4},
     "walker2d": {"solver_iterations": 4, "ls_iterations": 4},
+    "reacher": {"solver_iterations": 2, "ls_iterations": 4},
 }
 
 _OPTIONS = (
@@ -118,6 +137,7 @@ _OPTIONS = (
     "healthy_angle_range",
     "healthy_state_range",
     "forward_reward_weight",
+    "distance_reward_weight",
 )
 
 
@@ -168,16 +188,17 @@ def make(
     """A multi-agent robot.
 
     Args:
-      name: "halfcheetah", "ant", "swimmer", "hopper" or "walker2d".
+      name: "halfcheetah", "ant", "swimmer", "hopper", "walker2d" or "reacher".
       partition: a preset (`PARTITIONS`: "6x1", "2x3" for halfcheetah; "8x1", "4x2", "2x4",
-        "2x4d" for ant; "2x1" swimmer; "3x1" hopper; "6x1", "2x3" walker2d), or a list of
-        lists of joint names (one list per agent). Default: one agent per joint.
+        "2x4d" for ant; "2x1" swimmer; "3x1" hopper; "6x1", "2x3" walker2d; "2x1" reacher), or
+        a list of lists of joint names (one list per agent). Default: one agent per joint.
       **options: obs_depth (1), root_obs (True), contact_forces (False), episode_length
-        (1000), n_frames (the task's frame skip: 5, Swimmer, Hopper and Walker2d 4),
+        (the task's: 1000, Reacher 50), n_frames (the task's frame skip: 5, Swimmer, Hopper and
+        Walker2d 4, Reacher 2),
         solver_iterations and ls_iterations (`SOLVER_DEFAULTS`: Ant 4 / 4, the others 2 / 4),
         reset_noise_scale, ctrl_cost_weight, healthy_reward, terminate_when_unhealthy,
-        healthy_z_range, healthy_angle_range, healthy_state_range, forward_reward_weight (the
-        task's defaults, `task_spec(name)`).
+        healthy_z_range, healthy_angle_range, healthy_state_range, forward_reward_weight,
+        distance_reward_weight (the task's defaults, `task_spec(name)`).
     """
     name = canonical_name(name)
     unknown = sorted(set(options) - set(_OPTIONS))
@@ -197,14 +218,15 @@ def make(
         groups = preset_partition(m, partition, name)
     else:
         groups = [list(g) if not isinstance(g, str) else [g] for g in partition]
+    task = _SPECS[name][1]
     layout = derive_layout(
         m,
         groups,
         obs_depth=int(opts.get("obs_depth", 1)),
         root_obs=bool(opts.get("root_obs", True)),
         contact_forces=bool(opts.get("contact_forces", False)),
+        task_obs=task.task_obs,
     )
-    task = _SPECS[name][1]
     task_fields = {
         k: opts[k]
         for k in (
@@ -216,6 +238,7 @@ def make(
             "healthy_angle_range",
             "healthy_state_range",
             "forward_reward_weight",
+            "distance_reward_weight",
         )
         if k in opts
     }
@@ -227,6 +250,6 @@ def make(
         layout,
         task,
         n_frames=int(opts.get("n_frames", task.frame_skip)),
-        episode_length=int(opts.get("episode_length", 1000)),
+        episode_length=int(opts.get("episode_length", task.episode_length)),
         contact_forces=bool(opts.get("contact_forces", False)),
     )

@@ -1,5 +1,5 @@
-"""Multi-agent MJX locomotion: Brax's HalfCheetah, Ant, Swimmer, Hopper and Walker2d models with
-Gymnasium's v5 rewards, one agent per set of actuated joints.
+"""Multi-agent MJX robots: Brax's HalfCheetah, Ant, Swimmer, Hopper, Walker2d and Reacher models
+with Gymnasium's v5 rewards, one agent per set of actuated joints.
 
 `MultiAgentEnv.reset(key) -> EnvState` and `MultiAgentEnv.step(state, actions) -> EnvState`
 are pure, jit- and vmap-able functions of a single environment (vmap them for a batch).
@@ -85,6 +85,21 @@ class TaskSpec:
     reset_noise_scale: float = 0.1
     frame_skip: int = 5  # physics steps per control step
     qvel_noise: str = "normal"  # reset velocities: scale * N(0, 1), or "uniform" in ±scale
+    qvel_noise_scale: float | None = None  # the velocities' scale; None: reset_noise_scale
+    episode_length: int = 1000  # steps before an episode is truncated, unless overridden
+    # A reaching task (Reacher): the names of the tip body and the target body. The reward adds
+    # -distance_reward_weight · |xpos[tip] - xpos[target]| (the bodies' positions as MuJoCo
+    # leaves them after the step, like Gymnasium's get_body_com), the global state and the
+    # root's state end with xpos[tip] - xpos[target], and at reset the target body's two slide
+    # joints are drawn uniformly in a disk of radius target_radius around the origin, at rest.
+    reach_bodies: tuple[str, str] | None = None
+    distance_reward_weight: float = 1.0
+    target_radius: float = 0.0
+
+    @property
+    def task_obs(self) -> int:
+        """How many entries the task appends to the global state (the tip-to-target vector)."""
+        return 3 if self.reach_bodies is not None else 0
 
 
 def _strong(tree: Any) -> Any:
@@ -138,6 +153,28 @@ class MultiAgentEnv:
         self._rest_source = state_index[self._rest_state]
         if task.healthy_angle_range is not None and self._angle_state < 0:
             raise ValueError(f"{name}: a healthy angle range needs a root with one hinge joint")
+        if task.forward_reward_weight != 0.0 and layout.x_qpos < 0:
+            raise ValueError(f"{name}: a forward reward needs a root with a joint along x")
+        self._reach, self._target_qpos, self._target_qvel = None, None, None
+        if task.reach_bodies is not None:
+            ids = [
+                mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, b) for b in task.reach_bodies
+            ]
+            if min(ids) < 0:
+                raise ValueError(f"{name}: reach bodies {task.reach_bodies} are not all bodies")
+            self._reach = tuple(ids)
+        if task.target_radius > 0.0:
+            target = self._reach[1] if self._reach else -1
+            slides = [
+                j
+                for j in range(mj_model.njnt)
+                if mj_model.jnt_bodyid[j] == target
+                and mj_model.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE
+            ]
+            if len(slides) != 2:
+                raise ValueError(f"{name}: a target radius needs a target body with two slides")
+            self._target_qpos = np.array([mj_model.jnt_qposadr[j] for j in slides])
+            self._target_qvel = np.array([mj_model.jnt_dofadr[j] for j in slides])
 
     # -- shapes -----------------------------------------------------------------------------
     n_agents = property(lambda self: self.layout.n_agents)
@@ -155,8 +192,23 @@ class MultiAgentEnv:
         )
 
     # -- observations -----------------------------------------------------------------------
-    def _source(self, qpos: jax.Array, qvel: jax.Array, cfrc: jax.Array) -> jax.Array:
-        return jnp.concatenate([qpos, qvel, cfrc.reshape(-1)])
+    def _source(
+        self, qpos: jax.Array, qvel: jax.Array, cfrc: jax.Array, task: jax.Array | None = None
+    ) -> jax.Array:
+        parts = [qpos, qvel, cfrc.reshape(-1)]
+        return jnp.concatenate(parts if task is None else [*parts, task])
+
+    def _tip_to_target(self, xpos: jax.Array) -> jax.Array | None:
+        """A reaching task's xpos[tip] - xpos[target] (3,) from body positions (nbody, 3)."""
+        if self._reach is None:
+            return None
+        return xpos[self._reach[0]] - xpos[self._reach[1]]
+
+    def _fresh_tip_to_target(self, data: mjx.Data) -> jax.Array | None:
+        """The tip-to-target vector of data's qpos (forward kinematics), for a reset state."""
+        if self._reach is None:
+            return None
+        return self._tip_to_target(mjx.kinematics(self.mjx_model, data).xpos)
 
     def _observe(self, src: jax.Array) -> tuple[jax.Array, jax.Array]:
         obs = jnp.where(self._obs_mask, src[self._obs_index], 0.0)
@@ -177,10 +229,19 @@ class MultiAgentEnv:
         s = self.task.reset_noise_scale
         qpos = self._init_qpos + jax.random.uniform(k1, (self.mj_model.nq,), minval=-s, maxval=s)
         nv = self.mj_model.nv
+        if self.task.qvel_noise_scale is not None:
+            s = self.task.qvel_noise_scale
         if self.task.qvel_noise == "uniform":
             qvel = jax.random.uniform(k2, (nv,), minval=-s, maxval=s)
         else:
             qvel = s * jax.random.normal(k2, (nv,))
+        if self._target_qpos is not None:  # uniform in the disk, at rest
+            k_r, k_a = jax.random.split(jax.random.fold_in(key, 1))
+            r = self.task.target_radius * jnp.sqrt(jax.random.uniform(k_r))
+            angle = 2.0 * jnp.pi * jax.random.uniform(k_a)
+            xy = jnp.stack([r * jnp.cos(angle), r * jnp.sin(angle)])
+            qpos = qpos.at[self._target_qpos].set(xy)
+            qvel = qvel.at[self._target_qvel].set(0.0)
         return qpos, qvel
 
     def _unit_quaternions(self, qpos: jax.Array) -> jax.Array:
@@ -212,7 +273,8 @@ class MultiAgentEnv:
         qpos, qvel = self._initial_qpos_qvel(init_key)
         qpos = self._unit_quaternions(qpos)  # what mjx.forward writes back into qpos
         data = mjx.make_data(self.mjx_model).replace(qpos=qpos, qvel=qvel)
-        src = self._source(data.qpos, data.qvel, jnp.zeros((self.mj_model.nbody, 6)))
+        zeros = jnp.zeros((self.mj_model.nbody, 6))
+        src = self._source(data.qpos, data.qvel, zeros, self._fresh_tip_to_target(data))
         obs, gobs = self._observe(src)
         f32 = jnp.zeros((), jnp.float32)
         state = EnvState(
@@ -254,7 +316,8 @@ class MultiAgentEnv:
         self, reward: jax.Array, actions: jax.Array, terminated: jax.Array | None = None
     ) -> jax.Array:
         """forward_reward_weight · x-velocity, recovered from step rewards (...,) and the
-        actions (..., N, A) given to `step`: reward − healthy reward + control cost. Exact for
+        actions (..., N, A) given to `step`: reward − healthy reward + control cost (on a
+        reaching task, which has no forward reward, the distance term). Exact for
         every finite step of these tasks (a non-terminating one is taken as healthy) given
         `terminated` (...,) where the task pays no healthy reward on the step that terminates
         (Gymnasium v5's Hopper, Walker2d); without it every step is taken as paid."""
@@ -360,7 +423,11 @@ class MultiAgentEnv:
             return mjx.step(self.mjx_model, d), None
 
         data, _ = jax.lax.scan(physics, data0, None, length=self.n_frames)
-        x_velocity = (data.qpos[lay.x_qpos] - data0.qpos[lay.x_qpos]) / self.dt
+        if lay.x_qpos >= 0:
+            x_velocity = (data.qpos[lay.x_qpos] - data0.qpos[lay.x_qpos]) / self.dt
+            forward = t.forward_reward_weight * x_velocity
+        else:
+            forward = jnp.zeros((), jnp.float32)  # a fixed base (checked: no forward weight)
         ctrl_cost = self.ctrl_cost(actions)
         finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
         healthy = finite
@@ -374,7 +441,10 @@ class MultiAgentEnv:
         healthy_reward = (
             t.healthy_reward if self._pays_on_termination else t.healthy_reward * healthy
         )
-        reward = t.forward_reward_weight * x_velocity + healthy_reward - ctrl_cost
+        reward = forward + healthy_reward - ctrl_cost
+        tip_to_target = self._tip_to_target(data.xpos)
+        if tip_to_target is not None:
+            reward = reward - t.distance_reward_weight * jnp.linalg.norm(tip_to_target)
         reward = jnp.where(finite, reward, 0.0)
         terminated = ~finite | (~healthy if t.terminate_when_unhealthy else jnp.zeros((), bool))
         step_count = state.step_count + 1
@@ -382,7 +452,7 @@ class MultiAgentEnv:
         done = terminated | truncated
 
         cfrc = self._contact(data)
-        _, next_gobs = self._observe(self._source(data.qpos, data.qvel, cfrc))
+        _, next_gobs = self._observe(self._source(data.qpos, data.qvel, cfrc, tip_to_target))
         next_gobs = jnp.where(finite, next_gobs, 0.0)
 
         # Auto-reset the physics of finished episodes (cheap: qpos/qvel only; mjx.step
@@ -397,7 +467,12 @@ class MultiAgentEnv:
             qacc_warmstart=jnp.where(done, 0.0, data.qacc_warmstart),
             time=jnp.where(done, 0.0, data.time),
         )
-        obs, gobs = self._observe(self._source(qpos, qvel, jnp.where(done, 0.0, cfrc)))
+        if tip_to_target is not None:
+            fresh = self._fresh_tip_to_target(data.replace(qpos=qpos0))
+            tip_to_target = jnp.where(done, fresh, tip_to_target)
+        obs, gobs = self._observe(
+            self._source(qpos, qvel, jnp.where(done, 0.0, cfrc), tip_to_target)
+        )
 
         prev_return = jnp.where(state.done, 0.0, state.episode_return)
         prev_length = jnp.where(state.done, 0, state.episode_length)

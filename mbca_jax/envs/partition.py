@@ -9,6 +9,9 @@ Vocabulary
 - *root joints*: the joints of the root body (the torso): a free joint (Ant) or slides and a
   hinge (HalfCheetah). They are nobody's to drive; their state is the paper's "root agent"
   observation, given to every agent when ``root_obs`` is on.
+- *fixed base*: a model with several jointed children of the world body (Reacher: the arm and
+  its target) has the world body as its root: no root joints, and the joints no actuator
+  drives (the target's slides) take their place in the root's state.
 - *limb*: the actuated joints in the subtree of one child body of the root body.
 - *joint tree*: actuated joints plus a root node; a joint's parent is the nearest actuated
   joint on an ancestor body (or the root). ``obs_depth`` counts hops in this tree.
@@ -49,11 +52,11 @@ class Layout:
     state_index: np.ndarray  # (S,) int: source indices of the global state
     root_state_index: np.ndarray  # (R,) int: source indices of the root's state
     neighbours: tuple[tuple[str, ...], ...]  # joints (not own) each agent observes the qpos of
-    x_qpos: int  # qpos address of the root's forward (x) position
+    x_qpos: int  # qpos address of the root's forward (x) position, -1 when it has none
     z_qpos: int  # qpos address of the root's height, -1 when the root has none
     z_offset: float  # the root's height above the floor is qpos[z_qpos] + z_offset
     angle_qpos: int  # qpos address of the root's one hinge (planar robots' pitch), -1: none
-    source_size: int  # len(concat(qpos, qvel, cfrc_ext.ravel()))
+    source_size: int  # len(concat(qpos, qvel, cfrc_ext.ravel(), task entries))
 
     @property
     def n_agents(self) -> int:
@@ -78,10 +81,12 @@ class Layout:
 
 
 def _root_body(m: mujoco.MjModel) -> int:
+    """The robot's root: the one jointed child of the world body (a floating torso), or the
+    world body itself (0) where there are several (a fixed base beside free objects)."""
     children = [b for b in range(1, m.nbody) if m.body_parentid[b] == 0 and m.body_jntnum[b] > 0]
-    if len(children) != 1:
-        raise ValueError("expected exactly one jointed child of the world body (the robot's root)")
-    return children[0]
+    if not children:
+        raise ValueError("expected a jointed child of the world body (the robot's root)")
+    return children[0] if len(children) == 1 else 0
 
 
 def _ancestors(m: mujoco.MjModel, b: int) -> list[int]:
@@ -233,11 +238,18 @@ def _height_offset(m: mujoco.MjModel, root: int, z_qpos: int) -> float:
     return float(d.xpos[root][2] - m.qpos0[z_qpos])
 
 
-def _root(m: mujoco.MjModel) -> _Root:
+def _root(m: mujoco.MjModel, task_obs: int = 0) -> _Root:
     """The root's joints: the global state is qpos minus the root's horizontal position, then
-    qvel; the root's own state is what `root_obs` adds to every agent's observation."""
+    qvel, then `task_obs` task entries (the source's last); the root's own state is what
+    `root_obs` adds to every agent's observation: the root joints' state (on a fixed base, the
+    state of the joints no actuator drives), then the task entries."""
     root = _root_body(m)
     root_joints = [j for j in range(m.njnt) if m.jnt_bodyid[j] == root]
+    if root == 0:
+        driven = set(_actuated_joints(m))
+        state_joints = [j for j in range(m.njnt) if j not in driven]
+    else:
+        state_joints = root_joints
     nq, nv = m.nq, m.nv
     horizontal: set[int] = set()
     x_qpos, z_qpos = -1, -1
@@ -254,16 +266,16 @@ def _root(m: mujoco.MjModel) -> _Root:
                     x_qpos = adr
             elif abs(axis[2]) > 1 - 1e-6:
                 z_qpos = adr
-    if x_qpos < 0:
-        raise ValueError("the root has no joint along x: cannot measure forward velocity")
     hinges = [j for j in root_joints if int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_HINGE)]
     angle_qpos = int(m.jnt_qposadr[hinges[0]]) if len(hinges) == 1 else -1
     z_offset = _height_offset(m, root, z_qpos) if z_qpos >= 0 else 0.0
+    tail = nq + nv + 6 * m.nbody  # the task entries follow cfrc_ext in the source
+    task = [tail + k for k in range(task_obs)]
     state_index = np.array(
-        [q for q in range(nq) if q not in horizontal] + [nq + v for v in range(nv)]
+        [q for q in range(nq) if q not in horizontal] + [nq + v for v in range(nv)] + task
     )
     root_q, root_v = [], []
-    for j in root_joints:
+    for j in state_joints:
         adr, dadr = int(m.jnt_qposadr[j]), int(m.jnt_dofadr[j])
         width_q = {0: 7, 1: 4}.get(int(m.jnt_type[j]), 1)
         width_v = {0: 6, 1: 3}.get(int(m.jnt_type[j]), 1)
@@ -276,7 +288,7 @@ def _root(m: mujoco.MjModel) -> _Root:
         z_offset,
         angle_qpos,
         state_index,
-        np.array(root_q + root_v, dtype=np.int64),
+        np.array(root_q + root_v + task, dtype=np.int64),
     )
 
 
@@ -320,6 +332,7 @@ def derive_layout(
     obs_depth: int = 1,
     root_obs: bool = True,
     contact_forces: bool = False,
+    task_obs: int = 0,
 ) -> Layout:
     """Index tables for `partition` (joint names per agent) of model `m`.
 
@@ -327,14 +340,16 @@ def derive_layout(
     actuated joints within `obs_depth` hops (not its own), the root's state (if `root_obs`),
     and the external contact forces ``cfrc_ext`` of its own joints' bodies (if
     `contact_forces`). The global state is the standard single-agent observation: qpos without
-    the root's horizontal position, then qvel.
+    the root's horizontal position, then qvel, then the `task_obs` entries a task appends to
+    the source (Reacher's fingertip-to-target vector), which every agent sees with the root's
+    state.
     """
     if obs_depth < 0:
         raise ValueError(f"obs_depth must be >= 0, got {obs_depth}")
     act_of = _actuated_joints(m)
     by_name = {joint_name(m, j): j for j in act_of}
     _check_partition(m, partition, by_name)
-    root = _root(m)
+    root = _root(m, task_obs)
     for j in act_of:
         if int(m.jnt_type[j]) not in (
             int(mujoco.mjtJoint.mjJNT_HINGE),
@@ -377,5 +392,5 @@ def derive_layout(
         z_qpos=root.z_qpos,
         z_offset=root.z_offset,
         angle_qpos=root.angle_qpos,
-        source_size=m.nq + m.nv + 6 * m.nbody,
+        source_size=m.nq + m.nv + 6 * m.nbody + task_obs,
     )
