@@ -40,11 +40,15 @@ class TrainConfig:
     """Everything that defines a training run (paper defaults where the paper gives them)."""
 
     # Environment
-    env: str = _field("halfcheetah", "robot: halfcheetah, ant, swimmer, hopper or walker2d")
+    env: str = _field(
+        "halfcheetah",
+        "robot: halfcheetah, ant, swimmer, hopper, walker2d or reacher (Gymnasium's Reacher "
+        "runs 50-step episodes: --episode-length 50)",
+    )
     partition: str | tuple[tuple[str, ...], ...] | None = _field(
         None,
         "agents: a preset (halfcheetah 6x1|2x3, ant 8x1|4x2|2x4|2x4d, swimmer 2x1, hopper 3x1, "
-        "walker2d 6x1|2x3), or joint names per"
+        "walker2d 6x1|2x3, reacher 2x1), or joint names per"
         " agent as "
         '\'a,b;c,d\' or JSON [["a","b"],["c","d"]] (default: one agent per joint)',
     )
@@ -60,7 +64,8 @@ class TrainConfig:
     episode_length: int = _field(1000, "steps before an episode is truncated")
     solver_iterations: int = _field(
         0,
-        "MJX Newton solver iterations; 0 = the robot's own: 2 (HalfCheetah, Swimmer, Hopper) "
+        "MJX Newton solver iterations; 0 = the robot's own: 2 (HalfCheetah, Swimmer, Hopper, "
+        "Reacher) "
         "or 4 (Ant, Walker2d) (docs/GUIDE.md, "
         "Physics settings)",
     )
@@ -68,7 +73,7 @@ class TrainConfig:
     ctrl_cost_scale: float = _field(
         1.0,
         "multiply the task's control-cost weight (HalfCheetah 0.1, Ant 0.5, Swimmer 1e-4, "
-        "Hopper and Walker2d 1e-3) by "
+        "Hopper and Walker2d 1e-3, Reacher 1) by "
         "this; 1 = the task"
         " as published, 0 = no control cost (a diagnostic: it changes the reward, so returns are "
         "not comparable with published ones)",
