@@ -28,7 +28,8 @@ from mbca_jax.envs.build import from_config
 # semantics; only the machine code is slower.
 _jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
 
-ROBOTS = ("halfcheetah", "ant", "swimmer", "hopper", "walker2d", "reacher")
+# HumanoidStandup (Humanoid's model lying down, another ~1 min of compiles) has its own test.
+ROBOTS = ("halfcheetah", "ant", "swimmer", "hopper", "walker2d", "reacher", "humanoid")
 B = 48  # batch size of every jitted step (also the number of teacher-forced steps)
 # An uneven custom partition: agent 1 has two padded action slots. The same env also checks
 # truncation (episode_length=5), which saves one compile.
@@ -179,8 +180,16 @@ def _c_rollout(m, qpos, qvel, ctrls, n_frames):
 # random actions the hopper falls within 11-32 steps (seeds 0-7, MuJoCo C); with its seed 4 the
 # first 32 rows stay healthy (the rest start fallen, terminate and are left out); walker2d's
 # seed 0 stays healthy for all 48.
-TF_SEED = {"halfcheetah": 0, "ant": 3, "swimmer": 0, "hopper": 4, "walker2d": 0, "reacher": 0}
-TF_MIN_ROWS = {"hopper": 30}  # B for the others
+TF_SEED = {
+    "halfcheetah": 0,
+    "ant": 3,
+    "swimmer": 0,
+    "hopper": 4,
+    "walker2d": 0,
+    "reacher": 0,
+    "humanoid": 0,
+}
+TF_MIN_ROWS = {"hopper": 30, "humanoid": 20}  # B for the others
 
 
 def _teacher_forced_errors(robot: Robot, step, seed: int):
@@ -231,15 +240,16 @@ def test_solver_defaults():
     # Hopper, Reacher) or 4 (Ant, Walker2d); MuJoCo C's reference (load_model) keeps the XML's
     # (4 or, Swimmer, 8 iterations, Reacher MuJoCo's default 100; 50 line-search steps).
     its_of = {"halfcheetah": 2, "ant": 4, "swimmer": 2, "hopper": 2, "walker2d": 4, "reacher": 2}
+    its_of |= {"humanoid": 4, "humanoidstandup": 8}
     assert SOLVER_DEFAULTS == {
         n: {"solver_iterations": its, "ls_iterations": 4} for n, its in its_of.items()
     }
-    for name in ROBOTS:
+    for name in its_of:
         env = make(name)
         its = its_of[name]
         assert (env.mj_model.opt.iterations, env.mj_model.opt.ls_iterations) == (its, 4)
         ref = load_model(name)
-        xml_its = {"swimmer": 8, "reacher": 100}.get(name, 4)
+        xml_its = {"swimmer": 8, "reacher": 100, "humanoid": 8, "humanoidstandup": 8}.get(name, 4)
         assert (ref.opt.iterations, ref.opt.ls_iterations) == (xml_its, 50)
     assert make("ant", solver_iterations=3, ls_iterations=7).mj_model.opt.iterations == 3
 
@@ -311,7 +321,10 @@ MAPPING_CASES = [(n, p) for n in ROBOTS for p in PARTITIONS[n]] + [("halfcheetah
 MAPPING_IDS = [f"{n}-{p if isinstance(p, str) else 'uneven'}" for n, p in MAPPING_CASES]
 # Stepped (one compile each): all but Ant's 2x4d, the same 8 actuators as its 2x4 regrouped,
 # whose slots test_partition_covers_every_actuator_once maps without stepping.
-STEPPED = [i for i, c in enumerate(MAPPING_CASES) if c != ("ant", "2x4d")]
+# Likewise Humanoid's 9|8, its 17x1's actuators regrouped (a Humanoid step compiles in ~30 s).
+STEPPED = [
+    i for i, c in enumerate(MAPPING_CASES) if c not in (("ant", "2x4d"), ("humanoid", "9|8"))
+]
 
 
 def _mapping_env(name, partition):
@@ -400,9 +413,10 @@ def test_partition_covers_every_actuator_once(name, partition):
         for k, u in enumerate(acts):  # one slot drives exactly its actuator
             a = np.zeros((env.n_agents, env.act_dim), np.float32)
             a[i, k] = 1.0
-            np.testing.assert_array_equal(np.asarray(env.actions_to_ctrl(a)), np.eye(m.nu)[u])
+            top = m.actuator_ctrlrange[u, 1]  # +1 is the top of the range (Humanoid's 0.4)
+            np.testing.assert_allclose(np.asarray(env.actions_to_ctrl(a)), np.eye(m.nu)[u] * top)
     assert env.act_dim == max(len(a) for a in env.agent_actuators)
-    horizontal = {"ant": 2, "swimmer": 2, "reacher": 0}.get(name, 1)  # root x (and y) left out
+    horizontal = {"ant": 2, "swimmer": 2, "reacher": 0, "humanoid": 2}.get(name, 1)  # root x, y
     assert env.state_dim == (m.nq - horizontal) + m.nv + env.task.task_obs
 
 
@@ -462,7 +476,7 @@ def test_reset_sets_qpos_with_a_unit_root_quaternion_and_qvel_only(robot):
         np.testing.assert_allclose(got[adr : adr + 4], q / np.linalg.norm(q), atol=1e-6)
         assert abs(np.linalg.norm(got[adr : adr + 4].astype(np.float64)) - 1.0) < 1e-6
     np.testing.assert_allclose(got[~quat], qpos[~quat], rtol=1e-6, atol=1e-7)
-    assert len(free) == (1 if robot.name == "ant" else 0)  # halfcheetah's root is planar
+    assert len(free) == (robot.name in ("ant", "humanoid"))  # halfcheetah's root is planar
     assert float(np.abs(np.asarray(s.data.qacc_warmstart)).max()) == 0.0
 
 
@@ -486,8 +500,8 @@ def test_shapes_and_dtypes_under_vmap(robot):
 
 
 def test_helpful_errors():
-    with pytest.raises(ValueError, match=r"unknown env 'humanoid'; allowed: halfcheetah, ant"):
-        make("humanoid")
+    with pytest.raises(ValueError, match=r"unknown env 'pusher'; allowed: halfcheetah, ant"):
+        make("pusher")
     with pytest.raises(
         ValueError, match=r"unknown partition '3x3' for ant; allowed: 8x1, 4x2, 2x4"
     ):
@@ -652,6 +666,26 @@ def _c_tip_to_target(m, qpos, qvel, ctrl, n_frames):
     return d.body("fingertip").xpos - d.body("target").xpos
 
 
+def _c_contact_cost(m_env, start, acts, env, weight=5e-7):
+    """MuJoCo C, the env's solver settings, from each start row's qpos, qvel and warm start:
+    min(weight · Σ cfrc_ext², 10) after one control step (Gymnasium's contact cost), and the
+    qpos reached."""
+    ctrls = np.asarray(jax.vmap(env.actions_to_ctrl)(jnp.asarray(acts)), np.float64)
+    out, qpos = [], []
+    for r in range(len(acts)):
+        d = mujoco.MjData(m_env)
+        d.qpos[:], d.qvel[:] = start.data.qpos[r], start.data.qvel[r]
+        d.qacc_warmstart[:] = start.data.qacc_warmstart[r]
+        mujoco.mj_forward(m_env, d)
+        d.ctrl[:] = ctrls[r]
+        for _ in range(env.n_frames):
+            mujoco.mj_step(m_env, d)
+        mujoco.mj_rnePostConstraint(m_env, d)
+        out.append(min(weight * float(np.sum(d.cfrc_ext**2)), 10.0))
+        qpos.append(d.qpos.copy())
+    return np.array(out), np.array(qpos)
+
+
 def test_rewards(robot):
     env, m = robot.env, robot.env.mj_model
     rng = np.random.default_rng(7)
@@ -674,12 +708,18 @@ def test_rewards(robot):
                 for r in range(B)
             ]
         )
+    elif robot.name == "humanoid":  # 1.25 x the centre of mass's x-velocity, minus contact cost
+        share = m.body_mass / m.body_mass.sum()
+        com = lambda d: np.asarray(d.xipos)[:, :, 0] @ share
+        velocity = 1.25 * (com(out.data) - com(start.data)) / env.dt
+        ctrl = (np.asarray(jax.vmap(env.actions_to_ctrl)(jnp.asarray(acts))) ** 2).sum(axis=1)
+        velocity -= _c_contact_cost(m, start, acts, env)[0]
     else:
         x = _qadr(m, {"ant": "root", "swimmer": "slider1"}.get(robot.name, "rootx"))
         velocity = (np.asarray(out.data.qpos[:, x]) - np.asarray(start.data.qpos[:, x])) / env.dt
     # each task's weights (Gymnasium v5, as Brax's): forward 1, control cost 0.1 / 0.5 / 1e-4 /
-    # 1e-3 / 1e-3 / 1 (Reacher), healthy reward 0 / 1 / 0 / 1 / 1 / 0 (the kept rows did not
-    # end: healthy)
+    # 1e-3 / 1e-3 / 1 (Reacher) / 0.1 (Humanoid, on ctrl in ±0.4), healthy reward 0 / 1 / 0 /
+    # 1 / 1 / 0 / 5 (the kept rows did not end: healthy)
     healthy, w = {
         "halfcheetah": (0.0, 0.1),
         "ant": (1.0, 0.5),
@@ -687,11 +727,15 @@ def test_rewards(robot):
         "hopper": (1.0, 1e-3),
         "walker2d": (1.0, 1e-3),
         "reacher": (0.0, 1.0),
+        "humanoid": (5.0, 0.1),
     }[robot.name]
     want = velocity + healthy - w * ctrl
-    np.testing.assert_allclose(np.asarray(out.reward)[keep], want[keep], rtol=1e-4, atol=1e-4)
+    # Humanoid's contact cost is MuJoCo C's, whose contact forces leave MJX's by up to ~2e-3
+    # of cost (3 of these 48 rows, at contact onsets; the others agree to 1e-5).
+    tol = 5e-3 if robot.name == "humanoid" else 1e-4
+    np.testing.assert_allclose(np.asarray(out.reward)[keep], want[keep], rtol=1e-4, atol=tol)
     forward = np.asarray(env.forward_reward(out.reward, jnp.asarray(acts)))
-    np.testing.assert_allclose(forward[keep], velocity[keep], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(forward[keep], velocity[keep], rtol=1e-4, atol=tol)
     np.testing.assert_allclose(out.episode_return, out.reward + start.episode_return, rtol=1e-6)
 
 
@@ -923,7 +967,15 @@ MAMUJOCO = {
         ["foot_left_joint", "leg_left_joint", "thigh_left_joint"],
     ],
     ("reacher", "2x1"): [["joint0"], ["joint1"]],
+    ("humanoid", "9|8"): [
+        ["abdomen_x", "abdomen_y", "abdomen_z"]
+        + [
+            f"{side}_{j}" for side in ("right", "left") for j in ("shoulder1", "shoulder2", "elbow")
+        ],
+        [f"{side}_{j}" for side in ("right", "left") for j in ("hip_x", "hip_y", "hip_z", "knee")],
+    ],
 }
+MAMUJOCO[("humanoidstandup", "9|8")] = MAMUJOCO[("humanoid", "9|8")]
 
 
 def test_presets_are_mamujocos_partitions_and_bad_names_are_refused():
@@ -1013,3 +1065,84 @@ def test_reacher_reaches_for_a_target_in_a_disk_and_never_terminates():
     np.testing.assert_allclose(env.forward_reward(s.reward, _dev(acts)), dist, atol=1e-5)
     with pytest.raises(ValueError, match="a forward reward needs a root with a joint along x"):
         make("reacher", forward_reward_weight=1.0)
+
+
+def test_humanoid_health_rule_and_centre_of_mass_reward():
+    """Humanoid-v5 (gymnasium/envs/mujoco/humanoid_v5.py): healthy while the torso's z is in
+    the open (1.0, 2.0); an unhealthy step terminates (not truncated) and pays no healthy
+    reward; qpos and qvel reset uniformly in ± 1e-2; the bodies' inertial positions at reset
+    are the reset state's (MuJoCo C's kinematics), so the first step's centre-of-mass velocity
+    starts from the right place."""
+    robot = _robot("humanoid")
+    env, m = robot.env, robot.env.mj_model
+    assert env.terminates and env.n_frames == 5 and env.dt == pytest.approx(0.015)
+    z = _qadr(m, "root") + 2
+    start = robot.settled
+    rows = []
+    # Below (upside down: only the feet collide, so nothing pushes the torso back above 1.0
+    # within the step), above, unchanged (healthy).
+    for height, quat in ((0.95, [0.0, 1.0, 0.0, 0.0]), (2.05, None), (None, None)):
+        qpos = start.data.qpos.copy()
+        if height is not None:
+            qpos[z] = height
+        if quat is not None:
+            qpos[z + 1 : z + 5] = quat
+        rows.append(start.replace(data=start.data.replace(qpos=qpos)))
+    acts = np.zeros((3, env.n_agents, env.act_dim), np.float32)
+    out = _run(robot.step, _stack(rows), acts)
+    np.testing.assert_array_equal(np.asarray(out.terminated), [True, True, False])
+    assert not np.asarray(out.truncated).any()
+    forward = np.asarray(env.forward_reward(out.reward, jnp.asarray(acts), out.terminated))
+    np.testing.assert_allclose(np.asarray(out.reward) - forward, [0.0, 0.0, 5.0], atol=1e-5)
+    np.testing.assert_array_equal(
+        np.asarray(env.healthy_state(out.next_global_obs)), ~np.asarray(out.terminated)
+    )
+    gz = env.layout.state_index.tolist().index(z)
+    probe = np.stack([np.asarray(out.next_global_obs[2])] * 4)
+    probe[:, gz] = [1.0, 1.01, 1.99, 2.0]
+    np.testing.assert_array_equal(np.asarray(env.healthy_state(probe)), [False, True, True, False])
+    # The terminated rows auto-reset: qpos0 ± 1e-2 (the quaternion made unit by the step).
+    fresh = np.asarray(out.data.qpos[:2])
+    assert np.abs(fresh[:, :3] - m.qpos0[:3]).max() <= 1e-2 + 1e-6
+    for r in range(2):  # xipos of the fresh state = its kinematics (the next step's COM start)
+        d = mujoco.MjData(m)
+        d.qpos[:] = fresh[r]
+        mujoco.mj_kinematics(m, d)
+        np.testing.assert_allclose(np.asarray(out.data.xipos[r]), d.xipos, atol=1e-5)
+    s = robot.reset(jax.random.PRNGKey(2))
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(s.data.qpos)
+    mujoco.mj_kinematics(m, d)
+    np.testing.assert_allclose(np.asarray(s.data.xipos), d.xipos, atol=1e-5)
+    qvel = np.stack(
+        [np.asarray(robot.reset(k).data.qvel) for k in jax.random.split(jax.random.PRNGKey(3), 32)]
+    )
+    assert np.abs(qvel).max() <= 1e-2 and np.abs(qvel).max() > 9e-3  # uniform, not normal
+
+
+def test_humanoidstandup_rewards_height_and_never_terminates():
+    """HumanoidStandup-v5 (humanoidstandup_v5.py): reward = z / (physics timestep) + 1 -
+    0.1 Σ ctrl² - min(5e-7 Σ cfrc_ext², 10) (hand-computed from MuJoCo C, started from the
+    env's state), never terminated, even on the floor; 8 solver iterations (at 4 one of 16
+    rows leaves MuJoCo C by 0.01 in qpos within a step)."""
+    env, step = _stepper("humanoidstandup")
+    m = env.mj_model
+    assert not env.terminates and env.n_agents == 17
+    n = 8
+    s = _dev(_tile(jax.jit(env.reset)(jax.random.PRNGKey(0)), B))
+    zeros = _dev(np.zeros((B, env.n_agents, env.act_dim), np.float32))
+    for _ in range(10):  # lying on the floor
+        s = step(s, zeros)
+    start = _row(jax.tree.map(np.asarray, s), slice(0, n))
+    rng = np.random.default_rng(3)
+    acts = rng.uniform(-1, 1, (n, env.n_agents, env.act_dim)).astype(np.float32)
+    out = _run(step, start, acts)
+    assert not np.asarray(out.done).any()
+    z = np.asarray(out.data.qpos[:, 2])
+    assert (z < 0.5).all()  # on the floor: no health rule ends it
+    contact, q_c = _c_contact_cost(m, start, acts, env, weight=0.5e-6)
+    np.testing.assert_allclose(z, q_c[:, 2], atol=1e-5)  # MJX's height is MuJoCo C's
+    assert contact.max() > 0.01  # it lies on the floor
+    ctrl = (np.asarray(jax.vmap(env.actions_to_ctrl)(jnp.asarray(acts))) ** 2).sum(axis=1)
+    want = q_c[:, 2] / m.opt.timestep + 1.0 - 0.1 * ctrl - contact
+    np.testing.assert_allclose(np.asarray(out.reward), want, rtol=1e-4, atol=1e-3)

@@ -6,6 +6,7 @@
 >>> env = make("halfcheetah", partition=[back, front])  # same as partition="2x3"
 >>> env = make("walker2d", partition="2x3")   # one agent per leg (MaMuJoCo's Walker2d 2x3)
 >>> env = make("reacher")                     # 2 agents: shoulder and elbow (MaMuJoCo's 2x1)
+>>> env = make("humanoid", partition="9|8")   # upper body against legs (MaMuJoCo's 9|8)
 """
 
 from __future__ import annotations
@@ -37,7 +38,8 @@ __all__ = [
 # (brax/envs/half_cheetah.py, ant.py, swimmer.py; Hopper and Walker2d as Gymnasium's v5 tasks,
 # gymnasium/envs/mujoco/hopper_v5.py, walker2d_v5.py, whose weights Brax's hopper.py and
 # walker2d.py share; Reacher as reacher_v5.py, whose code's control weight is 1 where its
-# docstring says 0.1; docs/GUIDE.md's table lists each).
+# docstring says 0.1; Humanoid and HumanoidStandup as humanoid_v5.py, humanoidstandup_v5.py;
+# docs/GUIDE.md's table lists each).
 _PLANAR_V5 = TaskSpec(
     ctrl_cost_weight=1e-3,
     healthy_reward=1.0,
@@ -90,9 +92,46 @@ _SPECS: dict[str, tuple[str, TaskSpec]] = {
             episode_length=50,
         ),
     ),
+    "humanoid": (
+        "humanoid.xml",
+        TaskSpec(
+            forward_reward_weight=1.25,
+            forward_velocity="com",
+            ctrl_cost_weight=0.1,
+            ctrl_cost_on_ctrl=True,
+            contact_cost_weight=5e-7,
+            contact_cost_max=10.0,
+            healthy_reward=5.0,
+            terminate_when_unhealthy=True,
+            healthy_z_range=(1.0, 2.0),
+            healthy_open=True,
+            healthy_reward_on_termination=False,
+            reset_noise_scale=1e-2,
+            qvel_noise="uniform",
+        ),
+    ),
+    "humanoidstandup": (
+        "humanoidstandup.xml",
+        TaskSpec(
+            forward_reward_weight=0.0,
+            height_reward_weight=1.0,
+            healthy_reward=1.0,
+            ctrl_cost_weight=0.1,
+            ctrl_cost_on_ctrl=True,
+            contact_cost_weight=0.5e-6,
+            contact_cost_max=10.0,
+            reset_noise_scale=1e-2,
+            qvel_noise="uniform",
+        ),
+    ),
 }
 ENVS = tuple(_SPECS)
-_ALIASES = {"half_cheetah": "halfcheetah", "cheetah": "halfcheetah", "walker": "walker2d"}
+_ALIASES = {
+    "half_cheetah": "halfcheetah",
+    "cheetah": "halfcheetah",
+    "walker": "walker2d",
+    "humanoid_standup": "humanoidstandup",
+}
 # MaMuJoCo's names (gymnasium_robotics/envs/multiagent_mujoco/obsk.py), each derived from the
 # model (partition.preset_partition); the one-agent-per-joint presets are ours.
 PARTITIONS = {
@@ -102,11 +141,15 @@ PARTITIONS = {
     "hopper": ("3x1",),
     "walker2d": ("6x1", "2x3"),
     "reacher": ("2x1",),
+    "humanoid": ("17x1", "9|8"),
+    "humanoidstandup": ("17x1", "9|8"),
 }
 DEFAULT_PARTITION = {n: p[0] for n, p in PARTITIONS.items()}  # one agent per actuated joint
 
 # Each robot's solver settings unless overridden: Newton with 4 line-search steps and 2
-# iterations (HalfCheetah, Swimmer, Hopper, Reacher) or 4 (Ant, Walker2d). Each matches MuJoCo C with the
+# iterations (HalfCheetah, Swimmer, Hopper, Reacher), 4 (Ant, Walker2d, Humanoid) or 8
+# (HumanoidStandup, lying on the floor: at 4 one of 16 rows leaves MuJoCo C by 0.01 in qpos in
+# one step, at 8 by < 2e-7). Each matches MuJoCo C with the
 # models' own settings (4 or 8 iterations, 50 line-search steps) to float32 in one step
 # (docs/GUIDE.md "Physics settings", tests/test_envs.py::test_one_step_matches_mujoco_c); on
 # Ant at 2 iterations no method walks in the paper's 10 M steps, at 4 MAPPO does
@@ -119,6 +162,8 @@ SOLVER_DEFAULTS = {
     "hopper": {"solver_iterations": 2, "ls_iterations": 4},
     "walker2d": {"solver_iterations": 4, "ls_iterations": 4},
     "reacher": {"solver_iterations": 2, "ls_iterations": 4},
+    "humanoid": {"solver_iterations": 4, "ls_iterations": 4},
+    "humanoidstandup": {"solver_iterations": 8, "ls_iterations": 4},
 }
 
 _OPTIONS = (
@@ -188,14 +233,17 @@ def make(
     """A multi-agent robot.
 
     Args:
-      name: "halfcheetah", "ant", "swimmer", "hopper", "walker2d" or "reacher".
+      name: "halfcheetah", "ant", "swimmer", "hopper", "walker2d", "reacher", "humanoid" or
+        "humanoidstandup".
       partition: a preset (`PARTITIONS`: "6x1", "2x3" for halfcheetah; "8x1", "4x2", "2x4",
-        "2x4d" for ant; "2x1" swimmer; "3x1" hopper; "6x1", "2x3" walker2d; "2x1" reacher), or
-        a list of lists of joint names (one list per agent). Default: one agent per joint.
+        "2x4d" for ant; "2x1" swimmer; "3x1" hopper; "6x1", "2x3" walker2d; "2x1" reacher; "17x1",
+        "9|8" humanoid and humanoidstandup), or a list of lists of joint names (one list per
+        agent). Default: one agent per joint.
       **options: obs_depth (1), root_obs (True), contact_forces (False), episode_length
         (the task's: 1000, Reacher 50), n_frames (the task's frame skip: 5, Swimmer, Hopper and
         Walker2d 4, Reacher 2),
-        solver_iterations and ls_iterations (`SOLVER_DEFAULTS`: Ant 4 / 4, the others 2 / 4),
+        solver_iterations and ls_iterations (`SOLVER_DEFAULTS`: Ant, Walker2d, Humanoid 4 / 4,
+        HumanoidStandup 8 / 4, the others 2 / 4),
         reset_noise_scale, ctrl_cost_weight, healthy_reward, terminate_when_unhealthy,
         healthy_z_range, healthy_angle_range, healthy_state_range, forward_reward_weight,
         distance_reward_weight (the task's defaults, `task_spec(name)`).

@@ -1,5 +1,5 @@
-"""Multi-agent MJX robots: Brax's HalfCheetah, Ant, Swimmer, Hopper, Walker2d and Reacher models
-with Gymnasium's v5 rewards, one agent per set of actuated joints.
+"""Multi-agent MJX robots: Brax's HalfCheetah, Ant, Swimmer, Hopper, Walker2d, Reacher, Humanoid
+and HumanoidStandup models with Gymnasium's v5 rewards, one agent per set of actuated joints.
 
 `MultiAgentEnv.reset(key) -> EnvState` and `MultiAgentEnv.step(state, actions) -> EnvState`
 are pure, jit- and vmap-able functions of a single environment (vmap them for a batch).
@@ -95,6 +95,18 @@ class TaskSpec:
     reach_bodies: tuple[str, str] | None = None
     distance_reward_weight: float = 1.0
     target_radius: float = 0.0
+    # The forward velocity: of the root's x joint ("root"), or of the whole model's centre of
+    # mass ("com": Σ body_mass · xipos / Σ body_mass, Gymnasium's Humanoid mass_center).
+    forward_velocity: str = "root"
+    # The control cost on the actuators' controls (Σ ctrl², each in its ctrlrange: Gymnasium's
+    # Humanoid's np.square(data.ctrl)) instead of on the actions in [-1, 1].
+    ctrl_cost_on_ctrl: bool = False
+    # The contact cost: contact_cost_weight · Σ cfrc_ext² (unclipped, every body), clipped
+    # above at contact_cost_max (Gymnasium's Humanoid contact_cost, HumanoidStandup impact).
+    contact_cost_weight: float = 0.0
+    contact_cost_max: float = float("inf")
+    # HumanoidStandup's uph_cost: height_reward_weight · (the root's z qpos) / physics timestep.
+    height_reward_weight: float = 0.0
 
     @property
     def task_obs(self) -> int:
@@ -153,7 +165,17 @@ class MultiAgentEnv:
         self._rest_source = state_index[self._rest_state]
         if task.healthy_angle_range is not None and self._angle_state < 0:
             raise ValueError(f"{name}: a healthy angle range needs a root with one hinge joint")
-        if task.forward_reward_weight != 0.0 and layout.x_qpos < 0:
+        if task.forward_velocity not in ("root", "com"):
+            raise ValueError(f"{name}: forward_velocity is 'root' or 'com'")
+        if task.height_reward_weight != 0.0 and layout.z_qpos < 0:
+            raise ValueError(f"{name}: a height reward needs a root with a height joint")
+        masses = np.asarray(mj_model.body_mass, dtype=np.float64)
+        self._mass_share = (masses / masses.sum()).astype(np.float32)
+        if (
+            task.forward_reward_weight != 0.0
+            and layout.x_qpos < 0
+            and task.forward_velocity == "root"
+        ):
             raise ValueError(f"{name}: a forward reward needs a root with a joint along x")
         self._reach, self._target_qpos, self._target_qvel = None, None, None
         if task.reach_bodies is not None:
@@ -214,15 +236,37 @@ class MultiAgentEnv:
         obs = jnp.where(self._obs_mask, src[self._obs_index], 0.0)
         return obs, src[self.layout.state_index]
 
-    def _contact(self, data: mjx.Data) -> jax.Array:
-        if not self.contact_forces:
-            return jnp.zeros((self.mj_model.nbody, 6), jnp.float32)
+    def _external_forces(self, data: mjx.Data) -> jax.Array:
+        """cfrc_ext (nbody, 6) of data, unclipped (`mjx.rne_postconstraint`, as Gymnasium's
+        do_simulation calls mj_rnePostConstraint after its physics steps)."""
         data = mjx.rne_postconstraint(self.mjx_model, data)
         # MJX 3.17 keeps cfrc_ext in the backend's part of Data (reading `data.cfrc_ext` is
         # deprecated there); older MJX has it on Data itself.
         impl = getattr(data, "_impl", None)
-        cfrc = impl.cfrc_ext if hasattr(impl, "cfrc_ext") else data.cfrc_ext
+        return impl.cfrc_ext if hasattr(impl, "cfrc_ext") else data.cfrc_ext
+
+    def _contact(self, data: mjx.Data, raw: jax.Array | None = None) -> jax.Array:
+        if not self.contact_forces:
+            return jnp.zeros((self.mj_model.nbody, 6), jnp.float32)
+        cfrc = self._external_forces(data) if raw is None else raw
         return jnp.clip(cfrc, -1.0, 1.0)
+
+    def contact_cost(self, cfrc: jax.Array) -> jax.Array:
+        """The task's contact cost of unclipped external forces (..., nbody, 6) -> (...,)."""
+        t = self.task
+        cost = t.contact_cost_weight * jnp.sum(jnp.square(cfrc), axis=(-2, -1))
+        return jnp.minimum(cost, t.contact_cost_max)
+
+    def _com_x(self, xipos: jax.Array) -> jax.Array:
+        """The x of the model's centre of mass from the bodies' inertial frames (nbody, 3)."""
+        return jnp.sum(self._mass_share * xipos[:, 0])
+
+    def _with_kinematics(self, data: mjx.Data) -> mjx.Data:
+        """data with the bodies' positions of its qpos, where the task reads them at the start
+        of a step (the centre of mass of a reset state, as Gymnasium's mj_forward leaves it)."""
+        if self.task.forward_velocity != "com":
+            return data
+        return data.replace(xipos=mjx.kinematics(self.mjx_model, data).xipos)
 
     def _initial_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         k1, k2 = jax.random.split(key)
@@ -272,7 +316,7 @@ class MultiAgentEnv:
         key, init_key = jax.random.split(key)
         qpos, qvel = self._initial_qpos_qvel(init_key)
         qpos = self._unit_quaternions(qpos)  # what mjx.forward writes back into qpos
-        data = mjx.make_data(self.mjx_model).replace(qpos=qpos, qvel=qvel)
+        data = self._with_kinematics(mjx.make_data(self.mjx_model).replace(qpos=qpos, qvel=qvel))
         zeros = jnp.zeros((self.mj_model.nbody, 6))
         src = self._source(data.qpos, data.qvel, zeros, self._fresh_tip_to_target(data))
         obs, gobs = self._observe(src)
@@ -306,9 +350,19 @@ class MultiAgentEnv:
         a = jnp.clip(actions, -1.0, 1.0).reshape(-1)[self.layout.ctrl_source]
         return self._ctrl_lo + 0.5 * (a + 1.0) * (self._ctrl_hi - self._ctrl_lo)
 
+    def _batched_ctrl(self, actions: jax.Array) -> jax.Array:
+        """actions_to_ctrl over leading axes: (..., N, A) -> (..., nu)."""
+        lead = actions.shape[:-2]
+        a = jnp.clip(actions, -1.0, 1.0).reshape(*lead, -1)[..., self.layout.ctrl_source]
+        return self._ctrl_lo + 0.5 * (a + 1.0) * (self._ctrl_hi - self._ctrl_lo)
+
     def ctrl_cost(self, actions: jax.Array) -> jax.Array:
         """The reward's control cost (...,) of actions (..., N, A): ctrl_cost_weight · Σ a²
-        over the actuated slots, actions clipped to [-1, 1] as `step` applies them."""
+        over the actuated slots, actions clipped to [-1, 1] as `step` applies them (Σ ctrl²
+        of the controls they give, for a task with `ctrl_cost_on_ctrl`)."""
+        if self.task.ctrl_cost_on_ctrl:
+            ctrl = self._batched_ctrl(actions)
+            return self.task.ctrl_cost_weight * jnp.sum(jnp.square(ctrl), axis=-1)
         a_real = jnp.where(self._act_mask > 0, jnp.clip(actions, -1.0, 1.0), 0.0)
         return self.task.ctrl_cost_weight * jnp.sum(jnp.square(a_real), axis=(-2, -1))
 
@@ -317,7 +371,8 @@ class MultiAgentEnv:
     ) -> jax.Array:
         """forward_reward_weight · x-velocity, recovered from step rewards (...,) and the
         actions (..., N, A) given to `step`: reward − healthy reward + control cost (on a
-        reaching task, which has no forward reward, the distance term). Exact for
+        reaching task, which has no forward reward, the distance term; on Humanoid the forward
+        term minus the contact cost, on HumanoidStandup the height reward minus it). Exact for
         every finite step of these tasks (a non-terminating one is taken as healthy) given
         `terminated` (...,) where the task pays no healthy reward on the step that terminates
         (Gymnasium v5's Hopper, Walker2d); without it every step is taken as paid."""
@@ -423,7 +478,12 @@ class MultiAgentEnv:
             return mjx.step(self.mjx_model, d), None
 
         data, _ = jax.lax.scan(physics, data0, None, length=self.n_frames)
-        if lay.x_qpos >= 0:
+        if t.forward_velocity == "com":
+            # Both centres as MuJoCo leaves xipos: at the start of each step's last physics
+            # step (the reset state's own after a reset), as Gymnasium's mass_center reads them.
+            x_velocity = (self._com_x(data.xipos) - self._com_x(data0.xipos)) / self.dt
+            forward = t.forward_reward_weight * x_velocity
+        elif lay.x_qpos >= 0:
             x_velocity = (data.qpos[lay.x_qpos] - data0.qpos[lay.x_qpos]) / self.dt
             forward = t.forward_reward_weight * x_velocity
         else:
@@ -442,6 +502,13 @@ class MultiAgentEnv:
             t.healthy_reward if self._pays_on_termination else t.healthy_reward * healthy
         )
         reward = forward + healthy_reward - ctrl_cost
+        raw_cfrc = None
+        if t.contact_cost_weight != 0.0:
+            raw_cfrc = self._external_forces(data)
+            reward = reward - self.contact_cost(raw_cfrc)
+        if t.height_reward_weight != 0.0:
+            timestep = float(self.mj_model.opt.timestep)
+            reward = reward + t.height_reward_weight * data.qpos[lay.z_qpos] / timestep
         tip_to_target = self._tip_to_target(data.xpos)
         if tip_to_target is not None:
             reward = reward - t.distance_reward_weight * jnp.linalg.norm(tip_to_target)
@@ -451,7 +518,7 @@ class MultiAgentEnv:
         truncated = (step_count >= self.episode_length) & ~terminated
         done = terminated | truncated
 
-        cfrc = self._contact(data)
+        cfrc = self._contact(data, raw_cfrc)
         _, next_gobs = self._observe(self._source(data.qpos, data.qvel, cfrc, tip_to_target))
         next_gobs = jnp.where(finite, next_gobs, 0.0)
 
@@ -467,6 +534,9 @@ class MultiAgentEnv:
             qacc_warmstart=jnp.where(done, 0.0, data.qacc_warmstart),
             time=jnp.where(done, 0.0, data.time),
         )
+        if t.forward_velocity == "com":
+            fresh = self._with_kinematics(data.replace(qpos=qpos0))
+            data = data.replace(xipos=jnp.where(done, fresh.xipos, data.xipos))
         if tip_to_target is not None:
             fresh = self._fresh_tip_to_target(data.replace(qpos=qpos0))
             tip_to_target = jnp.where(done, fresh, tip_to_target)

@@ -128,6 +128,10 @@ def preset_partition(m: mujoco.MjModel, preset: str, env_name: str = "") -> list
       body they lie on (sign of their lateral offset from the root, y), e.g. Ant's 2x4.
     - ``2xkd`` likewise by the sign of their forward offset (x): MaMuJoCo's name for Ant's
       "diagonal" pairs (legs 1 and 4 against 2 and 3).
+    - ``K|L`` when the tree of actuated joints branches at more than one body: the upper body
+      (K joints) against the legs (L): the joints in the subtrees of the children of the deepest
+      branching body (Humanoid's pelvis: hips and knees) against all others (abdomen, arms),
+      MaMuJoCo's Humanoid ``9|8``.
     """
     actuated = sorted(_actuated_joints(m))
     root = _root_body(m)
@@ -154,6 +158,10 @@ def preset_partition(m: mujoco.MjModel, preset: str, env_name: str = "") -> list
                     sorted(sides[True]),
                     sorted(sides[False]),
                 ]
+    split = _legs_split(m, actuated)
+    if split is not None:
+        upper, lower = split
+        candidates[f"{len(upper)}|{len(lower)}"] = [upper, lower]
     if preset not in candidates:
         where = f" for {env_name}" if env_name else ""
         raise ValueError(
@@ -161,6 +169,30 @@ def preset_partition(m: mujoco.MjModel, preset: str, env_name: str = "") -> list
             "or a list of lists of joint names"
         )
     return [[names[j] for j in group] for group in candidates[preset]]
+
+
+def _legs_split(m: mujoco.MjModel, actuated: Sequence[int]) -> tuple[list, list] | None:
+    """(upper, lower) actuated joints split below the deepest body at which their tree
+    branches (two or more children whose subtrees hold actuated joints), or None where the
+    tree branches at fewer than two bodies."""
+    holders: dict[int, set[int]] = collections.defaultdict(set)  # body -> children holding
+    for j in actuated:
+        b = int(m.jnt_bodyid[j])
+        while b != 0:
+            parent = int(m.body_parentid[b])
+            holders[parent].add(b)
+            b = parent
+    branches = [b for b, kids in holders.items() if len(kids) >= 2]
+    if len(branches) < 2:
+        return None
+    hip = max(branches, key=lambda b: (len(_ancestors(m, b)), -b))
+
+    def below_hip(j: int) -> bool:
+        return hip in _ancestors(m, int(m.jnt_bodyid[j]))
+
+    lower = [j for j in actuated if below_hip(j)]
+    upper = [j for j in actuated if not below_hip(j)]
+    return upper, lower
 
 
 def _joint_tree_distances(m: mujoco.MjModel, actuated: Sequence[int]) -> dict[int, dict[int, int]]:
