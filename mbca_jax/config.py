@@ -42,13 +42,14 @@ class TrainConfig:
     # Environment
     env: str = _field(
         "halfcheetah",
-        "robot: halfcheetah, ant, swimmer, hopper, walker2d or reacher (Gymnasium's Reacher "
-        "runs 50-step episodes: --episode-length 50)",
+        "robot: halfcheetah, ant, swimmer, hopper, walker2d, reacher, humanoid or "
+        "humanoidstandup (Gymnasium's Reacher runs 50-step episodes: --episode-length 50)",
     )
     partition: str | tuple[tuple[str, ...], ...] | None = _field(
         None,
         "agents: a preset (halfcheetah 6x1|2x3, ant 8x1|4x2|2x4|2x4d, swimmer 2x1, hopper 3x1, "
-        "walker2d 6x1|2x3, reacher 2x1), or joint names per"
+        "walker2d 6x1|2x3, reacher 2x1, humanoid and humanoidstandup 17x1 or 9|8), or joint "
+        "names per"
         " agent as "
         '\'a,b;c,d\' or JSON [["a","b"],["c","d"]] (default: one agent per joint)',
     )
@@ -65,15 +66,15 @@ class TrainConfig:
     solver_iterations: int = _field(
         0,
         "MJX Newton solver iterations; 0 = the robot's own: 2 (HalfCheetah, Swimmer, Hopper, "
-        "Reacher) "
-        "or 4 (Ant, Walker2d) (docs/GUIDE.md, "
+        "Reacher), "
+        "4 (Ant, Walker2d, Humanoid) or 8 (HumanoidStandup) (docs/GUIDE.md, "
         "Physics settings)",
     )
     ls_iterations: int = _field(4, "MJX line-search iterations")
     ctrl_cost_scale: float = _field(
         1.0,
         "multiply the task's control-cost weight (HalfCheetah 0.1, Ant 0.5, Swimmer 1e-4, "
-        "Hopper and Walker2d 1e-3, Reacher 1) by "
+        "Hopper and Walker2d 1e-3, Reacher 1, Humanoid and HumanoidStandup 0.1 on the controls) by "
         "this; 1 = the task"
         " as published, 0 = no control cost (a diagnostic: it changes the reward, so returns are "
         "not comparable with published ones)",
