@@ -119,3 +119,24 @@ def test_mappo_learns_to_reach():
     )
     assert np.all(rise > REACH_MIN_RISE[0]), msg
     assert np.all(return_rise > REACH_MIN_RISE[1]), msg
+
+
+# MAPPO on Humanoid at LEARN's shapes (episodes of 100 steps), measured on a 2-core AMD EPYC,
+# 3 base keys x 2 seeds (each run ~55-90 s with the compile): the mean episode return of the
+# last two chunks rose over the first chunk's (~110-128: the humanoid falls within ~25 steps)
+# by 200.4 .. 247.5; the mean reward per step barely moves (-0.07 .. 0.16: a standing step pays
+# ~5 either way). With no learning (actor_lr=1e-9) the return rose by -2.6 .. 5.6.
+# Every seed: half the smallest rise measured, ~18 x the largest no-learning one. Slow: with the
+# Humanoid env tests it would add over 2 minutes to the default run.
+HUMANOID_MIN_RETURN_RISE = 100.0
+
+
+@pytest.mark.slow
+def test_mappo_learns_to_stay_up_as_a_humanoid():
+    cfg = dataclasses.replace(LEARN, env="humanoid", credit="shared")
+    _, _, m = train_chunks(cfg, full_opt=True)
+    returns = m["episode_return_sum"].sum(axis=2) / m["episodes"].sum(axis=2)
+    return_rise = returns[-2:].mean(axis=0) - returns[0]
+    assert np.all(return_rise > HUMANOID_MIN_RETURN_RISE), (
+        f"humanoid MAPPO, episode return per chunk and seed:\n{np.round(returns, 1)}"
+    )
