@@ -140,3 +140,27 @@ def test_mappo_learns_to_stay_up_as_a_humanoid():
     assert np.all(return_rise > HUMANOID_MIN_RETURN_RISE), (
         f"humanoid MAPPO, episode return per chunk and seed:\n{np.round(returns, 1)}"
     )
+
+
+# MAPPO on HumanoidStandup at LEARN's shapes (episodes of 100 steps), measured on a 2-core AMD
+# EPYC, 3 base keys x 2 seeds (each run ~65-135 s with the compile): the mean reward per step
+# of the last two chunks rose over the first chunk's (~30.5: lying, z / 0.003) by 46.1 .. 74.3,
+# the mean episode return by 4457 .. 7464; with no learning (actor_lr=1e-9) by -0.45 .. -0.20
+# and -6.9 .. 11.0. Every seed: half the smallest rise measured. Slow, like Humanoid's.
+STANDUP_MIN_RISE = (23.0, 2200.0)  # per step, per episode
+
+
+@pytest.mark.slow
+def test_mappo_learns_to_sit_up_as_a_humanoid():
+    cfg = dataclasses.replace(LEARN, env="humanoidstandup", credit="shared")
+    _, _, m = train_chunks(cfg, full_opt=True)
+    per_chunk = m["mean_reward"].mean(axis=2)  # (chunks, seeds)
+    returns = m["episode_return_sum"].sum(axis=2) / m["episodes"].sum(axis=2)
+    rise = per_chunk[-2:].mean(axis=0) - per_chunk[0]
+    return_rise = returns[-2:].mean(axis=0) - returns[0]
+    msg = (
+        f"humanoidstandup MAPPO, per chunk and seed: reward per step\n{np.round(per_chunk, 2)}\n"
+        f"episode return\n{np.round(returns, 0)}"
+    )
+    assert np.all(rise > STANDUP_MIN_RISE[0]), msg
+    assert np.all(return_rise > STANDUP_MIN_RISE[1]), msg
