@@ -96,3 +96,71 @@ def test_mappo_learns_to_hop_and_walk(env):
     min_step, min_return = PLANAR_MIN_RISE[env]
     assert np.all(rise > min_step), msg
     assert np.all(return_rise > min_return), msg
+
+
+# MAPPO on Reacher at LEARN's shapes with Gymnasium's 50-step episodes, measured on a 2-core
+# AMD EPYC, 3 base keys x 2 seeds (each run ~35 s with the compile): the mean reward per step
+# of the last two chunks rose over the first chunk's (~-0.80) by 0.109 .. 0.333, the mean
+# episode return by 5.0 .. 16.4 (from ~-40); with no learning (actor_lr=1e-9) by -0.005 .. 0.022
+# and -0.6 .. 0.9. Every seed: about half the smallest rise measured.
+REACH_MIN_RISE = (0.05, 2.5)  # per step, per episode
+
+
+def test_mappo_learns_to_reach():
+    cfg = dataclasses.replace(LEARN, env="reacher", credit="shared", episode_length=50)
+    _, _, m = train_chunks(cfg, full_opt=True)
+    per_chunk = m["mean_reward"].mean(axis=2)  # (chunks, seeds)
+    returns = m["episode_return_sum"].sum(axis=2) / m["episodes"].sum(axis=2)
+    rise = per_chunk[-2:].mean(axis=0) - per_chunk[0]
+    return_rise = returns[-2:].mean(axis=0) - returns[0]
+    msg = (
+        f"reacher MAPPO, per chunk and seed: reward per step\n{np.round(per_chunk, 3)}\n"
+        f"episode return\n{np.round(returns, 1)}"
+    )
+    assert np.all(rise > REACH_MIN_RISE[0]), msg
+    assert np.all(return_rise > REACH_MIN_RISE[1]), msg
+
+
+# MAPPO on Humanoid at LEARN's shapes (episodes of 100 steps), measured on a 2-core AMD EPYC,
+# 3 base keys x 2 seeds (each run ~55-90 s with the compile): the mean episode return of the
+# last two chunks rose over the first chunk's (~110-128: the humanoid falls within ~25 steps)
+# by 200.4 .. 247.5; the mean reward per step barely moves (-0.07 .. 0.16: a standing step pays
+# ~5 either way). With no learning (actor_lr=1e-9) the return rose by -2.6 .. 5.6.
+# Every seed: half the smallest rise measured, ~18 x the largest no-learning one. Slow: with the
+# Humanoid env tests it would add over 2 minutes to the default run.
+HUMANOID_MIN_RETURN_RISE = 100.0
+
+
+@pytest.mark.slow
+def test_mappo_learns_to_stay_up_as_a_humanoid():
+    cfg = dataclasses.replace(LEARN, env="humanoid", credit="shared")
+    _, _, m = train_chunks(cfg, full_opt=True)
+    returns = m["episode_return_sum"].sum(axis=2) / m["episodes"].sum(axis=2)
+    return_rise = returns[-2:].mean(axis=0) - returns[0]
+    assert np.all(return_rise > HUMANOID_MIN_RETURN_RISE), (
+        f"humanoid MAPPO, episode return per chunk and seed:\n{np.round(returns, 1)}"
+    )
+
+
+# MAPPO on HumanoidStandup at LEARN's shapes (episodes of 100 steps), measured on a 2-core AMD
+# EPYC, 3 base keys x 2 seeds (each run ~65-135 s with the compile): the mean reward per step
+# of the last two chunks rose over the first chunk's (~30.5: lying, z / 0.003) by 46.1 .. 74.3,
+# the mean episode return by 4457 .. 7464; with no learning (actor_lr=1e-9) by -0.45 .. -0.20
+# and -6.9 .. 11.0. Every seed: half the smallest rise measured. Slow, like Humanoid's.
+STANDUP_MIN_RISE = (23.0, 2200.0)  # per step, per episode
+
+
+@pytest.mark.slow
+def test_mappo_learns_to_sit_up_as_a_humanoid():
+    cfg = dataclasses.replace(LEARN, env="humanoidstandup", credit="shared")
+    _, _, m = train_chunks(cfg, full_opt=True)
+    per_chunk = m["mean_reward"].mean(axis=2)  # (chunks, seeds)
+    returns = m["episode_return_sum"].sum(axis=2) / m["episodes"].sum(axis=2)
+    rise = per_chunk[-2:].mean(axis=0) - per_chunk[0]
+    return_rise = returns[-2:].mean(axis=0) - returns[0]
+    msg = (
+        f"humanoidstandup MAPPO, per chunk and seed: reward per step\n{np.round(per_chunk, 2)}\n"
+        f"episode return\n{np.round(returns, 0)}"
+    )
+    assert np.all(rise > STANDUP_MIN_RISE[0]), msg
+    assert np.all(return_rise > STANDUP_MIN_RISE[1]), msg
