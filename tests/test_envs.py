@@ -990,7 +990,13 @@ def test_presets_are_mamujocos_partitions_and_bad_names_are_refused():
     assert make("Walker2d").name == make("walker").name == "walker2d"  # MaMuJoCo's label, too
     assert make("Hopper", partition="3x1").n_agents == 3
     assert make("walker2d").n_agents == 6  # default: one agent per joint (6x1)
-    for name, bad, allowed in (("hopper", "2x3", "3x1"), ("walker2d", "3x1", "6x1, 2x3")):
+    for name, bad, allowed in (
+        ("hopper", "2x3", "3x1"),
+        ("walker2d", "3x1", "6x1, 2x3"),
+        ("reacher", "1x2", "2x1"),
+        ("humanoid", "2x8", "17x1, 9|8"),
+        ("humanoidstandup", "8|9", "17x1, 9|8"),
+    ):
         with pytest.raises(ValueError, match=f"^unknown partition '{bad}' for {name}; allowed: "):
             make(name, partition=bad)
         try:
