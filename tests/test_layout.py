@@ -99,3 +99,24 @@ def test_no_import_cycle():
 
 def test_ppo_math_does_not_read_the_config():
     assert not {i for i in MODULES["mbca_jax.learn.ppo"] if i.startswith("mbca_jax.config")}
+
+
+def _code_lines(fn: ast.FunctionDef) -> int:
+    """A function's lines, its docstring aside."""
+    lines = fn.end_lineno - fn.lineno + 1
+    first = fn.body[0]
+    if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant):
+        lines -= first.end_lineno - first.lineno + 1
+    return lines
+
+
+def test_functions_are_at_most_60_lines_of_code():
+    """Small functions with one job: none of the package's has more than 60 lines besides its
+    docstring (nested functions count in their parent too)."""
+    long = [
+        f"{p.relative_to(PKG.parent)}:{fn.lineno} {fn.name} ({_code_lines(fn)})"
+        for p in sorted(PKG.rglob("*.py"))
+        for fn in ast.walk(ast.parse(p.read_text()))
+        if isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef) and _code_lines(fn) > 60
+    ]
+    assert not long, long

@@ -119,6 +119,30 @@ def _strong(tree: Any) -> Any:
     return jax.tree.map(lambda x: jax.lax.convert_element_type(x, jnp.asarray(x).dtype), tree)
 
 
+def _reach_target(name: str, m: mujoco.MjModel, task: TaskSpec):
+    """(fingertip and target body ids, the target's two slides' qpos and qvel addresses) of a
+    reaching task; None for what the task has not. ValueError naming the robot for bodies or
+    slides the model lacks."""
+    reach, target_qpos, target_qvel = None, None, None
+    if task.reach_bodies is not None:
+        ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in task.reach_bodies]
+        if min(ids) < 0:
+            raise ValueError(f"{name}: reach bodies {task.reach_bodies} are not all bodies")
+        reach = tuple(ids)
+    if task.target_radius > 0.0:
+        target = reach[1] if reach else -1
+        slides = [
+            j
+            for j in range(m.njnt)
+            if m.jnt_bodyid[j] == target and m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE
+        ]
+        if len(slides) != 2:
+            raise ValueError(f"{name}: a target radius needs a target body with two slides")
+        target_qpos = np.array([m.jnt_qposadr[j] for j in slides])
+        target_qvel = np.array([m.jnt_dofadr[j] for j in slides])
+    return reach, target_qpos, target_qvel
+
+
 class MultiAgentEnv:
     """A multi-agent MJX robot. Build with `mbca_jax.envs.make`.
 
@@ -177,26 +201,7 @@ class MultiAgentEnv:
             and task.forward_velocity == "root"
         ):
             raise ValueError(f"{name}: a forward reward needs a root with a joint along x")
-        self._reach, self._target_qpos, self._target_qvel = None, None, None
-        if task.reach_bodies is not None:
-            ids = [
-                mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, b) for b in task.reach_bodies
-            ]
-            if min(ids) < 0:
-                raise ValueError(f"{name}: reach bodies {task.reach_bodies} are not all bodies")
-            self._reach = tuple(ids)
-        if task.target_radius > 0.0:
-            target = self._reach[1] if self._reach else -1
-            slides = [
-                j
-                for j in range(mj_model.njnt)
-                if mj_model.jnt_bodyid[j] == target
-                and mj_model.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE
-            ]
-            if len(slides) != 2:
-                raise ValueError(f"{name}: a target radius needs a target body with two slides")
-            self._target_qpos = np.array([mj_model.jnt_qposadr[j] for j in slides])
-            self._target_qvel = np.array([mj_model.jnt_dofadr[j] for j in slides])
+        self._reach, self._target_qpos, self._target_qvel = _reach_target(name, mj_model, task)
 
     # -- shapes -----------------------------------------------------------------------------
     n_agents = property(lambda self: self.layout.n_agents)
@@ -311,8 +316,7 @@ class MultiAgentEnv:
         Only qpos (its root quaternion made unit, as `mjx.forward` would) and qvel are set:
         `mjx.step` computes every derived quantity from them, as after `step`'s auto-reset, so
         the trajectory is what calling `mjx.forward` here gave, and the reset compiles in a
-        fraction of the time (forward is most of a physics step's program: ~25 s to compile on
-        a 2-core CPU)."""
+        fraction of the time (forward is most of a physics step's program)."""
         key, init_key = jax.random.split(key)
         qpos, qvel = self._initial_qpos_qvel(init_key)
         qpos = self._unit_quaternions(qpos)  # what mjx.forward writes back into qpos
@@ -465,6 +469,64 @@ class MultiAgentEnv:
         """The root's height qpos z (...,) inside the task's healthy range."""
         return self._in_range(self._height(z), self.task.healthy_z_range)
 
+    def _reward(self, data0, data, actions, healthy, tip_to_target):
+        """The step's reward from the physics before (`data0`) and after (`data`) it: forward
+        velocity (of the root, or of the centre of mass where the task says so; 0 for a fixed
+        base), the healthy reward, minus the control cost, minus the contact cost, plus the
+        height reward, minus the distance to the target, each where the task has it; and the
+        raw external forces when the contact cost read them (else None)."""
+        t, lay = self.task, self.layout
+        if t.forward_velocity == "com":
+            # Both centres as MuJoCo leaves xipos: at the start of each step's last physics
+            # step (the reset state's own after a reset), as Gymnasium's mass_center reads them.
+            x_velocity = (self._com_x(data.xipos) - self._com_x(data0.xipos)) / self.dt
+            forward = t.forward_reward_weight * x_velocity
+        elif lay.x_qpos >= 0:
+            x_velocity = (data.qpos[lay.x_qpos] - data0.qpos[lay.x_qpos]) / self.dt
+            forward = t.forward_reward_weight * x_velocity
+        else:
+            forward = jnp.zeros((), jnp.float32)  # a fixed base (checked: no forward weight)
+        ctrl_cost = self.ctrl_cost(actions)
+        healthy_reward = (
+            t.healthy_reward if self._pays_on_termination else t.healthy_reward * healthy
+        )
+        reward = forward + healthy_reward - ctrl_cost
+        raw_cfrc = None
+        if t.contact_cost_weight != 0.0:
+            raw_cfrc = self._external_forces(data)
+            reward = reward - self.contact_cost(raw_cfrc)
+        if t.height_reward_weight != 0.0:
+            timestep = float(self.mj_model.opt.timestep)
+            reward = reward + t.height_reward_weight * data.qpos[lay.z_qpos] / timestep
+        if tip_to_target is not None:
+            reward = reward - t.distance_reward_weight * jnp.linalg.norm(tip_to_target)
+        return reward, raw_cfrc
+
+    def _auto_reset(self, key, data, done, cfrc, tip_to_target):
+        """The physics of finished episodes reset (cheap: qpos/qvel only; mjx.step recomputes
+        every derived quantity from them) and the observations of the states that follow:
+        (key, data, obs, global obs)."""
+        key, init_key = jax.random.split(key)
+        qpos0, qvel0 = self._initial_qpos_qvel(init_key)
+        qpos = jnp.where(done, qpos0, data.qpos)
+        qvel = jnp.where(done, qvel0, data.qvel)
+        data = data.replace(
+            qpos=qpos,
+            qvel=qvel,
+            qacc_warmstart=jnp.where(done, 0.0, data.qacc_warmstart),
+            time=jnp.where(done, 0.0, data.time),
+        )
+        if self.task.forward_velocity == "com":
+            fresh = self._with_kinematics(data.replace(qpos=qpos0))
+            data = data.replace(xipos=jnp.where(done, fresh.xipos, data.xipos))
+        if tip_to_target is not None:
+            fresh = self._fresh_tip_to_target(data.replace(qpos=qpos0))
+            tip_to_target = jnp.where(done, fresh, tip_to_target)
+        obs, gobs = self._observe(
+            self._source(qpos, qvel, jnp.where(done, 0.0, cfrc), tip_to_target)
+        )
+        return key, data, obs, gobs
+
     def step(self, state: EnvState, actions: jax.Array) -> EnvState:
         """One control step (`n_frames` physics steps) with actions (N, A); auto-resets."""
         self.check_actions(actions)
@@ -478,17 +540,6 @@ class MultiAgentEnv:
             return mjx.step(self.mjx_model, d), None
 
         data, _ = jax.lax.scan(physics, data0, None, length=self.n_frames)
-        if t.forward_velocity == "com":
-            # Both centres as MuJoCo leaves xipos: at the start of each step's last physics
-            # step (the reset state's own after a reset), as Gymnasium's mass_center reads them.
-            x_velocity = (self._com_x(data.xipos) - self._com_x(data0.xipos)) / self.dt
-            forward = t.forward_reward_weight * x_velocity
-        elif lay.x_qpos >= 0:
-            x_velocity = (data.qpos[lay.x_qpos] - data0.qpos[lay.x_qpos]) / self.dt
-            forward = t.forward_reward_weight * x_velocity
-        else:
-            forward = jnp.zeros((), jnp.float32)  # a fixed base (checked: no forward weight)
-        ctrl_cost = self.ctrl_cost(actions)
         finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
         healthy = finite
         ranges = self._ranges_hold(
@@ -498,20 +549,8 @@ class MultiAgentEnv:
         )
         if ranges is not None:
             healthy = healthy & ranges
-        healthy_reward = (
-            t.healthy_reward if self._pays_on_termination else t.healthy_reward * healthy
-        )
-        reward = forward + healthy_reward - ctrl_cost
-        raw_cfrc = None
-        if t.contact_cost_weight != 0.0:
-            raw_cfrc = self._external_forces(data)
-            reward = reward - self.contact_cost(raw_cfrc)
-        if t.height_reward_weight != 0.0:
-            timestep = float(self.mj_model.opt.timestep)
-            reward = reward + t.height_reward_weight * data.qpos[lay.z_qpos] / timestep
         tip_to_target = self._tip_to_target(data.xpos)
-        if tip_to_target is not None:
-            reward = reward - t.distance_reward_weight * jnp.linalg.norm(tip_to_target)
+        reward, raw_cfrc = self._reward(data0, data, actions, healthy, tip_to_target)
         reward = jnp.where(finite, reward, 0.0)
         terminated = ~finite | (~healthy if t.terminate_when_unhealthy else jnp.zeros((), bool))
         step_count = state.step_count + 1
@@ -522,27 +561,7 @@ class MultiAgentEnv:
         _, next_gobs = self._observe(self._source(data.qpos, data.qvel, cfrc, tip_to_target))
         next_gobs = jnp.where(finite, next_gobs, 0.0)
 
-        # Auto-reset the physics of finished episodes (cheap: qpos/qvel only; mjx.step
-        # recomputes every derived quantity from them).
-        key, init_key = jax.random.split(state.key)
-        qpos0, qvel0 = self._initial_qpos_qvel(init_key)
-        qpos = jnp.where(done, qpos0, data.qpos)
-        qvel = jnp.where(done, qvel0, data.qvel)
-        data = data.replace(
-            qpos=qpos,
-            qvel=qvel,
-            qacc_warmstart=jnp.where(done, 0.0, data.qacc_warmstart),
-            time=jnp.where(done, 0.0, data.time),
-        )
-        if t.forward_velocity == "com":
-            fresh = self._with_kinematics(data.replace(qpos=qpos0))
-            data = data.replace(xipos=jnp.where(done, fresh.xipos, data.xipos))
-        if tip_to_target is not None:
-            fresh = self._fresh_tip_to_target(data.replace(qpos=qpos0))
-            tip_to_target = jnp.where(done, fresh, tip_to_target)
-        obs, gobs = self._observe(
-            self._source(qpos, qvel, jnp.where(done, 0.0, cfrc), tip_to_target)
-        )
+        key, data, obs, gobs = self._auto_reset(state.key, data, done, cfrc, tip_to_target)
 
         prev_return = jnp.where(state.done, 0.0, state.episode_return)
         prev_length = jnp.where(state.done, 0, state.episode_length)
