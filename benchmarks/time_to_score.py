@@ -74,7 +74,7 @@ def time_trainer(cfg: TrainConfig, eval_envs: int, eval_every: int, eval_steps: 
     from mbca_jax.run import runner
 
     env = cfg.checked_env()
-    steps = eval_steps or cfg.episode_length
+    steps = eval_steps or env.episode_length
 
     def one_seed(actor, stats, key):
         return rollout.episode_returns(cfg, env, actor, stats, key, num_envs=eval_envs, steps=steps)
@@ -96,14 +96,20 @@ def time_trainer(cfg: TrainConfig, eval_envs: int, eval_every: int, eval_steps: 
             "config": res["config"].resolved().to_json()}  # fmt: skip
 
 
-def time_brax(env: str, seeds: list[int], n_envs: int | None, smoke: bool) -> dict:
+def time_brax(
+    env: str, seeds: list[int], n_envs: int | None, smoke: bool, num_evals: int | None = None
+) -> dict:
     """Brax PPO per seed (brax_ppo.run); the curve at each evaluation: the seeds' mean
     seconds since their launch, env steps, the seeds' mean evaluation return."""
     import brax_ppo
 
     kw = dict(num_envs=4, batch_size=4, num_minibatches=2, num_timesteps=2048, num_evals=3,
-              num_eval_envs=2) if smoke else dict(num_envs=n_envs, num_timesteps=10_485_760)  # fmt: skip
-    recs = [brax_ppo.run(env, physics="mbca", seed=s, **kw) for s in seeds]
+              num_eval_envs=2) if smoke else dict(num_envs=n_envs, num_timesteps=10_485_760,
+                                                  num_evals=num_evals)  # fmt: skip
+    recs = []
+    for s in seeds:
+        recs.append(brax_ppo.run(env, physics="mbca", seed=s, **kw))
+        print(f"{env} brax-ppo seed {s}: {recs[-1]['total_s']:.0f} s", flush=True)
     points = min(len(r["eval_curve"]) for r in recs)
     curve = [
         [statistics.mean(r["eval_wall_s"][i] for r in recs), recs[0]["eval_curve"][i][0],
@@ -177,7 +183,17 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--envs", default="halfcheetah,ant")
-    ap.add_argument("--methods", default="brax-ppo,mappo,best")
+    ap.add_argument(
+        "--methods",
+        default="mappo,best,brax-ppo",
+        help="in this order (the trainer's first: a call cut short keeps them)",
+    )
+    ap.add_argument(
+        "--brax-evals",
+        type=int,
+        default=None,
+        help="Brax PPO's evaluations per run (default: its published, e.g. 20)",
+    )
     ap.add_argument("--n-envs", default="", help="method=count, e.g. brax-ppo=2048,mappo=4096")
     ap.add_argument("--seeds", type=int, default=None, help="default: the configs' (5)")
     ap.add_argument("--eval-every", type=int, default=4, help="chunks between evaluations")
@@ -197,14 +213,15 @@ def main() -> None:
             count = int(n_envs[method]) if method in n_envs else None
             if method == "brax-ppo":
                 seeds = list(range(args.seeds or (1 if args.cpu_smoke else 5)))
-                timed[method] = time_brax(env, seeds, count, args.cpu_smoke)
+                timed[method] = time_brax(env, seeds, count, args.cpu_smoke, args.brax_evals)
             else:
                 cfg = trainer_config(env, method, count, args.cpu_smoke)
                 if args.seeds:
                     cfg = dataclasses.replace(cfg, num_seeds=args.seeds).validate()
                 timed[method] = time_trainer(cfg, args.eval_envs, args.eval_every, args.eval_steps)
             curve = timed[method]["curve"]
-            print(f"{env} {method}: {len(curve)} evaluations, last {curve[-1] if curve else None}")
+            print(f"{env} {method}: {len(curve)} evaluations, last {curve[-1] if curve else None}",
+                  flush=True)  # fmt: skip
             # saved after every method, with the targets known so far (a cut call keeps them)
             results.save(args.out, rows + rows_of(env, timed, targets_of(args, timed), card))
         rows += rows_of(env, timed, targets_of(args, timed), card)

@@ -118,11 +118,12 @@ def value(setup: Setup, ts: TrainState, critic: Any, s: Array) -> Array:
 
 
 # -- init --------------------------------------------------------------------------------------
-def _stagger(cfg: TrainConfig, env_state: EnvState, key: Array) -> EnvState:
-    """Start every env at a random point of its time limit, so episodes end at all times (not
-    all E together). Each env's first, shortened episode is left out of the return statistics
-    (TrainState.full_episode)."""
-    offset = jax.random.randint(key, (cfg.num_envs,), 0, cfg.episode_length, dtype=jnp.int32)
+def _stagger(env: MultiAgentEnv, env_state: EnvState, key: Array) -> EnvState:
+    """Start every env (E,) at a random point of its time limit, so episodes end at all times
+    (not all E together). Each env's first, shortened episode is left out of the return
+    statistics (TrainState.full_episode)."""
+    (num_envs,) = env_state.step_count.shape
+    offset = jax.random.randint(key, (num_envs,), 0, env.episode_length, dtype=jnp.int32)
     return env_state.replace(step_count=offset)
 
 
@@ -147,7 +148,7 @@ def init(setup: Setup, key: Array) -> TrainState:
         delta_stats=norm.init_stats((s_dim,)),
         reward_stats=norm.init_stats(()),
         return_stats=norm.init_stats(()),
-        env=_stagger(cfg, env_state, k_stagger),
+        env=_stagger(env, env_state, k_stagger),
         full_episode=jnp.zeros((cfg.num_envs,), bool),
         key=key,
         iteration=jnp.zeros((), jnp.int32),

@@ -50,12 +50,8 @@ CREDIT_TRACES = ("grand", "shared")
 CREDIT_TERMINATIONS = ("observed", "model")
 CREDIT_GRANDS = ("model", "observed")
 CREDIT_BOOTSTRAPS = ("value", "none")
-CREDIT_CONTROLS = (
-    "none",
-    "ctrl-cost",
-    "noise",
-    "oracle",
-)  # control arms of --credit-share-beta's φ
+# the control arms of --credit-share-beta's φ
+CREDIT_CONTROLS = ("none", "ctrl-cost", "noise", "oracle")
 
 
 def _field(default: Any, help: str) -> Any:
@@ -71,8 +67,7 @@ class TrainConfig:
     # Environment
     env: str = _field(
         "halfcheetah",
-        "robot: halfcheetah, ant, swimmer, hopper, walker2d, reacher, humanoid or "
-        "humanoidstandup (Gymnasium's Reacher runs 50-step episodes: --episode-length 50)",
+        "robot: halfcheetah, ant, swimmer, hopper, walker2d, reacher, humanoid or humanoidstandup",
     )
     partition: str | tuple[tuple[str, ...], ...] | None = _field(
         None,
@@ -91,7 +86,9 @@ class TrainConfig:
     contact_forces: bool = _field(
         False, "add each agent's bodies' external contact forces to its observation"
     )
-    episode_length: int = _field(1000, "steps before an episode is truncated")
+    episode_length: int = _field(
+        0, "steps before an episode is truncated; 0 = the task's own (1000; Reacher 50)"
+    )
     solver_iterations: int = _field(
         0,
         "MJX Newton solver iterations; 0 = the robot's own: 2 (HalfCheetah, Swimmer, Hopper, "
@@ -354,16 +351,18 @@ class TrainConfig:
 
     def resolved(self) -> TrainConfig:
         """The config as it runs, its automatic fields (0) replaced by what they stand for:
-        `solver_iterations` by the robot's own (`envs.SOLVER_DEFAULTS`), `num_minibatches` by
-        `ppo_minibatches`; so a saved config (the runner's config.json, run_figure.py's records)
-        names its physics and PPO batch whatever the defaults become."""
-        from mbca_jax.envs import solver_defaults
+        `solver_iterations` by the robot's own (`envs.SOLVER_DEFAULTS`), `episode_length` by
+        the task's, `num_minibatches` by `ppo_minibatches`; so a saved config (the runner's
+        config.json, run_figure.py's records) names its physics, episodes and PPO batch whatever
+        the defaults become."""
+        from mbca_jax.envs import solver_defaults, task_spec
 
-        if self.solver_iterations and self.num_minibatches:
+        if self.solver_iterations and self.num_minibatches and self.episode_length:
             return self
         its = self.solver_iterations or solver_defaults(self.env)["solver_iterations"]
+        steps = self.episode_length or task_spec(self.env).episode_length
         return dataclasses.replace(
-            self, solver_iterations=its, num_minibatches=self.ppo_minibatches
+            self, solver_iterations=its, episode_length=steps, num_minibatches=self.ppo_minibatches
         )
 
     def to_json(self) -> dict[str, Any]:
@@ -467,7 +466,12 @@ def _check_environment(c: TrainConfig) -> None:
         canonical_name(c.env)
     except ValueError:
         raise ConfigError("--env", f"unknown env {c.env!r}; allowed: {', '.join(ENVS)}") from None
-    _positive_ints({"--episode-length": c.episode_length, "--ls-iterations": c.ls_iterations})
+    _positive_ints({"--ls-iterations": c.ls_iterations})
+    n = c.episode_length
+    if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+        raise ConfigError(
+            "--episode-length", f"must be 0 (the task's) or a positive integer, got {n!r}"
+        )
     its = c.solver_iterations
     if not isinstance(its, int) or isinstance(its, bool) or its < 0:
         raise ConfigError(

@@ -8,14 +8,14 @@ import pytest
 
 from mbca_jax import algorithm, config, envs, kernels, train
 from mbca_jax.config import FIELD_GROUPS, ConfigError, TrainConfig
-from mbca_jax.envs.build import env_options
+from mbca_jax.envs.build import env_options, from_config
 from mbca_jax.run import runner
 
 # One bad value per group, each caught by its own group's check alone.
 BAD = {
     "environment": {
         "env": "unicycle",
-        "episode_length": 0,
+        "episode_length": -1,
         "ctrl_cost_scale": -1.0,
         "obs_depth": -1,
         "solver_iterations": -1,
@@ -60,21 +60,26 @@ def test_each_group_checks_its_own_fields(group):
 
 
 def test_automatic_fields_are_resolved_in_saved_configs(tmp_path):
-    """solver_iterations 0 (the default) runs each robot's solver (Ant 4, HalfCheetah 2) and
-    num_minibatches 0 the automatic PPO minibatch count; `resolved()` writes those numbers,
-    which is what a run's config.json holds; given counts are kept."""
-    for env, its in (("ant", 4), ("halfcheetah", 2)):
+    """solver_iterations 0 (the default) runs each robot's solver (Ant 4, HalfCheetah 2),
+    episode_length 0 the task's episodes (1000; Reacher 50) and num_minibatches 0 the
+    automatic PPO minibatch count; `resolved()` writes those numbers, which is what a run's
+    config.json holds; given counts are kept."""
+    for env, its, steps in (("ant", 4, 1000), ("halfcheetah", 2, 1000), ("reacher", 2, 50)):
         cfg = TrainConfig(env=env)  # 1,024 transitions an iteration: 16 minibatches
         assert cfg.solver_iterations == 0 and cfg.resolved().solver_iterations == its
+        assert cfg.episode_length == 0 and cfg.resolved().episode_length == steps
         assert cfg.num_minibatches == 0 and cfg.resolved().num_minibatches == 16
         assert env_options(cfg)["solver_iterations"] == its
+        assert env_options(cfg)["episode_length"] == steps == from_config(cfg).episode_length
         assert envs.solver_defaults(env)["solver_iterations"] == its
         runner._prepare_out(cfg, str(tmp_path / env), resume=False)
         saved = TrainConfig.from_json(json.loads((tmp_path / env / "config.json").read_text()))
-        assert saved == dataclasses.replace(cfg, solver_iterations=its, num_minibatches=16)
+        want = dict(solver_iterations=its, episode_length=steps, num_minibatches=16)
+        assert saved == dataclasses.replace(cfg, **want)
         assert saved.resolved() is saved
-    three = TrainConfig(env="ant", solver_iterations=3, num_minibatches=8)
+    three = TrainConfig(env="ant", solver_iterations=3, num_minibatches=8, episode_length=7)
     assert three.resolved() is three and env_options(three)["solver_iterations"] == 3
+    assert env_options(three)["episode_length"] == 7
     assert TrainConfig(env="ant", solver_iterations=3).resolved().solver_iterations == 3
 
 

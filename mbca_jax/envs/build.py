@@ -13,13 +13,14 @@ __all__ = ["env_options", "from_config", "agent_labels"]
 
 def env_options(cfg: Any) -> dict[str, Any]:
     """`envs.make`'s options from a config's environment fields; an automatic (0)
-    `solver_iterations` is the robot's own (`envs.SOLVER_DEFAULTS`)."""
+    `solver_iterations` is the robot's own (`envs.SOLVER_DEFAULTS`), an automatic
+    `episode_length` the task's."""
     its = cfg.solver_iterations or envs.solver_defaults(cfg.env)["solver_iterations"]
     return {
         "obs_depth": cfg.obs_depth,
         "root_obs": cfg.root_obs,
         "contact_forces": cfg.contact_forces,
-        "episode_length": cfg.episode_length,
+        "episode_length": cfg.episode_length or envs.task_spec(cfg.env).episode_length,
         "solver_iterations": its,
         "ls_iterations": cfg.ls_iterations,
         "ctrl_cost_weight": envs.task_spec(cfg.env).ctrl_cost_weight * cfg.ctrl_cost_scale,

@@ -55,7 +55,7 @@ def evaluate(
     """Deterministic rollouts of every seed's actors: mean return of the first episode of
     each env (episodes cut at `steps`, default the episode length) and mean |action|."""
     env = from_config(cfg)
-    steps = steps or cfg.episode_length
+    steps = steps or env.episode_length
 
     def one_seed(actor, stats, key):
         return rollout.episode_returns(cfg, env, actor, stats, key, num_envs=num_envs, steps=steps)

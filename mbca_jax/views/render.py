@@ -283,10 +283,10 @@ def render_run(
     cfg, actor, obs_stats = evaluate.load_actors(run_dir)
     if not 0 <= seed_index < cfg.num_seeds:
         raise ViewError(f"--seed-index {seed_index}: the run has {cfg.num_seeds} seed(s)")
-    steps = steps or cfg.episode_length
+    env = from_config(cfg)
+    steps = steps or env.episode_length
     if steps < 1:
         raise ViewError(f"--steps must be >= 1, got {steps}")
-    env = from_config(cfg)
     model = env.mj_model
     cam = make_camera(model, camera)
     renderer, backend = open_renderer(model, height, width)  # fails fast, before compiling
