@@ -576,22 +576,29 @@ def test_step_from_reset_then_own_output_compiles_once(robot):
 # ----------------------------------------------------------------------------- episodes
 
 
-def test_ant_terminates_out_of_healthy_range_and_auto_resets():
-    robot = _robot("ant")
-    env, m = robot.env, robot.env.mj_model
-    z = _qadr(m, "root") + 2
-    start = robot.settled
+def _root_moved(start, z: int, moves) -> list:
+    """Copies of state `start` with the free root's height (qpos[z]) and orientation
+    (qpos[z+1:z+5]) set as each (height, quaternion) of `moves` says (None: kept)."""
     rows = []
-    # Too low: z = 0.1 upside down. (Right side up, the feet would be pushed out of the floor
-    # to z > 0.2 within the step; upside down nothing pushes back, as the torso has no
-    # collision geometry.) Too high: z = 1.3. Unchanged: healthy.
-    for height, quat in ((0.1, [0.0, 1.0, 0.0, 0.0]), (1.3, None), (None, None)):
+    for height, quat in moves:
         qpos = start.data.qpos.copy()
         if height is not None:
             qpos[z] = height
         if quat is not None:
             qpos[z + 1 : z + 5] = quat
         rows.append(start.replace(data=start.data.replace(qpos=qpos)))
+    return rows
+
+
+def test_ant_terminates_out_of_healthy_range_and_auto_resets():
+    robot = _robot("ant")
+    env, m = robot.env, robot.env.mj_model
+    z = _qadr(m, "root") + 2
+    start = robot.settled
+    # Too low: z = 0.1 upside down. (Right side up, the feet would be pushed out of the floor
+    # to z > 0.2 within the step; upside down nothing pushes back, as the torso has no
+    # collision geometry.) Too high: z = 1.3. Unchanged: healthy.
+    rows = _root_moved(start, z, ((0.1, [0.0, 1.0, 0.0, 0.0]), (1.3, None), (None, None)))
     out = _run(robot.step, _stack(rows), np.zeros((3, env.n_agents, env.act_dim)))
     done, term, trunc = (np.asarray(x) for x in (out.done, out.terminated, out.truncated))
     np.testing.assert_array_equal(done, [True, True, False])
@@ -1084,16 +1091,9 @@ def test_humanoid_health_rule_and_centre_of_mass_reward():
     assert env.terminates and env.n_frames == 5 and env.dt == pytest.approx(0.015)
     z = _qadr(m, "root") + 2
     start = robot.settled
-    rows = []
     # Below (upside down: only the feet collide, so nothing pushes the torso back above 1.0
     # within the step), above, unchanged (healthy).
-    for height, quat in ((0.95, [0.0, 1.0, 0.0, 0.0]), (2.05, None), (None, None)):
-        qpos = start.data.qpos.copy()
-        if height is not None:
-            qpos[z] = height
-        if quat is not None:
-            qpos[z + 1 : z + 5] = quat
-        rows.append(start.replace(data=start.data.replace(qpos=qpos)))
+    rows = _root_moved(start, z, ((0.95, [0.0, 1.0, 0.0, 0.0]), (2.05, None), (None, None)))
     acts = np.zeros((3, env.n_agents, env.act_dim), np.float32)
     out = _run(robot.step, _stack(rows), acts)
     np.testing.assert_array_equal(np.asarray(out.terminated), [True, True, False])

@@ -54,6 +54,23 @@ def test_every_credit_mode_raises_the_return(credit):
     assert np.all(rise > MIN_RISE_EACH), msg
 
 
+def _mappo_rises(env: str, **fields) -> tuple[np.ndarray, np.ndarray, str]:
+    """MAPPO on `env` at LEARN's shapes: per seed, the rise of the mean reward per step and of
+    the mean episode return of the last two chunks over the first chunk's, and a message with
+    both per chunk and seed."""
+    cfg = dataclasses.replace(LEARN, env=env, credit="shared", **fields)
+    _, _, m = train_chunks(cfg, full_opt=True)
+    per_chunk = m["mean_reward"].mean(axis=2)  # (chunks, seeds)
+    returns = m["episode_return_sum"].sum(axis=2) / m["episodes"].sum(axis=2)
+    rise = per_chunk[-2:].mean(axis=0) - per_chunk[0]
+    return_rise = returns[-2:].mean(axis=0) - returns[0]
+    msg = (
+        f"{env} MAPPO, per chunk and seed: reward per step\n{np.round(per_chunk, 3)}\n"
+        f"episode return\n{np.round(returns, 1)}"
+    )
+    return rise, return_rise, msg
+
+
 # MAPPO on Swimmer at LEARN's shapes, measured on a 2-core AMD EPYC, 3 base keys x 2 seeds: the
 # mean reward per step of the last two chunks rose 0.164 .. 0.185 over the first chunk's; with
 # no learning (actor_lr=1e-9) 0.005 and -0.001.
@@ -83,16 +100,7 @@ PLANAR_MIN_RISE = {"hopper": (0.6, 80.0), "walker2d": (0.5, 65.0)}  # per step, 
 
 @pytest.mark.parametrize("env", PLANAR_MIN_RISE)
 def test_mappo_learns_to_hop_and_walk(env):
-    cfg = dataclasses.replace(LEARN, env=env, credit="shared")
-    _, _, m = train_chunks(cfg, full_opt=True)
-    per_chunk = m["mean_reward"].mean(axis=2)  # (chunks, seeds)
-    returns = m["episode_return_sum"].sum(axis=2) / m["episodes"].sum(axis=2)
-    rise = per_chunk[-2:].mean(axis=0) - per_chunk[0]
-    return_rise = returns[-2:].mean(axis=0) - returns[0]
-    msg = (
-        f"{env} MAPPO, per chunk and seed: reward per step\n{np.round(per_chunk, 3)}\n"
-        f"episode return\n{np.round(returns, 1)}"
-    )
+    rise, return_rise, msg = _mappo_rises(env)
     min_step, min_return = PLANAR_MIN_RISE[env]
     assert np.all(rise > min_step), msg
     assert np.all(return_rise > min_return), msg
@@ -107,16 +115,7 @@ REACH_MIN_RISE = (0.05, 2.5)  # per step, per episode
 
 
 def test_mappo_learns_to_reach():
-    cfg = dataclasses.replace(LEARN, env="reacher", credit="shared", episode_length=50)
-    _, _, m = train_chunks(cfg, full_opt=True)
-    per_chunk = m["mean_reward"].mean(axis=2)  # (chunks, seeds)
-    returns = m["episode_return_sum"].sum(axis=2) / m["episodes"].sum(axis=2)
-    rise = per_chunk[-2:].mean(axis=0) - per_chunk[0]
-    return_rise = returns[-2:].mean(axis=0) - returns[0]
-    msg = (
-        f"reacher MAPPO, per chunk and seed: reward per step\n{np.round(per_chunk, 3)}\n"
-        f"episode return\n{np.round(returns, 1)}"
-    )
+    rise, return_rise, msg = _mappo_rises("reacher", episode_length=50)
     assert np.all(rise > REACH_MIN_RISE[0]), msg
     assert np.all(return_rise > REACH_MIN_RISE[1]), msg
 
@@ -133,13 +132,8 @@ HUMANOID_MIN_RETURN_RISE = 100.0
 
 @pytest.mark.slow
 def test_mappo_learns_to_stay_up_as_a_humanoid():
-    cfg = dataclasses.replace(LEARN, env="humanoid", credit="shared")
-    _, _, m = train_chunks(cfg, full_opt=True)
-    returns = m["episode_return_sum"].sum(axis=2) / m["episodes"].sum(axis=2)
-    return_rise = returns[-2:].mean(axis=0) - returns[0]
-    assert np.all(return_rise > HUMANOID_MIN_RETURN_RISE), (
-        f"humanoid MAPPO, episode return per chunk and seed:\n{np.round(returns, 1)}"
-    )
+    _, return_rise, msg = _mappo_rises("humanoid")
+    assert np.all(return_rise > HUMANOID_MIN_RETURN_RISE), msg
 
 
 # MAPPO on HumanoidStandup at LEARN's shapes (episodes of 100 steps), measured on a 2-core AMD
@@ -152,15 +146,6 @@ STANDUP_MIN_RISE = (23.0, 2200.0)  # per step, per episode
 
 @pytest.mark.slow
 def test_mappo_learns_to_sit_up_as_a_humanoid():
-    cfg = dataclasses.replace(LEARN, env="humanoidstandup", credit="shared")
-    _, _, m = train_chunks(cfg, full_opt=True)
-    per_chunk = m["mean_reward"].mean(axis=2)  # (chunks, seeds)
-    returns = m["episode_return_sum"].sum(axis=2) / m["episodes"].sum(axis=2)
-    rise = per_chunk[-2:].mean(axis=0) - per_chunk[0]
-    return_rise = returns[-2:].mean(axis=0) - returns[0]
-    msg = (
-        f"humanoidstandup MAPPO, per chunk and seed: reward per step\n{np.round(per_chunk, 2)}\n"
-        f"episode return\n{np.round(returns, 0)}"
-    )
+    rise, return_rise, msg = _mappo_rises("humanoidstandup")
     assert np.all(rise > STANDUP_MIN_RISE[0]), msg
     assert np.all(return_rise > STANDUP_MIN_RISE[1]), msg
