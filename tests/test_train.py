@@ -369,9 +369,11 @@ def test_cli_refuses_an_out_holding_a_run(full_run, tmp_path):
         _cli("--out", out_full, "--num-envs", "4", "--quiet"),
         _cli("--resume", bad_resume),
         _cli("--resume", out_full, "--num-envs", "8"),  # the run's own config is used
+        _cli("--resume", out_full, "--seeds", "3"),  # an old spelling is a training flag too
     ]
     results = [_wait(p) for p in procs]
-    for (rc, _, err), needle in zip(results, ["--out", "--resume", "--resume"], strict=True):
+    needles = ["--out", "--resume", "--resume", "--resume"]
+    for (rc, _, err), needle in zip(results, needles, strict=True):
         assert rc == 2, err
         lines = err.strip().splitlines()
         assert len(lines) == 1 and needle in lines[0] and "Traceback" not in err, err
