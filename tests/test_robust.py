@@ -63,7 +63,7 @@ BAD = [
     (("--rollout-length", "0"), "--rollout-length"),
     (("--semivalue", "0.5,0.6,0,0,0,0"), "--semivalue"),  # p sums to 1.1
     (("--semivalue", "0.5,0.5"), "--semivalue"),  # 2 weights for 6 agents
-    (("--env", "humanoid"), "--env"),
+    (("--env", "unicycle"), "--env"),
     (("--partition", "9x9"), "--partition"),
 ]
 
