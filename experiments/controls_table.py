@@ -23,9 +23,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from plot_figures import BASE_SEED, run_card, summarise  # noqa: E402
-from study_table import DEFAULTS, mann_whitney_greater, settings  # noqa: E402
-
-from mbca_jax.config import renamed  # noqa: E402
+from study_table import mann_whitney_greater, run_config, settings  # noqa: E402
 
 
 def _runs(paths: list[str]) -> list[tuple[dict, dict]]:
@@ -36,10 +34,7 @@ def _runs(paths: list[str]) -> list[tuple[dict, dict]]:
         with open(path) as f:
             result = json.load(f)
         pairs += [(result, run) for run in result.get("runs", []) if run.get("metrics")]
-    keys = [
-        (res["env"], settings({**DEFAULTS, "env": res["env"], **renamed(run["config"])}))
-        for res, run in pairs
-    ]
+    keys = [(res["env"], settings(run_config(res, run))) for res, run in pairs]
     reached: dict[tuple, int] = {}
     for key, (_, run) in zip(keys, pairs, strict=True):
         last = run["metrics"][-1]["env_steps"]
@@ -55,7 +50,7 @@ def arms(paths: list[str]) -> list[dict]:
     seed-weighted means of the other columns), at the env steps all arms reached."""
     out: dict[tuple, dict] = {}
     for result, run in _runs(paths):
-        cfg = {**DEFAULTS, "env": result["env"], **renamed(run["config"])}
+        cfg = run_config(result, run)
         s = summarise(run, result["figure"], result["env"], run_card(run, result))
         key = (result["env"], settings(cfg), BASE_SEED.sub("", run["label"]))
         arm = out.setdefault(

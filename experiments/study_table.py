@@ -88,6 +88,12 @@ def _hashable(v: object) -> object:
     return tuple(_hashable(x) for x in v) if isinstance(v, (list, tuple)) else v
 
 
+def run_config(result: dict, run: dict) -> dict:
+    """A stored run's whole config: today's defaults for fields newer than the run, the
+    result's env, the run's fields under today's names (`config.renamed`)."""
+    return {**DEFAULTS, "env": result["env"], **renamed(run["config"])}
+
+
 def settings(config: dict) -> tuple[tuple[str, object], ...]:
     """The run's learning settings (defaults filled in for fields newer than the run; an
     automatic PPO minibatch count, 0, as the count it makes at the run's batch)."""
@@ -159,7 +165,7 @@ def load_rows(paths: list[str], scale: str) -> list[dict]:
                 continue  # not a trainer run (credit_fidelity.py's records)
             if not run.get("metrics"):
                 continue
-            cfg = {**DEFAULTS, "env": result["env"], **renamed(run["config"])}
+            cfg = run_config(result, run)
             other_batch = cfg["num_envs"] != batch["num_envs"] and not any_batch
             if other_batch or run["metrics"][-1]["env_steps"] < min_steps:
                 continue

@@ -17,7 +17,7 @@ from typing import Any
 from mbca_jax.config import RENAMED, TrainConfig
 from mbca_jax.errors import ConfigError, OneLineParser
 
-__all__ = ["build_parser", "parse_args", "flag_table"]
+__all__ = ["build_parser", "parse_args", "flag_table", "old_spellings"]
 
 
 def _partition_arg(s: str):
@@ -148,6 +148,12 @@ def flag_table() -> str:
     return "\n".join(rows) + "\n"
 
 
+def old_spellings(ns: argparse.Namespace) -> dict[str, Any]:
+    """{old field name: value} of the flags given in their spelling before a rename
+    (`config.RENAMED`; `build_parser` keeps each under the hidden dest `_old_<name>`)."""
+    return {old: v for old in RENAMED if (v := getattr(ns, f"_old_{old}")) is not None}
+
+
 def parse_args(
     argv: Sequence[str] | None = None, *, validate: bool = True
 ) -> tuple[TrainConfig, argparse.Namespace]:
@@ -164,10 +170,8 @@ def parse_args(
         for f in dataclasses.fields(TrainConfig)
         if getattr(ns, f.name) is not None
     }
-    for old, new in RENAMED.items():  # the old spellings, with a deprecation line
-        value = getattr(ns, f"_old_{old}")
-        if value is None:
-            continue
+    for old, value in old_spellings(ns).items():  # with a deprecation line each
+        new = RENAMED[old]
         old_flag, new_flag = ("--" + n.replace("_", "-") for n in (old, new))
         if new in given:
             parser.error(f"{old_flag} and {new_flag} are one flag: give {new_flag}")

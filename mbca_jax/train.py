@@ -26,7 +26,7 @@ from collections.abc import Sequence
 
 from mbca_jax.algorithm import PHASES, Setup, Trainer, make_setup, make_trainer
 from mbca_jax.cli import parse_args
-from mbca_jax.config import RENAMED, ConfigError, TrainConfig
+from mbca_jax.config import ConfigError, TrainConfig
 from mbca_jax.learn.rollout import Batch
 from mbca_jax.learn.train_state import Derived, TrainState
 from mbca_jax.run import parallel, xla_flags
@@ -57,7 +57,7 @@ RESUME_OPTIONS = ("total_steps", "fit_kernels")
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    from mbca_jax.cli import build_parser
+    from mbca_jax.cli import build_parser, old_spellings
     from mbca_jax.run.cache import enable_compile_cache
 
     xla_flags.for_this_process()
@@ -79,7 +79,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             for f in dataclasses.fields(TrainConfig)
             if getattr(ns, f.name) is not None and f.name not in (*RESUME_OPTIONS, "out")
         ]
-        given += [old for old in RENAMED if getattr(ns, f"_old_{old}") is not None]
+        given += list(old_spellings(ns))
         if ns.config is not None:
             given.append("config")
         if given:

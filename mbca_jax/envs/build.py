@@ -12,16 +12,16 @@ __all__ = ["env_options", "from_config", "agent_labels"]
 
 
 def env_options(cfg: Any) -> dict[str, Any]:
-    """`envs.make`'s options from a config's environment fields; an automatic (0)
-    `solver_iterations` is the robot's own (`envs.SOLVER_DEFAULTS`), an automatic
-    `episode_length` the task's."""
-    its = cfg.solver_iterations or envs.solver_defaults(cfg.env)["solver_iterations"]
+    """`envs.make`'s options from a config's environment fields, its automatic (0)
+    `solver_iterations` and `episode_length` as `TrainConfig.resolved` gives them (the robot's
+    own solver, the task's episodes)."""
+    run = cfg.resolved()  # the automatic fields as they run
     return {
         "obs_depth": cfg.obs_depth,
         "root_obs": cfg.root_obs,
         "contact_forces": cfg.contact_forces,
-        "episode_length": cfg.episode_length or envs.task_spec(cfg.env).episode_length,
-        "solver_iterations": its,
+        "episode_length": run.episode_length,
+        "solver_iterations": run.solver_iterations,
         "ls_iterations": cfg.ls_iterations,
         "ctrl_cost_weight": envs.task_spec(cfg.env).ctrl_cost_weight * cfg.ctrl_cost_scale,
     }
