@@ -55,6 +55,7 @@ def base_config(
     credit_chunk: int = 0,
     num_minibatches: int = 0,
     seeds: int = 1,
+    physics_impl: str = "jax",
 ) -> TrainConfig:
     """The benchmark's training config: one seed of `n_envs` envs (the batch raw stepping is
     timed at) and figure 1's learning settings, model minibatches of 8192 (capped at one
@@ -70,6 +71,7 @@ def base_config(
         model_minibatch_size=min(model_minibatch_size, n_envs * rollout_length),
         credit_chunk=credit_chunk,
         num_minibatches=num_minibatches,
+        physics_impl=physics_impl,
         total_steps=1,
     )
 
@@ -205,6 +207,7 @@ def record(cfg: TrainConfig, method: str, r: dict[str, Any]) -> dict[str, Any]:
         "credit_chunk": cfg.credit_chunk,  # states per credit pass (0: all at once)
         "solver_iterations": cfg.resolved().solver_iterations,
         "ls_iterations": cfg.ls_iterations,
+        "physics_impl": cfg.physics_impl,
         **r,
     }
 
@@ -220,10 +223,28 @@ def fmt(rec: dict[str, Any]) -> str:
     )
 
 
-def main() -> None:
-    xla_flags.for_this_process()  # before the first JAX computation
+def raw_steps_per_sec(base: TrainConfig, steps: int) -> float:
+    """Raw stepping of `base`'s envs on its physics implementation, `steps` control steps a
+    call: env_throughput.py's rollout on MJX-JAX, physics_impl.py's on MJX-Warp (its default
+    per-world contact and constraint budgets)."""
+    if base.physics_impl == "warp":
+        import physics_impl
+
+        ns = argparse.Namespace(steps=steps, repeats=2, naconmax=32, njmax=256)
+        row = physics_impl.measure(base.env, "warp", base.num_envs, ns)
+        if row["env_steps_per_s"] is None:
+            raise SystemExit(f"MJX-Warp raw stepping failed: {row['error']}")
+        return row["env_steps_per_s"]
     import env_throughput
 
+    solver = base.resolved()  # the robot's own solver where the config leaves it unset
+    return env_throughput.measure(
+        base.env, base.num_envs, steps, solver.solver_iterations, solver.ls_iterations
+    )["steps_per_sec"]
+
+
+def main() -> None:
+    xla_flags.for_this_process()  # before the first JAX computation
     from mbca_jax.run import records as results
 
     ap = argparse.ArgumentParser(
@@ -238,6 +259,12 @@ def main() -> None:
     ap.add_argument("--model-minibatch-size", type=int, default=MODEL_MINIBATCH_SIZE)
     ap.add_argument("--num-minibatches", type=int, default=0, help="PPO's; 0: automatic")
     ap.add_argument("--credit-chunk", type=int, default=0)
+    ap.add_argument(
+        "--physics-impl",
+        default="jax",
+        choices=("jax", "warp"),
+        help="the MJX implementation the envs step on (raw stepping timed on the same one)",
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     check_methods(ap, args.methods)
@@ -254,15 +281,13 @@ def main() -> None:
                 args.model_minibatch_size,
                 args.credit_chunk,
                 args.num_minibatches,
+                physics_impl=args.physics_impl,
             )
-            raw = env_throughput.measure(
-                env,
-                n,
-                args.rollout_length * args.iterations,
-                base.solver_iterations,
-                base.ls_iterations,
-            )["steps_per_sec"]
-            print(f"{env} {n} envs: raw MJX stepping {raw:,.0f} steps/s", flush=True)
+            raw = raw_steps_per_sec(base, args.rollout_length * args.iterations)
+            print(
+                f"{env} {n} envs: raw MJX stepping ({args.physics_impl}) {raw:,.0f} steps/s",
+                flush=True,
+            )
             for method in args.methods.split(","):
                 cfg = method_config(base, method)
                 rec = record(cfg, method, measure(cfg))

@@ -12,6 +12,10 @@
 #              steps every sampled coalition, so give it TRAIN_S and compare at its env steps)
 # As the device command, from the repo root (carry .whl, after bash ../shared/device/wheels.sh):
 #   ENV=ant bash experiments/gpu_controls.sh
+# On a CPU, the 2 M-step proxy, one arm at a time (SCALE: run_figure.py's --scale, which sizes
+# what the variables below leave unset, e.g. the proxy's rollouts of 16):
+#   for a in mappo share ctrl-cost noise; do SCALE=proxy ARMS=$a NUM_ENVS=256 TOTAL_STEPS=2000000 \
+#       MODEL_MB=512 SEEDS=6 BASE_SEED=3000 bash experiments/gpu_controls.sh; done
 # Results: $OUT/controls_<env>_<arm><TAG>.json (run_figure.py files, figure "controls") and one
 # log, $OUT/controls_<env><TAG>.log (the device returns at most 8 files a call).
 set -uo pipefail
@@ -29,11 +33,12 @@ TOTAL_STEPS=${TOTAL_STEPS:-10485760}
 CHUNK=${CHUNK:-10}  # iterations per log point
 MODEL_MB=${MODEL_MB:-8192}
 TRAIN_S=${TRAIN_S:-}
+SCALE=${SCALE:-}  # run_figure.py --scale (default: gpu on a GPU, else cpu)
 TAG=${TAG:-}
 mkdir -p "$OUT"
 NAME=$(echo "$TAG" | tr " /" "_-")  # a file name: no spaces or slashes
 LOGS=$(mktemp -d)
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+command -v nvidia-smi > /dev/null && nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 n=$(echo $ARMS | wc -w)
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-$(python3 -c "print(round(0.9 / $n, 3))")}  # MEM_FRACTION: per arm, when several calls share the card
 arm_fields() {
@@ -50,7 +55,7 @@ arm_fields() {
 }
 for arm in $ARMS; do
     IFS='|' read -r method fields <<< "$(arm_fields $arm)"
-    python3 experiments/run_figure.py --figure overall --record-as controls --env "$ENV" \
+    python3 experiments/run_figure.py --figure overall --record-as controls --env "$ENV" ${SCALE:+--scale "$SCALE"} \
         --methods "$method" --num-seeds "$SEEDS" --num-envs "$NUM_ENVS" --total-steps "$TOTAL_STEPS" \
         --model-minibatch-size "$MODEL_MB" --iterations-per-chunk "$CHUNK" \
         $(for kv in $SET $fields seed=$BASE_SEED; do echo --set "$kv"; done) \

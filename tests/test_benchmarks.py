@@ -79,6 +79,17 @@ def test_skip_existing_matches_the_physics_solver():
     assert tt.record(cfg, "model-1", {})["solver_iterations"] == 4  # trainer records say it
 
 
+def test_trainer_records_name_the_physics_implementation():
+    """`--physics-impl` reaches the trainer's config and its record; raw stepping is timed on
+    the same implementation (MJX-JAX here: a positive rate at a tiny size)."""
+    warp = tt.base_config("halfcheetah", 4, physics_impl="warp")
+    assert warp.physics_impl == "warp"
+    assert tt.record(warp, "shared", {})["physics_impl"] == "warp"
+    jax_base = tt.base_config("halfcheetah", 4)
+    assert tt.record(jax_base, "shared", {})["physics_impl"] == "jax"
+    assert tt.raw_steps_per_sec(jax_base, 2) > 0
+
+
 @pytest.mark.slow  # two cold compiles: 2-3 min on 2 cores (`python -m pytest -m slow ...`)
 def test_compare_measures_raw_and_trainer_on_cpu(tmp_path, monkeypatch):
     """The CPU path, CI-sized: raw stepping and MAPPO's chunk, one run, ratio from it."""
