@@ -158,6 +158,7 @@ def rows(all_arms: list[dict]) -> list[dict]:
         out.append(
             {
                 "env": arm["env"],
+                "settings": arm["settings"],
                 "method": arm["method"],
                 "control": arm["control"],
                 "cards": arm["cards"],
@@ -200,6 +201,39 @@ def table(rs: list[dict], env: str, title: str | None = None) -> str:
     return head + "\n".join(lines) + "\n"
 
 
+SETTING_NAMES = {  # how a title names a setting that differs between a robot's tables
+    "solver_iterations": "{} solver iterations",
+    "ls_iterations": "{} line-search iterations",
+    "num_envs": "{:,} envs",
+    "total_steps": "{:,} steps",
+    "rollout_length": "rollouts of {}",
+    "model_minibatch_size": "model minibatches of {}",
+    "num_minibatches": "{} PPO minibatches",
+}
+
+
+def titles(rs: list[dict], env: str) -> list[tuple[tuple, str]]:
+    """(settings, title) of each table of robot `env`: one per settings its arms ran, in the
+    order they first appear, titled by the robot and, where it has more than one, the
+    settings in which that table differs from the others."""
+    groups = list(dict.fromkeys(r["settings"] for r in rs if r["env"] == env))
+    if len(groups) <= 1:
+        return [(g, env) for g in groups]
+    shared = set.intersection(*(set(g) for g in groups))
+    out = []
+    for g in groups:
+        diff = [SETTING_NAMES.get(k, k + " {}").format(v) for k, v in g if (k, v) not in shared]
+        out.append((g, f"{env}, {', '.join(diff)}"))
+    return out
+
+
+def tables(rs: list[dict], env: str) -> list[str]:
+    """`table` of robot `env` per settings its arms ran (`titles`)."""
+    return [
+        table([r for r in rs if r["settings"] == g], env, title) for g, title in titles(rs, env)
+    ]
+
+
 def join(paths: list[str], out: str) -> None:
     """One results file of the runs of `paths` (per-arm files of one robot and card, as
     gpu_controls.sh writes them), each run labelled by its arm and base seed."""
@@ -234,12 +268,12 @@ def main() -> None:
         return join(args.paths, args.join)
     rs = rows(arms(args.paths))
     for env in sorted({r["env"] for r in rs}):
-        print(table(rs, env))
+        print("\n".join(tables(rs, env)))
     for env, steps in short_budgets(args.paths):
         print(table(rows(arms(args.paths, (env, steps))), env, f"{env} at {steps:,} steps"))
     if args.out:
         with open(args.out, "w") as f:
-            json.dump(rs, f, indent=1)
+            json.dump([{k: v for k, v in r.items() if k != "settings"} for r in rs], f, indent=1)
         print(f"wrote {args.out}")
 
 

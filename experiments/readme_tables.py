@@ -71,10 +71,17 @@ def _figure1_cell(result: dict, label: str) -> str:
     return f"{np.mean(final):.0f} ± {np.std(final):.0f}"
 
 
+def _main_controls(env: str) -> list[dict]:
+    """The controls' rows of robot `env` at the settings of its first results file (the
+    README's column; RESULTS has a table per settings)."""
+    rs = controls_table.rows(controls_table.arms(_controls_paths(env)))
+    return [r for r in rs if r["settings"] == rs[0]["settings"]]
+
+
 def results_table() -> str:
     """README's table: paper figure 1's methods, then the controls on unseen seeds."""
     fig = {env: _load(name) for env, name in FIGURE1.items()}
-    ctl = {env: controls_table.rows(controls_table.arms(_controls_paths(env))) for env in ROBOTS}
+    ctl = {env: _main_controls(env) for env in ROBOTS}
     steps = {env: f"{ctl[env][0]['env_steps'] / 1e6:.2f} M" for env in ROBOTS}
     shown = {env: [r for r in ctl[env] if r["method"] in {lab.get(env) for _, lab in CONTROL_ROWS}]
              for env in ROBOTS}  # fmt: skip
@@ -118,7 +125,7 @@ def controls_tables() -> str:
     arm (the oracle's smaller budget)."""
     paths = _controls_paths()
     rs = controls_table.rows(controls_table.arms(paths))
-    tables = [controls_table.table(rs, env) for env in ROBOTS]
+    tables = [t for env in ROBOTS for t in controls_table.tables(rs, env)]
     for env, steps in controls_table.short_budgets(paths):
         at = controls_table.rows(controls_table.arms(paths, (env, steps)))
         tables.append(controls_table.table(at, env, f"{env} at {steps:,} steps"))

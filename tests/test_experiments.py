@@ -890,3 +890,37 @@ def test_suite_table_has_a_row_per_task_with_results_or_references(tmp_path):
     empty.mkdir()
     assert all(ln.endswith("|  |  |  |  |  |  |  |  |") for ln in suite_table.table(
         folder=str(empty)).splitlines()[2:])  # fmt: skip
+
+
+def test_controls_table_gives_each_settings_of_a_robot_its_own_table(tmp_path):
+    """A robot's arms at two solver settings make two tables, each arm tested against the MAPPO
+    of its own settings, each title naming the settings in which it differs."""
+
+    def run(credit, final, iters):
+        r = _run("x", credit, [[final, final + 1.0]] * 10)
+        r["config"].update(
+            seed=1000, num_envs=16, rollout_length=8, iterations_per_chunk=5,
+            solver_iterations=iters, ls_iterations=4,
+        )  # fmt: skip
+        if credit == "model":
+            r["config"].update(credit_share_beta=1.0)
+        return r
+
+    runs = [run("shared", 10.0, 2), run("model", 20.0, 2), run("shared", 30.0, 4),
+            run("model", 5.0, 4)]  # fmt: skip
+    path = tmp_path / "controls_halfcheetah.json"
+    path.write_text(
+        json.dumps({"figure": "controls", "env": "halfcheetah", "card": "c", "runs": runs})
+    )
+    rs = controls_table.rows(controls_table.arms([str(path)]))
+    (g2, t2), (g4, t4) = controls_table.titles(rs, "halfcheetah")
+    assert (t2, t4) == ("halfcheetah, 2 solver iterations", "halfcheetah, 4 solver iterations")
+    share = {dict(r["settings"])["solver_iterations"]: r for r in rs if r["method"] != "MAPPO"}
+    mw = study_table.mann_whitney_greater
+    assert share[2]["p_vs_mappo"] == pytest.approx(mw([20, 21], [10, 11]))
+    assert share[4]["p_vs_mappo"] == pytest.approx(mw([5, 6], [30, 31]))
+    t_2, t_4 = controls_table.tables(rs, "halfcheetah")
+    assert t_2.startswith("| halfcheetah, 2 solver iterations |") and "| 20.5 ± 0.5 |" in t_2
+    assert "| 20.5 ± 0.5 |" not in t_4 and "| 30.5 ± 0.5 |" in t_4
+    one = [r for r in rs if r["settings"] == g2]
+    assert controls_table.titles(one, "halfcheetah") == [(g2, "halfcheetah")]
