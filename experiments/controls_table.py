@@ -202,8 +202,7 @@ def table(rs: list[dict], env: str, title: str | None = None) -> str:
 
 
 SETTING_NAMES = {  # how a title names a setting that differs between a robot's tables
-    "solver_iterations": "{} solver iterations",
-    "ls_iterations": "{} line-search iterations",
+    "solver_iterations": "{} / {ls_iterations} solver",  # the line search's beside it
     "num_envs": "{:,} envs",
     "total_steps": "{:,} steps",
     "rollout_length": "rollouts of {}",
@@ -222,7 +221,10 @@ def titles(rs: list[dict], env: str) -> list[tuple[tuple, str]]:
     shared = set.intersection(*(set(g) for g in groups))
     out = []
     for g in groups:
-        diff = [SETTING_NAMES.get(k, k + " {}").format(v) for k, v in g if (k, v) not in shared]
+        fields = dict(g)
+        diff = [SETTING_NAMES.get(k, k + " {}").format(v, **fields) for k, v in g
+                if (k, v) not in shared and not (k == "ls_iterations" and "solver_iterations"
+                                                 in {k for k, v in g if (k, v) not in shared})]  # fmt: skip
         out.append((g, f"{env}, {', '.join(diff)}"))
     return out
 

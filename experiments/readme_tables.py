@@ -46,7 +46,11 @@ FIGURE1_ROWS = [
                    "ant": "Q-Shapley mb32 solver 4/4 1024 envs"}),
 ]  # fmt: skip
 CONTROLS = {  # the controls' result files per robot
-    "halfcheetah": ("controls_halfcheetah_h100.json", "controls_halfcheetah_h200.json"),
+    "halfcheetah": (
+        "controls_halfcheetah_h100.json",
+        "controls_halfcheetah_h200.json",
+        "controls_halfcheetah_solver4_h100.json",
+    ),
     "ant": ("controls_ant_h200.json",),
 }
 CONTROL_ROWS = [

@@ -914,13 +914,13 @@ def test_controls_table_gives_each_settings_of_a_robot_its_own_table(tmp_path):
     )
     rs = controls_table.rows(controls_table.arms([str(path)]))
     (g2, t2), (g4, t4) = controls_table.titles(rs, "halfcheetah")
-    assert (t2, t4) == ("halfcheetah, 2 solver iterations", "halfcheetah, 4 solver iterations")
+    assert (t2, t4) == ("halfcheetah, 2 / 4 solver", "halfcheetah, 4 / 4 solver")
     share = {dict(r["settings"])["solver_iterations"]: r for r in rs if r["method"] != "MAPPO"}
     mw = study_table.mann_whitney_greater
     assert share[2]["p_vs_mappo"] == pytest.approx(mw([20, 21], [10, 11]))
     assert share[4]["p_vs_mappo"] == pytest.approx(mw([5, 6], [30, 31]))
     t_2, t_4 = controls_table.tables(rs, "halfcheetah")
-    assert t_2.startswith("| halfcheetah, 2 solver iterations |") and "| 20.5 ± 0.5 |" in t_2
+    assert t_2.startswith("| halfcheetah, 2 / 4 solver |") and "| 20.5 ± 0.5 |" in t_2
     assert "| 20.5 ± 0.5 |" not in t_4 and "| 30.5 ± 0.5 |" in t_4
     one = [r for r in rs if r["settings"] == g2]
     assert controls_table.titles(one, "halfcheetah") == [(g2, "halfcheetah")]
