@@ -221,11 +221,11 @@ def titles(rs: list[dict], env: str) -> list[tuple[tuple, str]]:
     shared = set.intersection(*(set(g) for g in groups))
     out = []
     for g in groups:
-        fields = dict(g)
-        diff = [SETTING_NAMES.get(k, k + " {}").format(v, **fields) for k, v in g
-                if (k, v) not in shared and not (k == "ls_iterations" and "solver_iterations"
-                                                 in {k for k, v in g if (k, v) not in shared})]  # fmt: skip
-        out.append((g, f"{env}, {', '.join(diff)}"))
+        differs = {k for k, v in g if (k, v) not in shared}
+        if "solver_iterations" in differs:  # its name gives the line search's too
+            differs.discard("ls_iterations")
+        names = [SETTING_NAMES.get(k, k + " {}").format(v, **dict(g)) for k, v in g if k in differs]
+        out.append((g, f"{env}, {', '.join(names)}"))
     return out
 
 
