@@ -66,13 +66,16 @@ def short_budgets(paths: list[str]) -> list[tuple[str, int]]:
 
 def _runs(paths: list[str], at: tuple[str, int] | None = None) -> list[tuple[dict, dict]]:
     """(file, run) of every run that reached the table's env steps, its log points cut there:
-    the steps every full-budget run of its robot and settings reached, or `at_steps` (a
-    short arm's (robot, budget) `at`: that robot's arms compared where it stopped)."""
+    the steps every full-budget run of its robot and settings reached, or a short arm's
+    (robot, budget) `at` (the arms of that robot and the short arm's settings, compared where
+    it stopped)."""
     pairs = _pairs(paths)
     reached = _full_budget(pairs)
+    # a short arm's table holds the arms of its own robot and settings
+    groups = {key for _, run, key in pairs if at is not None and (key[0], _last(run)) == at}
     out = []
     for res, run, key in pairs:
-        if at is not None and key[0] != at[0]:
+        if at is not None and key not in groups:
             continue
         cut = reached[key] if at is None else at[1]
         if _last(run) >= cut:
@@ -111,7 +114,8 @@ def arm_name(cfg: dict) -> str:
 def arms(paths: list[str], at: tuple[str, int] | None = None) -> list[dict]:
     """One arm per robot, settings and label, its base seeds pooled (per-seed finals, and the
     seed-weighted means of the other columns), at the env steps all full-budget arms reached
-    (or at a short arm's (robot, env steps) `at`, for that robot's arms that reached it)."""
+    (or at a short arm's (robot, env steps) `at`, for the arms of its robot and settings that
+    reached it)."""
     out: dict[tuple, dict] = {}
     for result, run in _runs(paths, at):
         cfg = run_config(result, run)

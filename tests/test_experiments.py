@@ -924,3 +924,11 @@ def test_controls_table_gives_each_settings_of_a_robot_its_own_table(tmp_path):
     assert "| 20.5 ± 0.5 |" not in t_4 and "| 30.5 ± 0.5 |" in t_4
     one = [r for r in rs if r["settings"] == g2]
     assert controls_table.titles(one, "halfcheetah") == [(g2, "halfcheetah")]
+    oracle = run("model", 40.0, 4)  # a short arm on 4 / 4: its table holds 4 / 4's arms alone
+    oracle["metrics"] = oracle["metrics"][:3]
+    oracle["config"].update(credit_control="oracle")
+    path.write_text(json.dumps({"figure": "controls", "env": "halfcheetah", "card": "c",
+                                "runs": [*runs, oracle]}))  # fmt: skip
+    (short,) = controls_table.short_budgets([str(path)])
+    at = controls_table.rows(controls_table.arms([str(path)], short))
+    assert sorted(r["final_mean"] for r in at) == [5.5, 30.5, 40.5]
