@@ -122,15 +122,26 @@ def default_partition(env: str) -> str:
 
 def ctrl_cost_per_step(metrics: list[dict], tail: int, env: str) -> float | None:
     """The control cost per env step over the last `tail` log points: forward reward +
-    healthy reward − reward (the reward's own split, `MultiAgentEnv.forward_reward`); None
-    where a point lacks the forward reward."""
+    healthy reward paid − reward (the reward's own split, `MultiAgentEnv.forward_reward`).
+    The healthy reward is paid on every step, or, where the task pays none on the step that
+    terminates (Gymnasium v5's Hopper, Walker2d, Humanoid), on the steps that did not
+    terminate (the `terminated` rate per step). None where a point lacks the forward reward or
+    that rate."""
     from mbca_jax.envs import task_spec
 
     last = metrics[-tail:]
     if not logged(last, FWD):
         return None
-    healthy = task_spec(env).healthy_reward
-    cost = [m[FWD] + healthy - m["mean_reward"] for m in last]
+    spec = task_spec(env)
+    healthy = spec.healthy_reward
+    every_step = not spec.terminate_when_unhealthy or spec.healthy_reward_on_termination
+    if every_step or healthy == 0.0:
+        paid = [healthy] * len(last)
+    elif logged(last, "terminated"):
+        paid = [healthy * (1.0 - m["terminated"]) for m in last]
+    else:
+        return None
+    cost = [m[FWD] + h - m["mean_reward"] for m, h in zip(last, paid, strict=True)]
     return float(np.mean(cost))
 
 

@@ -368,6 +368,9 @@ def _metrics(setup, ts, batch, adv, credit_abs, model_info, actor_info, critic_i
         # fall, or leaving the range upwards); 0 for a task without one.
         "terminated_below": jnp.mean(batch.terminated & below),
         "terminated_above": jnp.mean(batch.terminated & above),
+        # Episodes ended per env step by any termination (Hopper's and Walker2d's angle and
+        # state ranges too): the steps that pay no healthy reward where the task says so.
+        "terminated": jnp.mean(batch.terminated),
         "mean_abs_action": jnp.sum(a_real) / (jnp.sum(act_mask) * batch.reward.size),
         "credit_abs_mean": credit_abs,
         "policy_std": jnp.mean(jnp.exp(ts.actor.log_std)),

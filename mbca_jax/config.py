@@ -52,6 +52,7 @@ CREDIT_GRANDS = ("model", "observed")
 CREDIT_BOOTSTRAPS = ("value", "none")
 # the control arms of --credit-share-beta's φ
 CREDIT_CONTROLS = ("none", "ctrl-cost", "noise", "oracle")
+BODY_OBS = ("task", "on", "off")  # --body-obs: the robot's own, or forced on / off
 
 
 def _field(default: Any, help: str) -> Any:
@@ -85,6 +86,12 @@ class TrainConfig:
     )
     contact_forces: bool = _field(
         False, "add each agent's bodies' external contact forces to its observation"
+    )
+    body_obs: str = _field(
+        "task",
+        "Gymnasium's body quantities (cinert, cvel, qfrc_actuator, cfrc_ext) in the global "
+        "state and each agent's own in its observation: task (the robot's own: on for Humanoid "
+        "and HumanoidStandup, as Gymnasium's), on or off",
     )
     episode_length: int = _field(
         0, "steps before an episode is truncated; 0 = the task's own (1000; Reacher 50)"
@@ -425,7 +432,8 @@ class TrainConfig:
 # -- the groups of fields, each with its own checks ----------------------------------------------
 FIELD_GROUPS: dict[str, tuple[str, ...]] = {
     "environment": (
-        "env", "partition", "obs_depth", "root_obs", "contact_forces", "episode_length",
+        "env", "partition", "obs_depth", "root_obs", "contact_forces", "body_obs",
+        "episode_length",
         "solver_iterations", "ls_iterations", "physics_impl", "ctrl_cost_scale",
     ),
     "credit": (
@@ -473,6 +481,7 @@ def _check_environment(c: TrainConfig) -> None:
     except ValueError:
         raise ConfigError("--env", f"unknown env {c.env!r}; allowed: {', '.join(ENVS)}") from None
     _one_of("--physics-impl", c.physics_impl, PHYSICS_IMPLS, "physics implementation ")
+    _one_of("--body-obs", c.body_obs, BODY_OBS)
     missing = physics_missing(c.physics_impl)  # e.g. warp without warp-lang: the install line
     if missing is not None:
         raise ConfigError("--physics-impl", missing)

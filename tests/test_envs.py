@@ -320,10 +320,10 @@ def test_free_run_matches_mujoco_c(robot):
 MAPPING_CASES = [(n, p) for n in ROBOTS for p in PARTITIONS[n]] + [("halfcheetah", PAD_PARTITION)]
 MAPPING_IDS = [f"{n}-{p if isinstance(p, str) else 'uneven'}" for n, p in MAPPING_CASES]
 # Stepped (one compile each) in the default suite: all but Ant's 2x4d, the same 8 actuators as
-# its 2x4 regrouped, whose slots test_partition_covers_every_actuator_once maps without stepping,
-# and Humanoid's 9|8, its 17x1's actuators regrouped (a Humanoid step compiles in ~30 s); those
-# two step under -m slow.
-UNSTEPPED = (("ant", "2x4d"), ("humanoid", "9|8"))
+# its 2x4 regrouped, whose slots test_partition_covers_every_actuator_once maps without stepping;
+# it steps under -m slow. (Humanoid's 9|8 shares its compile with
+# test_humanoid_observation_is_gymnasiums.)
+UNSTEPPED = (("ant", "2x4d"),)
 STEPPED = [i for i, c in enumerate(MAPPING_CASES) if c not in UNSTEPPED]
 STEPPED_CASES = [
     pytest.param(*MAPPING_CASES[i], id=MAPPING_IDS[i]) for i in STEPPED
@@ -420,7 +420,11 @@ def test_partition_covers_every_actuator_once(name, partition):
             np.testing.assert_allclose(np.asarray(env.actions_to_ctrl(a)), np.eye(m.nu)[u] * top)
     assert env.act_dim == max(len(a) for a in env.agent_actuators)
     horizontal = {"ant": 2, "swimmer": 2, "reacher": 0, "humanoid": 2}.get(name, 1)  # root x, y
-    assert env.state_dim == (m.nq - horizontal) + m.nv + env.task.task_obs
+    # Humanoid's body quantities (Gymnasium's): cinert, cvel, cfrc_ext of every body but the
+    # world, qfrc_actuator of every dof but the free joint's 6
+    body = (10 + 6 + 6) * (m.nbody - 1) + (m.nv - 6) if name == "humanoid" else 0
+    assert env.layout.body_obs == (name == "humanoid")
+    assert env.state_dim == (m.nq - horizontal) + m.nv + env.task.task_obs + body
 
 
 def test_custom_partition_equals_preset():
@@ -1118,6 +1122,11 @@ def test_humanoid_health_rule_and_centre_of_mass_reward():
         d.qpos[:] = fresh[r]
         mujoco.mj_kinematics(m, d)
         np.testing.assert_allclose(np.asarray(out.data.xipos[r]), d.xipos, atol=1e-5)
+        # and its observed body quantities are mj_forward's (no contact or actuator force yet)
+        d.qvel[:] = np.asarray(out.data.qvel[r])
+        mujoco.mj_forward(m, d)
+        want = _gymnasium_humanoid_obs(m, d)
+        np.testing.assert_allclose(np.asarray(out.global_obs[r]), want, atol=1e-4)
     s = robot.reset(jax.random.PRNGKey(2))
     d = mujoco.MjData(m)
     d.qpos[:] = np.asarray(s.data.qpos)
@@ -1127,6 +1136,72 @@ def test_humanoid_health_rule_and_centre_of_mass_reward():
         [np.asarray(robot.reset(k).data.qvel) for k in jax.random.split(jax.random.PRNGKey(3), 32)]
     )
     assert np.abs(qvel).max() <= 1e-2 and np.abs(qvel).max() > 9e-3  # uniform, not normal
+
+
+def _gymnasium_humanoid_obs(m, d) -> np.ndarray:
+    """Humanoid-v5's observation (gymnasium/envs/mujoco/humanoid_v5.py `_get_obs`, its
+    defaults): qpos[2:], qvel, cinert[1:], cvel[1:], qfrc_actuator[6:], cfrc_ext[1:]."""
+    return np.concatenate(
+        [
+            d.qpos[2:],
+            d.qvel,
+            d.cinert[1:].ravel(),
+            d.cvel[1:].ravel(),
+            d.qfrc_actuator[6:],
+            d.cfrc_ext[1:].ravel(),
+        ]
+    )
+
+
+def test_humanoid_observation_is_gymnasiums():
+    """Humanoid's global state is Gymnasium's 348-entry observation, computed by MuJoCo C from
+    the same state and controls (after each control step: the last physics step's cinert,
+    cvel, qfrc_actuator and mj_rnePostConstraint's cfrc_ext; at reset, mj_forward's); on 9|8
+    each agent observes, after the root's state, its own joints' bodies' cfrc_ext, cvel and
+    cinert, then its own dofs' qfrc_actuator (MaMuJoCo's Humanoid categories); and
+    `body_obs=False` keeps qpos and qvel alone (45)."""
+    env, step = _stepper("humanoid", "9|8")
+    m = env.mj_model
+    assert env.state_dim == 348 and make("humanoid", body_obs=False).state_dim == 45
+    start = _adapt(env, _robot("humanoid").settled)
+    n = 4
+    rng = np.random.default_rng(5)
+    acts = rng.uniform(-1, 1, (n, env.n_agents, env.act_dim)).astype(np.float32)
+    out = _run(step, _tile(start, n), acts)
+    assert not np.asarray(out.done).any()
+    ctrls = np.asarray(jax.vmap(env.actions_to_ctrl)(jnp.asarray(acts)), np.float64)
+    for r in range(n):
+        d = mujoco.MjData(m)
+        d.qpos[:], d.qvel[:] = start.data.qpos, start.data.qvel
+        d.qacc_warmstart[:] = start.data.qacc_warmstart
+        d.ctrl[:] = ctrls[r]
+        for _ in range(env.n_frames):
+            mujoco.mj_step(m, d)
+        mujoco.mj_rnePostConstraint(m, d)
+        want = _gymnasium_humanoid_obs(m, d)
+        got = np.asarray(out.next_global_obs[r])
+        scale = np.maximum(np.abs(want), 1.0)
+        np.testing.assert_array_less(np.abs(got - want) / scale, 1e-3)
+        assert np.abs(d.qfrc_actuator[6:]).min() > 0 and np.abs(d.cfrc_ext[1:]).max() > 1.0
+        nq = len(env.layout.root_state_index)
+        for i, joints in enumerate(env.agent_joints):
+            ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in joints]
+            bodies = sorted({int(m.jnt_bodyid[j]) for j in ids})
+            own = np.concatenate(
+                [d.cfrc_ext[bodies].ravel(), d.cvel[bodies].ravel(), d.cinert[bodies].ravel()]
+                + [d.qfrc_actuator[[int(m.jnt_dofadr[j]) for j in ids]]]
+            )
+            head = 2 * len(joints) + len(env.layout.neighbours[i]) + nq
+            obs = np.asarray(out.obs[r, i])
+            np.testing.assert_allclose(obs[head : head + len(own)], own, rtol=1e-3, atol=1e-3)
+            assert (obs[head + len(own) :] == 0).all()  # padding
+    # A fresh episode's: mj_forward's of its qpos and qvel, no contact or actuator force yet.
+    s = jax.jit(env.reset)(jax.random.PRNGKey(4))
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = np.asarray(s.data.qpos), np.asarray(s.data.qvel)
+    mujoco.mj_forward(m, d)
+    want = _gymnasium_humanoid_obs(m, d)
+    np.testing.assert_allclose(np.asarray(s.global_obs), want, atol=1e-4)
 
 
 def test_humanoidstandup_rewards_height_and_never_terminates():

@@ -577,6 +577,21 @@ def test_controls_table_tests_each_arm_against_mappo_and_the_ctrl_cost_control(t
     assert f"| {share_name} | c | 4 | 10,000 | 21.5 ± 1.1 | 2.00 | 0.250 | 320 |" in out
 
 
+def test_ctrl_cost_split_pays_the_healthy_reward_only_where_the_task_does():
+    """reward = forward + healthy paid − control cost: Ant pays its healthy reward (1) on every
+    step; Hopper (Gymnasium v5) not on the step that terminates, so the terminations per step
+    (`terminated`) come off it; a Hopper record without that rate gives None."""
+    point = {"mean_forward_reward": 2.0, "mean_reward": 2.5, "terminated": 0.1}
+    ant = plot_figures.ctrl_cost_per_step([point] * 3, 2, "ant")
+    assert ant == pytest.approx(2.0 + 1.0 - 2.5)
+    hopper = plot_figures.ctrl_cost_per_step([point] * 3, 2, "hopper")
+    assert hopper == pytest.approx(2.0 + 1.0 * (1 - 0.1) - 2.5)
+    old = {k: v for k, v in point.items() if k != "terminated"}
+    assert plot_figures.ctrl_cost_per_step([old] * 3, 2, "hopper") is None
+    cheetah = plot_figures.ctrl_cost_per_step([old] * 3, 2, "halfcheetah")  # no healthy reward
+    assert cheetah == pytest.approx(2.0 - 2.5)
+
+
 def test_controls_table_gives_a_short_arm_its_own_table_and_joins_arm_files(tmp_path):
     """An arm that stopped before 90 % of its group's budget (the oracle) leaves the main table
     and gets one at its env steps, every arm read there; --join labels runs by their arm."""

@@ -89,6 +89,7 @@ REQUIRED_FIELDS = (
     "episode_return_per_seed",
     "mean_abs_action",
     "mean_forward_reward",
+    "terminated",
     "critic_loss",
     "model_loss_state",
     "model_loss_reward",
@@ -164,6 +165,10 @@ def check_finite_metrics(trainer, ts, m, credit: str) -> None:
     assert np.all(np.isfinite(m["credit_abs_mean"]) & (m["credit_abs_mean"] > 0))
     ended = m["terminated_below"] + m["terminated_above"]  # per env step, <= 1 in all
     assert np.all((m["terminated_below"] >= 0) & (m["terminated_above"] >= 0) & (ended <= 1))
+    # every termination counted once; Ant's end only on its height range (or a non-finite step)
+    assert np.all((m["terminated"] >= ended - 1e-6) & (m["terminated"] <= 1))
+    if trainer.env.name == "ant":
+        np.testing.assert_allclose(m["terminated"], ended, atol=1e-6)
     if not trainer.env.terminates:
         assert not ended.any()
     assert np.all(m["episodes"].sum(axis=(0, 2)) > 0), "no episode finished"

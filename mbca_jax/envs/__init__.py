@@ -113,6 +113,7 @@ _SPECS: dict[str, tuple[str, TaskSpec]] = {
             healthy_reward_on_termination=False,
             reset_noise_scale=1e-2,
             qvel_noise="uniform",
+            body_obs=True,
         ),
     ),
     "humanoidstandup": (
@@ -127,6 +128,7 @@ _SPECS: dict[str, tuple[str, TaskSpec]] = {
             contact_cost_max=10.0,
             reset_noise_scale=1e-2,
             qvel_noise="uniform",
+            body_obs=True,
         ),
     ),
 }
@@ -175,6 +177,7 @@ _OPTIONS = (
     "obs_depth",
     "root_obs",
     "contact_forces",
+    "body_obs",
     "episode_length",
     "n_frames",
     "solver_iterations",
@@ -263,7 +266,9 @@ def make(
         "2x4d" for ant; "2x1" swimmer; "3x1" hopper; "6x1", "2x3" walker2d; "2x1" reacher; "17x1",
         "9|8" humanoid and humanoidstandup), or a list of lists of joint names (one list per
         agent). Default: one agent per joint.
-      **options: obs_depth (1), root_obs (True), contact_forces (False), episode_length
+      **options: obs_depth (1), root_obs (True), contact_forces (False), body_obs (None:
+        the task's, on for Humanoid and HumanoidStandup: Gymnasium's body quantities in the
+        state and each agent's own in its observation, `derive_layout`), episode_length
         (the task's: 1000, Reacher 50), n_frames (the task's frame skip: 5, Swimmer, Hopper and
         Walker2d 4, Reacher 2),
         solver_iterations and ls_iterations (`SOLVER_DEFAULTS`: Ant, Walker2d, Humanoid 4 / 4,
@@ -295,6 +300,7 @@ def make(
         root_obs=bool(opts.get("root_obs", True)),
         contact_forces=bool(opts.get("contact_forces", False)),
         task_obs=task.task_obs,
+        body_obs=bool(task.body_obs if opts.get("body_obs") is None else opts["body_obs"]),
     )
     task_fields = {
         k: opts[k]

@@ -20,6 +20,7 @@ def env_options(cfg: Any) -> dict[str, Any]:
         "obs_depth": cfg.obs_depth,
         "root_obs": cfg.root_obs,
         "contact_forces": cfg.contact_forces,
+        "body_obs": {"task": None, "on": True, "off": False}[cfg.body_obs],
         "episode_length": run.episode_length,
         "solver_iterations": run.solver_iterations,
         "ls_iterations": cfg.ls_iterations,

@@ -98,6 +98,10 @@ class TaskSpec:
     contact_cost_max: float = float("inf")
     # HumanoidStandup's uph_cost: height_reward_weight · (the root's z qpos) / physics timestep.
     height_reward_weight: float = 0.0
+    # Gymnasium's Humanoid observation: the global state goes on with the bodies' cinert, cvel,
+    # the non-root dofs' qfrc_actuator and the unclipped cfrc_ext, and each agent observes its
+    # own bodies' and dofs' (`partition.derive_layout`'s body_obs; the env option overrides it).
+    body_obs: bool = False
 
     @property
     def task_obs(self) -> int:
@@ -180,7 +184,9 @@ class MultiAgentEnv:
             physics_impl,
             mj_model,
             self.n_frames,
-            external_forces=self.contact_forces or task.contact_cost_weight != 0.0,
+            external_forces=self.contact_forces
+            or layout.body_obs
+            or task.contact_cost_weight != 0.0,
             nconmax=nconmax,
             njmax=njmax,
         )
@@ -201,7 +207,11 @@ class MultiAgentEnv:
         self._z_state = int(where_z[0]) if where_z.size else -1
         where_angle = np.flatnonzero(state_index == layout.angle_qpos)
         self._angle_state = int(where_angle[0]) if where_angle.size else -1
-        self._rest_state = np.array([i for i in range(len(state_index)) if i != self._z_state])
+        # (qpos and qvel entries only: body quantities and task entries have no health range)
+        qpos_qvel = self.mj_model.nq + self.mj_model.nv
+        self._rest_state = np.array(
+            [i for i, src in enumerate(state_index) if i != self._z_state and src < qpos_qvel]
+        )
         self._rest_source = state_index[self._rest_state]
         _check_task(name, task, layout, has_angle=self._angle_state >= 0)
         masses = np.asarray(mj_model.body_mass, dtype=np.float64)
@@ -225,10 +235,38 @@ class MultiAgentEnv:
 
     # -- observations -----------------------------------------------------------------------
     def _source(
-        self, qpos: jax.Array, qvel: jax.Array, cfrc: jax.Array, task: jax.Array | None = None
+        self,
+        qpos: jax.Array,
+        qvel: jax.Array,
+        cfrc: jax.Array,
+        task: jax.Array | None = None,
+        body: jax.Array | None = None,
     ) -> jax.Array:
+        """The flat source vector the layout indexes (`partition.source_offsets`)."""
         parts = [qpos, qvel, cfrc.reshape(-1)]
-        return jnp.concatenate(parts if task is None else [*parts, task])
+        parts += [x for x in (task, body) if x is not None]
+        return jnp.concatenate(parts)
+
+    def _body(self, data: mjx.Data) -> jax.Array | None:
+        """The flat body terms (cinert, cvel, qfrc_actuator) of data after a step, where the
+        layout observes them (else None)."""
+        if not self.layout.body_obs:
+            return None
+        cinert, cvel, qfrc = self.physics.body_quantities(data)
+        return jnp.concatenate([cinert.reshape(-1), cvel.reshape(-1), qfrc])
+
+    def _fresh(self, data: mjx.Data) -> tuple[mjx.Data, jax.Array | None]:
+        """A state no step has seen (a reset's): data with its bodies' inertial positions where
+        the task reads them, and its flat body terms where the layout observes them (else
+        None): cinert and cvel of its qpos and qvel, as Gymnasium's reset leaves them
+        (mj_forward), and no actuator force (zero controls drive motors with none)."""
+        if not self.layout.body_obs:
+            return self._with_kinematics(data), None
+        xipos, cinert, cvel = self.physics.body_frames(data.qpos, data.qvel)
+        if self.task.forward_velocity == "com":
+            data = data.replace(xipos=xipos)
+        none = jnp.zeros((self.mj_model.nv,), jnp.float32)
+        return data, jnp.concatenate([cinert.reshape(-1), cvel.reshape(-1), none])
 
     def _tip_to_target(self, xpos: jax.Array) -> jax.Array | None:
         """A reaching task's xpos[tip] - xpos[target] (3,) from body positions (nbody, 3)."""
@@ -252,10 +290,12 @@ class MultiAgentEnv:
         return self.physics.external_forces(data)
 
     def _contact(self, data: mjx.Data, raw: jax.Array | None = None) -> jax.Array:
-        if not self.contact_forces:
+        """cfrc_ext (nbody, 6) as observed: unclipped with body quantities (Gymnasium's
+        Humanoid), clipped to [-1, 1] for `contact_forces` (Ant's), zeros where unobserved."""
+        if not (self.contact_forces or self.layout.body_obs):
             return jnp.zeros((self.mj_model.nbody, 6), jnp.float32)
         cfrc = self._external_forces(data) if raw is None else raw
-        return jnp.clip(cfrc, -1.0, 1.0)
+        return cfrc if self.layout.body_obs else jnp.clip(cfrc, -1.0, 1.0)
 
     def contact_cost(self, cfrc: jax.Array) -> jax.Array:
         """The task's contact cost of unclipped external forces (..., nbody, 6) -> (...,)."""
@@ -321,9 +361,9 @@ class MultiAgentEnv:
         key, init_key = jax.random.split(key)
         qpos, qvel = self._initial_qpos_qvel(init_key)
         qpos = self._unit_quaternions(qpos)  # what mjx.forward writes back into qpos
-        data = self._with_kinematics(self.physics.make_data().replace(qpos=qpos, qvel=qvel))
+        data, body = self._fresh(self.physics.make_data().replace(qpos=qpos, qvel=qvel))
         zeros = jnp.zeros((self.mj_model.nbody, 6))
-        src = self._source(data.qpos, data.qvel, zeros, self._fresh_tip_to_target(data))
+        src = self._source(data.qpos, data.qvel, zeros, self._fresh_tip_to_target(data), body)
         obs, gobs = self._observe(src)
         f32 = jnp.zeros((), jnp.float32)
         state = EnvState(
@@ -503,7 +543,7 @@ class MultiAgentEnv:
             reward = reward - t.distance_reward_weight * jnp.linalg.norm(tip_to_target)
         return reward, raw_cfrc
 
-    def _auto_reset(self, key, data, done, cfrc, tip_to_target):
+    def _auto_reset(self, key, data, done, cfrc, tip_to_target, body):
         """The physics of finished episodes reset (cheap: qpos/qvel only; mjx.step recomputes
         every derived quantity from them) and the observations of the states that follow:
         (key, data, obs, global obs)."""
@@ -517,14 +557,17 @@ class MultiAgentEnv:
             qacc_warmstart=jnp.where(done, 0.0, data.qacc_warmstart),
             time=jnp.where(done, 0.0, data.time),
         )
-        if self.task.forward_velocity == "com":
-            fresh = self._with_kinematics(data.replace(qpos=qpos0))
-            data = data.replace(xipos=jnp.where(done, fresh.xipos, data.xipos))
+        if self.task.forward_velocity == "com" or body is not None:
+            fresh, fresh_body = self._fresh(data.replace(qpos=qpos0, qvel=qvel0))
+            if self.task.forward_velocity == "com":
+                data = data.replace(xipos=jnp.where(done, fresh.xipos, data.xipos))
+            if body is not None:
+                body = jnp.where(done, fresh_body, body)
         if tip_to_target is not None:
-            fresh = self._fresh_tip_to_target(data.replace(qpos=qpos0))
-            tip_to_target = jnp.where(done, fresh, tip_to_target)
+            fresh_tip = self._fresh_tip_to_target(data.replace(qpos=qpos0))
+            tip_to_target = jnp.where(done, fresh_tip, tip_to_target)
         obs, gobs = self._observe(
-            self._source(qpos, qvel, jnp.where(done, 0.0, cfrc), tip_to_target)
+            self._source(qpos, qvel, jnp.where(done, 0.0, cfrc), tip_to_target, body)
         )
         return key, data, obs, gobs
 
@@ -555,10 +598,12 @@ class MultiAgentEnv:
         done = terminated | truncated
 
         cfrc = self._contact(data, raw_cfrc)
-        _, next_gobs = self._observe(self._source(data.qpos, data.qvel, cfrc, tip_to_target))
+        body = self._body(data)
+        src = self._source(data.qpos, data.qvel, cfrc, tip_to_target, body)
+        _, next_gobs = self._observe(src)
         next_gobs = jnp.where(finite, next_gobs, 0.0)
 
-        key, data, obs, gobs = self._auto_reset(state.key, data, done, cfrc, tip_to_target)
+        key, data, obs, gobs = self._auto_reset(state.key, data, done, cfrc, tip_to_target, body)
 
         prev_return = jnp.where(state.done, 0.0, state.episode_return)
         prev_length = jnp.where(state.done, 0, state.episode_length)

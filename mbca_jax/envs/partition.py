@@ -17,7 +17,9 @@ Vocabulary
   joint on an ancestor body (or the root). ``obs_depth`` counts hops in this tree.
 
 Sources of observation entries are indices into the flat vector
-``concat(qpos, qvel, cfrc_ext.ravel())`` (see `Layout.source_size`).
+``concat(qpos, qvel, cfrc_ext.ravel(), task entries)``, followed where the layout has body
+quantities (`body_obs`) by ``cinert.ravel(), cvel.ravel(), qfrc_actuator`` (see
+`Layout.source_size`, `source_offsets`).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
-__all__ = ["Layout", "derive_layout", "joint_name", "preset_partition"]
+__all__ = ["Layout", "derive_layout", "joint_name", "preset_partition", "source_offsets"]
 
 
 def joint_name(m: mujoco.MjModel, j: int) -> str:
@@ -56,7 +58,8 @@ class Layout:
     z_qpos: int  # qpos address of the root's height, -1 when the root has none
     z_offset: float  # the root's height above the floor is qpos[z_qpos] + z_offset
     angle_qpos: int  # qpos address of the root's one hinge (planar robots' pitch), -1: none
-    source_size: int  # len(concat(qpos, qvel, cfrc_ext.ravel(), task entries))
+    source_size: int  # len(concat(qpos, qvel, cfrc_ext.ravel(), task entries[, body terms]))
+    body_obs: bool = False  # whether the source ends with cinert, cvel and qfrc_actuator
 
     @property
     def n_agents(self) -> int:
@@ -78,6 +81,44 @@ class Layout:
     def action_mask(self) -> np.ndarray:
         """(N, A) bool: True where an action slot drives an actuator."""
         return self.action_index >= 0
+
+
+def source_offsets(m: mujoco.MjModel, task_obs: int = 0) -> dict[str, int]:
+    """Where each quantity starts in the flat source vector: qpos, qvel, cfrc_ext (nbody x 6),
+    the task's entries, then (with body quantities) cinert (nbody x 10), cvel (nbody x 6) and
+    qfrc_actuator (nv); "end" is the source's size with them."""
+    out = {"qpos": 0, "qvel": m.nq, "cfrc_ext": m.nq + m.nv}
+    out["task"] = out["cfrc_ext"] + 6 * m.nbody
+    out["cinert"] = out["task"] + task_obs
+    out["cvel"] = out["cinert"] + 10 * m.nbody
+    out["qfrc_actuator"] = out["cvel"] + 6 * m.nbody
+    out["end"] = out["qfrc_actuator"] + m.nv
+    return out
+
+
+def _body_rows(m: mujoco.MjModel, bodies: Sequence[int], off: dict[str, int]) -> list[int]:
+    """Source indices of bodies' cfrc_ext, cvel and cinert (MaMuJoCo's category order)."""
+    rows = [off["cfrc_ext"] + 6 * b + c for b in bodies for c in range(6)]
+    rows += [off["cvel"] + 6 * b + c for b in bodies for c in range(6)]
+    return rows + [off["cinert"] + 10 * b + c for b in bodies for c in range(10)]
+
+
+def _body_state(m: mujoco.MjModel, off: dict[str, int]) -> list[int]:
+    """The global state's body quantities, Gymnasium's Humanoid order (humanoid_v5.py
+    `_get_obs`): cinert and cvel of every body but the world, qfrc_actuator of every dof but
+    the root joints', cfrc_ext of every body but the world."""
+    root = _root_body(m)
+    root_dofs = {
+        int(m.jnt_dofadr[j]) + k
+        for j in range(m.njnt)
+        if root != 0 and m.jnt_bodyid[j] == root
+        for k in range({0: 6, 1: 3}.get(int(m.jnt_type[j]), 1))
+    }
+    bodies = range(1, m.nbody)
+    rows = [off["cinert"] + 10 * b + c for b in bodies for c in range(10)]
+    rows += [off["cvel"] + 6 * b + c for b in bodies for c in range(6)]
+    rows += [off["qfrc_actuator"] + v for v in range(m.nv) if v not in root_dofs]
+    return rows + [off["cfrc_ext"] + 6 * b + c for b in bodies for c in range(6)]
 
 
 def _root_body(m: mujoco.MjModel) -> int:
@@ -325,9 +366,10 @@ def _root(m: mujoco.MjModel, task_obs: int = 0) -> _Root:
 
 
 def _agent_rows(
-    m, partition, by_name, act_of, root_state_index, obs_depth, root_obs, contact_forces
+    m, partition, by_name, act_of, root_state_index, obs_depth, root_obs, contact_forces, body
 ):
-    """Per agent: its observation's source indices, its actuators, its observed neighbours."""
+    """Per agent: its observation's source indices, its actuators, its observed neighbours
+    (`body`: the source offsets where the agents observe their bodies' quantities, or None)."""
     qvel0, cfrc0 = m.nq, m.nq + m.nv
     dist = _joint_tree_distances(m, sorted(act_of))
     rows, act_rows, neighbours = [], [], []
@@ -348,13 +390,24 @@ def _agent_rows(
         idx += [int(m.jnt_qposadr[k]) for k in near]
         if root_obs:
             idx += root_state_index.tolist()
-        if contact_forces:
-            bodies = sorted({int(m.jnt_bodyid[j]) for j in joints})
+        bodies = sorted({int(m.jnt_bodyid[j]) for j in joints})
+        if body is not None:  # the body terms (their cfrc_ext among them), own dofs' forces
+            idx += _body_rows(m, bodies, body)
+            idx += [body["qfrc_actuator"] + int(m.jnt_dofadr[j]) for j in joints]
+        elif contact_forces:
             idx += [cfrc0 + 6 * b + c for b in bodies for c in range(6)]
         rows.append(idx)
         act_rows.append([u for j in joints for u in act_of[j]])
         neighbours.append(tuple(joint_name(m, k) for k in near))
     return rows, act_rows, neighbours
+
+
+def _padded(rows: Sequence[Sequence[int]]) -> np.ndarray:
+    """Rows of indices as one (len(rows), longest) int array, padded with -1."""
+    out = np.full((len(rows), max(len(r) for r in rows)), -1, dtype=np.int64)
+    for i, r in enumerate(rows):
+        out[i, : len(r)] = r
+    return out
 
 
 def derive_layout(
@@ -365,6 +418,7 @@ def derive_layout(
     root_obs: bool = True,
     contact_forces: bool = False,
     task_obs: int = 0,
+    body_obs: bool = False,
 ) -> Layout:
     """Index tables for `partition` (joint names per agent) of model `m`.
 
@@ -375,6 +429,12 @@ def derive_layout(
     the root's horizontal position, then qvel, then the `task_obs` entries a task appends to
     the source (Reacher's fingertip-to-target vector), which every agent sees with the root's
     state.
+
+    `body_obs` (Gymnasium's Humanoid observation, MaMuJoCo's Humanoid categories): the global
+    state goes on with cinert and cvel of every body, qfrc_actuator of every dof but the
+    root's and cfrc_ext of every body (the world body left out), 348 entries on Humanoid; an
+    agent observes, after the root's state, its own joints' bodies' cfrc_ext, cvel and
+    cinert, then its own dofs' qfrc_actuator (in place of `contact_forces`' cfrc_ext).
     """
     if obs_depth < 0:
         raise ValueError(f"obs_depth must be >= 0, got {obs_depth}")
@@ -382,29 +442,23 @@ def derive_layout(
     by_name = {joint_name(m, j): j for j in act_of}
     _check_partition(m, partition, by_name)
     root = _root(m, task_obs)
+    off = source_offsets(m, task_obs)
+    state_index = root.state_index
+    if body_obs:
+        state_index = np.concatenate([state_index, np.array(_body_state(m, off), np.int64)])
     for j in act_of:
         if int(m.jnt_type[j]) not in (
             int(mujoco.mjtJoint.mjJNT_HINGE),
             int(mujoco.mjtJoint.mjJNT_SLIDE),
         ):
             raise ValueError(f"actuated joint {joint_name(m, j)} is not a hinge or slide joint")
+    body = off if body_obs else None
     rows, act_rows, neighbours = _agent_rows(
-        m,
-        partition,
-        by_name,
-        act_of,
-        root.root_state_index,
-        obs_depth,
-        root_obs,
-        contact_forces,
-    )
-    obs_dim = max(len(r) for r in rows)
-    act_dim = max(len(r) for r in act_rows)
-    obs_index = np.full((len(rows), obs_dim), -1, dtype=np.int64)
-    action_index = np.full((len(rows), act_dim), -1, dtype=np.int64)
-    for i, (r, a) in enumerate(zip(rows, act_rows, strict=True)):
-        obs_index[i, : len(r)] = r
-        action_index[i, : len(a)] = a
+        m, partition, by_name, act_of, root.root_state_index, obs_depth, root_obs,
+        contact_forces, body,
+    )  # fmt: skip
+    obs_index, action_index = _padded(rows), _padded(act_rows)
+    act_dim = action_index.shape[1]
     ctrl_source = np.zeros(m.nu, dtype=np.int64)
     for i in range(len(rows)):
         for s, u in enumerate(action_index[i]):
@@ -417,12 +471,13 @@ def derive_layout(
         action_index=action_index,
         ctrl_source=ctrl_source,
         obs_index=obs_index,
-        state_index=root.state_index,
+        state_index=state_index,
         root_state_index=root.root_state_index,
         neighbours=tuple(neighbours),
         x_qpos=root.x_qpos,
         z_qpos=root.z_qpos,
         z_offset=root.z_offset,
         angle_qpos=root.angle_qpos,
-        source_size=m.nq + m.nv + 6 * m.nbody + task_obs,
+        source_size=off["end"] if body_obs else off["cinert"],
+        body_obs=bool(body_obs),
     )

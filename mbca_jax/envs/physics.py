@@ -4,10 +4,12 @@ CPU; needs warp-lang, `pip install "mujoco-mjx[warp]"`).
 
 `make(impl, mj_model, ...)` gives a `Physics`: `make_data()` (one world's data at qpos0),
 `step(data)` (the control step's physics steps), `kinematics(data)`, `external_forces(data)`
-(cfrc_ext after a step) and `overflowed(data)` (whether the step ran out of contact slots).
-Each is a pure, jit- and vmap-able function of one world's data, and the env reads the same
-quantities from either implementation (qpos, qvel, xpos, xipos, cfrc_ext), so the env itself
-never asks which one it runs on.
+(cfrc_ext after a step), `body_quantities(data)` (cinert, cvel, qfrc_actuator after a step),
+`body_frames(qpos, qvel)` (xipos, cinert and cvel of a state no step has seen, a reset's) and
+`overflowed(data)` (whether the step ran out of contact slots). Each is a pure, jit- and
+vmap-able function of one world's data, and the env reads the same quantities from either
+implementation (qpos, qvel, xpos, xipos, cfrc_ext, cinert, cvel, qfrc_actuator), so the env
+itself never asks which one it runs on.
 
 MJX-Warp keeps the contacts of all the worlds it steps at once in one list (`naconmax`
 contacts, shared by a vmapped batch rather than batched with it): a list sized for one world
@@ -80,6 +82,7 @@ class Physics:
         self.mj_model = mj_model
         self.n_frames = int(n_frames)
         self.model = mjx.put_model(mj_model)
+        self._smooth = self.model  # the JAX model `body_frames` runs on
 
     def make_data(self) -> mjx.Data:
         """One world's data at qpos0, at rest, nothing derived yet (`mjx.make_data`)."""
@@ -98,6 +101,21 @@ class Physics:
     def kinematics(self, data: mjx.Data) -> mjx.Data:
         """data with the bodies' frames (xpos, xipos, ...) of its qpos (`mjx.kinematics`)."""
         return mjx.kinematics(self.model, data)
+
+    def body_quantities(self, data: mjx.Data) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """(cinert (nbody, 10), cvel (nbody, 6), qfrc_actuator (nv,)) as a step leaves them:
+        of the last physics step's forward pass, as MuJoCo C's mj_step leaves them in mjData
+        (what Gymnasium's Humanoid observes). Both implementations keep cinert in the
+        backend's part of Data."""
+        return data._impl.cinert, data.cvel, data.qfrc_actuator
+
+    def body_frames(self, qpos: jax.Array, qvel: jax.Array) -> tuple[jax.Array, ...]:
+        """(xipos (nbody, 3), cinert (nbody, 10), cvel (nbody, 6)) of qpos (nq,) and qvel
+        (nv,): MuJoCo's kinematics, com_pos and com_vel (what mj_forward computes of them), on
+        MJX's JAX functions whichever implementation steps (they are the same formulas)."""
+        d = mjx.make_data(self._smooth, impl="jax").replace(qpos=qpos, qvel=qvel)
+        d = mjx.com_vel(self._smooth, mjx.com_pos(self._smooth, mjx.kinematics(self._smooth, d)))
+        return d.xipos, d._impl.cinert, d.cvel
 
     def overflowed(self, data: mjx.Data) -> jax.Array:
         """Whether the last step of data's world ran out of contact or constraint slots: never
@@ -184,6 +202,7 @@ class WarpPhysics(Physics):
         self.njmax = nefc if njmax is None else int(njmax)
         self.has_external_forces = bool(external_forces)
         self.model = _warp_model(mj_model, external_forces)
+        self._smooth = mjx.put_model(mj_model, impl="jax")
         self._one: dict[str, Any] | None = None  # one world's shared fields
         self._step = jax.custom_batching.custom_vmap(self._worlds_step)
         self._step.def_vmap(self._batched_step)
