@@ -120,14 +120,15 @@ def test_mappo_learns_to_reach():
     assert np.all(return_rise > REACH_MIN_RISE[1]), msg
 
 
-# MAPPO on Humanoid at LEARN's shapes (episodes of 100 steps), measured on a 2-core AMD EPYC,
-# 3 base keys x 2 seeds (each run ~55-90 s with the compile): the mean episode return of the
-# last two chunks rose over the first chunk's (~110-128: the humanoid falls within ~25 steps)
-# by 200.4 .. 247.5; the mean reward per step barely moves (-0.07 .. 0.16: a standing step pays
-# ~5 either way). With no learning (actor_lr=1e-9) the return rose by -2.6 .. 5.6.
-# Every seed: half the smallest rise measured, ~18 x the largest no-learning one. Slow: with the
+# MAPPO on Humanoid at LEARN's shapes (episodes of 100 steps), Gymnasium's 348-entry state and
+# each agent's body quantities, measured on a 2-core AMD EPYC, 3 base keys (seed 0, 1, 2) x 2
+# seeds (each run ~80 s with the compile): the mean episode return of the last two chunks rose
+# over the first chunk's (~110-128: the humanoid falls within ~25 steps) by 150.9 .. 218.9; the
+# mean reward per step barely moves (-0.09 .. 0.34: a standing step pays ~5 either way). With
+# no learning (actor_lr=1e-9) the return rose by -0.7 .. 1.7.
+# Every seed: half the smallest rise measured, ~40 x the largest no-learning one. Slow: with the
 # Humanoid env tests it would add over 2 minutes to the default run.
-HUMANOID_MIN_RETURN_RISE = 100.0
+HUMANOID_MIN_RETURN_RISE = 75.0
 
 
 @pytest.mark.slow
@@ -136,11 +137,12 @@ def test_mappo_learns_to_stay_up_as_a_humanoid():
     assert np.all(return_rise > HUMANOID_MIN_RETURN_RISE), msg
 
 
-# MAPPO on HumanoidStandup at LEARN's shapes (episodes of 100 steps), measured on a 2-core AMD
-# EPYC, 3 base keys x 2 seeds (each run ~65-135 s with the compile): the mean reward per step
-# of the last two chunks rose over the first chunk's (~30.5: lying, z / 0.003) by 46.1 .. 74.3,
-# the mean episode return by 4457 .. 7464; with no learning (actor_lr=1e-9) by -0.45 .. -0.20
-# and -6.9 .. 11.0. Every seed: half the smallest rise measured. Slow, like Humanoid's.
+# MAPPO on HumanoidStandup at LEARN's shapes (episodes of 100 steps), Gymnasium's observation
+# as Humanoid's, measured on a 2-core AMD EPYC, 3 base keys (seed 0, 1, 2) x 2 seeds (each run
+# ~190-225 s with the compile, beside another job): the mean reward per step of the last two
+# chunks rose over the first chunk's (~30.5: lying, z / 0.003) by 50.1 .. 78.4, the mean
+# episode return by 4883 .. 7817; with no learning (actor_lr=1e-9) by -0.38 .. -0.08 and
+# -3.5 .. 22.8. Every seed: under half the smallest rise measured. Slow, like Humanoid's.
 STANDUP_MIN_RISE = (23.0, 2200.0)  # per step, per episode
 
 

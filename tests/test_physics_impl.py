@@ -1,7 +1,9 @@
 """MJX-Warp (`physics_impl="warp"`, `--physics-impl warp`) on the CPU against MJX's JAX
-implementation: the same reset, the same trajectories from the same key and actions (also
-under vmap and nested vmap, whose worlds share MJX-Warp's contact list), one trainer chunk; and
-the one-line refusal where warp-lang is missing, the one test here that runs without it.
+implementation (HalfCheetah; Ant with its contact forces; Humanoid 17x1 with its body
+quantities, read from either implementation's data): the same reset, the same trajectories
+from the same key and actions (also under vmap and nested vmap, whose worlds share MJX-Warp's
+contact list), one trainer chunk; and the one-line refusal where warp-lang is missing, the one
+test here that runs without it.
 
 The warp tests are skipped where warp-lang cannot be imported. MJX-Warp's first CPU compile
 builds MuJoCo Warp's kernels (~40 s, then cached by warp under ~/.cache/warp); each program
@@ -33,7 +35,7 @@ needs_warp = pytest.mark.skipif(
 # (experiments/physics_fidelity.py --physics-impl warp).
 ITERATIONS = 8
 ENVS, STEPS = 6, 20
-ROBOTS = {"halfcheetah": {}, "ant": {"contact_forces": True}}
+ROBOTS = {"halfcheetah": {}, "ant": {"contact_forces": True}, "humanoid": {}}
 # Tolerances (float32 on both; different kernels sum in different orders, and MuJoCo Warp's
 # solver is its own code): one step from the same state agrees to 2e-4 in the observations
 # (joint velocities, Ant's clipped contact forces) and 7e-6 in the rewards, measured on these
@@ -95,7 +97,8 @@ def _rollout(name: str, impl: str, batch: str = "flat", qpos_scale: float = 1.0)
 @functools.cache
 def _one_steps_on_warp(name: str):
     """Every step of the jax rollout taken again on warp from jax's state before it (its
-    qpos, qvel, warm start and time in warp data; the rest of the env state as it was): the
+    qpos, qvel, warm start, time and the bodies' inertial positions, where Humanoid's
+    centre-of-mass velocity starts, in warp data; the rest of the env state as it was): the
     (STEPS, ENVS) new states, a nested vmap over steps and envs."""
     env = _env(name, "warp")
     before = _rollout(name, "jax")[3]
@@ -103,6 +106,7 @@ def _one_steps_on_warp(name: str):
     def one(state, a):
         d = state.data
         fields = dict(qpos=d.qpos, qvel=d.qvel, qacc_warmstart=d.qacc_warmstart, time=d.time)
+        fields["xipos"] = d.xipos
         return env.step(state.replace(data=env.physics.make_data().replace(**fields)), a)
 
     return jax.device_get(jax.jit(jax.vmap(jax.vmap(one)))(before, _actions(env)))
