@@ -96,7 +96,7 @@ def source_offsets(m: mujoco.MjModel, task_obs: int = 0) -> dict[str, int]:
     return out
 
 
-def _body_rows(m: mujoco.MjModel, bodies: Sequence[int], off: dict[str, int]) -> list[int]:
+def _body_rows(bodies: Sequence[int], off: dict[str, int]) -> list[int]:
     """Source indices of bodies' cfrc_ext, cvel and cinert (MaMuJoCo's category order)."""
     rows = [off["cfrc_ext"] + 6 * b + c for b in bodies for c in range(6)]
     rows += [off["cvel"] + 6 * b + c for b in bodies for c in range(6)]
@@ -392,7 +392,7 @@ def _agent_rows(
             idx += root_state_index.tolist()
         bodies = sorted({int(m.jnt_bodyid[j]) for j in joints})
         if body is not None:  # the body terms (their cfrc_ext among them), own dofs' forces
-            idx += _body_rows(m, bodies, body)
+            idx += _body_rows(bodies, body)
             idx += [body["qfrc_actuator"] + int(m.jnt_dofadr[j]) for j in joints]
         elif contact_forces:
             idx += [cfrc0 + 6 * b + c for b in bodies for c in range(6)]
