@@ -51,7 +51,7 @@ CONTROLS = {  # the controls' result files per robot
         "controls_halfcheetah_h200.json",
         "controls_halfcheetah_solver4_h100.json",
     ),
-    "ant": ("controls_ant_h200.json",),
+    "ant": ("controls_ant_h200.json", "controls_ant_proxy_cpu.json"),
 }
 CONTROL_ROWS = [
     ("MAPPO", {"halfcheetah": "MAPPO", "ant": "MAPPO"}),
