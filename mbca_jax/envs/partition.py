@@ -107,13 +107,9 @@ def _body_state(m: mujoco.MjModel, off: dict[str, int]) -> list[int]:
     """The global state's body quantities, Gymnasium's Humanoid order (humanoid_v5.py
     `_get_obs`): cinert and cvel of every body but the world, qfrc_actuator of every dof but
     the root joints', cfrc_ext of every body but the world."""
-    root = _root_body(m)
-    root_dofs = {
-        int(m.jnt_dofadr[j]) + k
-        for j in range(m.njnt)
-        if root != 0 and m.jnt_bodyid[j] == root
-        for k in range({0: 6, 1: 3}.get(int(m.jnt_type[j]), 1))
-    }
+    root = _root_body(m)  # the world body (a fixed base) has no dofs
+    first = int(m.body_dofadr[root])
+    root_dofs = set(range(first, first + int(m.body_dofnum[root])))
     bodies = range(1, m.nbody)
     rows = [off["cinert"] + 10 * b + c for b in bodies for c in range(10)]
     rows += [off["cvel"] + 6 * b + c for b in bodies for c in range(6)]
