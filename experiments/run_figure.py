@@ -133,7 +133,20 @@ def load_results(path: str, figure: str, env: str) -> dict:
     return results
 
 
+def stop_delay(
+    time_budget_s: float | None, deadline_s: float | None, elapsed_s: float
+) -> float | None:
+    """Seconds from a run's compile's end until its stop (None: it runs to the end): the
+    training budget, or what is left of the process's wall-clock deadline (`elapsed_s` since
+    the process started), whichever is sooner; at least 1 s, so the stop lands after the
+    trainer's Ctrl-C handler is in place (a deadline already past ends the run after one chunk)."""
+    delays = [d for d in (time_budget_s, None if deadline_s is None else deadline_s - elapsed_s)
+              if d is not None]  # fmt: skip
+    return max(min(delays), 1.0) if delays else None
+
+
 def main() -> None:
+    started = time.time()
     xla_flags.for_this_process()  # before the first JAX computation
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -160,6 +173,15 @@ def main() -> None:
         default=None,
         help="per method: after this many seconds of training (compile excluded) the run stops "
         "at its next chunk boundary (as on Ctrl-C) and its curve so far is kept",
+    )
+    ap.add_argument(
+        "--deadline-s",
+        type=float,
+        default=None,
+        help="wall-clock seconds from this process's start, compiles included: a run still "
+        "training then stops at its next chunk boundary and its curve so far is kept (a run "
+        "still compiling stops after its first chunk), so the results file is written within "
+        "a device call's limit",
     )
     ap.add_argument(
         "--label-suffix",
@@ -208,12 +230,14 @@ def main() -> None:
 
         def log(line: str, timers: list[threading.Timer] = timers) -> None:
             print(line, flush=True)
-            if args.time_budget_s and line.startswith("compiled one chunk") and not timers:
-                # Training time, compile excluded; the stop is the same clean one as Ctrl-C
-                # (finish the chunk, checkpoint, keep the curve so far).
-                kill = (os.getpid(), signal.SIGINT)
-                timers.append(threading.Timer(args.time_budget_s, os.kill, kill))
-                timers[0].start()
+            if line.startswith("compiled one chunk") and not timers:
+                # The stop is the same clean one as Ctrl-C (finish the chunk, checkpoint, keep
+                # the curve so far).
+                delay = stop_delay(args.time_budget_s, args.deadline_s, time.time() - started)
+                if delay is not None:
+                    kill = (os.getpid(), signal.SIGINT)
+                    timers.append(threading.Timer(delay, os.kill, kill))
+                    timers[0].start()
 
         try:
             res = run(cfg, os.path.join(tmp, "run"), log=log)

@@ -193,6 +193,20 @@ def test_run_figure_set_overrides_the_method_and_scales_differ():
     assert sizes == {"gpu": (4096, 16), "proxy": (256, 16), "cpu": (16, 64)}
 
 
+def test_run_figure_stops_at_the_sooner_of_the_budget_and_the_deadline():
+    """--time-budget-s counts from the compile's end, --deadline-s from the process's start:
+    the stop comes at the sooner one, never before the trainer's handler (1 s), never at all
+    without either."""
+    delay = run_figure.stop_delay
+    assert delay(None, None, 50.0) is None
+    assert delay(300.0, None, 50.0) == 300.0  # the budget alone: compile time does not count
+    assert delay(None, 500.0, 120.0) == 380.0  # what is left of the deadline
+    assert delay(300.0, 500.0, 120.0) == 300.0
+    assert delay(300.0, 500.0, 300.0) == 200.0  # a slow compile: the deadline comes first
+    assert delay(None, 500.0, 650.0) == 1.0  # already past: one chunk, then the stop
+    assert delay(0.5, None, 0.0) == 1.0
+
+
 def test_run_figure_checks_every_methods_config_before_any_trains():
     """A --set field one method rejects stops the command before the first method trains,
     naming that method; fields every method takes give every method's config."""
