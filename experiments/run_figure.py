@@ -233,7 +233,8 @@ def main() -> None:
             if line.startswith("compiled one chunk") and not timers:
                 # The stop is the same clean one as Ctrl-C (finish the chunk, checkpoint, keep
                 # the curve so far).
-                delay = stop_delay(args.time_budget_s, args.deadline_s, time.time() - started)
+                budget = args.time_budget_s or None  # 0: no budget
+                delay = stop_delay(budget, args.deadline_s, time.time() - started)
                 if delay is not None:
                     kill = (os.getpid(), signal.SIGINT)
                     timers.append(threading.Timer(delay, os.kill, kill))
