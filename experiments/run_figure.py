@@ -137,10 +137,12 @@ def stop_delay(
     time_budget_s: float | None, deadline_s: float | None, elapsed_s: float
 ) -> float | None:
     """Seconds from a run's compile's end until its stop (None: it runs to the end): the
-    training budget, or what is left of the process's wall-clock deadline (`elapsed_s` since
-    the process started), whichever is sooner; at least 1 s, so the stop lands after the
-    trainer's Ctrl-C handler is in place (a deadline already past ends the run after one chunk)."""
-    delays = [d for d in (time_budget_s, None if deadline_s is None else deadline_s - elapsed_s)
+    training budget (None or 0: none), or what is left of the process's wall-clock deadline
+    (`elapsed_s` since the process started), whichever is sooner; at least 1 s, so the stop
+    lands after the trainer's Ctrl-C handler is in place (a deadline already past ends the run
+    after one chunk)."""
+    delays = [d for d in (time_budget_s or None,
+                          None if deadline_s is None else deadline_s - elapsed_s)
               if d is not None]  # fmt: skip
     return max(min(delays), 1.0) if delays else None
 
@@ -233,8 +235,7 @@ def main() -> None:
             if line.startswith("compiled one chunk") and not timers:
                 # The stop is the same clean one as Ctrl-C (finish the chunk, checkpoint, keep
                 # the curve so far).
-                budget = args.time_budget_s or None  # 0: no budget
-                delay = stop_delay(budget, args.deadline_s, time.time() - started)
+                delay = stop_delay(args.time_budget_s, args.deadline_s, time.time() - started)
                 if delay is not None:
                     kill = (os.getpid(), signal.SIGINT)
                     timers.append(threading.Timer(delay, os.kill, kill))

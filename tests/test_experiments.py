@@ -196,9 +196,10 @@ def test_run_figure_set_overrides_the_method_and_scales_differ():
 def test_run_figure_stops_at_the_sooner_of_the_budget_and_the_deadline():
     """--time-budget-s counts from the compile's end, --deadline-s from the process's start:
     the stop comes at the sooner one, never before the trainer's handler (1 s), never at all
-    without either."""
+    without either (a budget of 0 is none)."""
     delay = run_figure.stop_delay
     assert delay(None, None, 50.0) is None
+    assert delay(0.0, None, 50.0) is None  # --time-budget-s 0: no budget
     assert delay(300.0, None, 50.0) == 300.0  # the budget alone: compile time does not count
     assert delay(None, 500.0, 120.0) == 380.0  # what is left of the deadline
     assert delay(300.0, 500.0, 120.0) == 300.0
