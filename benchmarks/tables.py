@@ -180,6 +180,18 @@ def trainer_throughput(recs: list[Record]) -> str:
     return md(["robot", "n_envs", *(c[0] for c in THROUGHPUT_COLUMNS)], rows)
 
 
+def throughput_per_call(recs: list[Record]) -> str:
+    """compare.py's rows per robot, env count and call: one row for each device call, so a robot
+    measured over two calls shows both (ratios only within a call), the latest call last."""
+    need(recs, "run env partition n_envs method steps_per_sec")
+    rows = []
+    for _, rs in _grouped(recs, "env", "n_envs", "run"):
+        by = {r["method"]: r for r in rs}
+        cells = [_times(by.get(m), ratios, bold) for _, m, ratios, bold in THROUGHPUT_COLUMNS]
+        rows.append([*stamp(rs), robot(rs[0]), f"{rs[0]['n_envs']:,}", *cells])
+    return md(["robot", "n_envs", *(c[0] for c in THROUGHPUT_COLUMNS)], rows)
+
+
 def _grouped(recs: list[Record], *keys: str) -> list[tuple[tuple, list[Record]]]:
     """`recs` grouped by `keys`, groups in the order they first appear."""
     out: dict[tuple, list[Record]] = {}
@@ -591,7 +603,7 @@ SPECS = {  # marker name -> (writer, its results files)
         "semivalue_kernels_bf16_gpu.json",
     ),
     "bench-trainer-throughput": (trainer_throughput, "trainer_throughput_fit_kernels_gpu.json"),
-    "bench-suite-throughput": (trainer_throughput, "trainer_throughput_suite_gpu.json"),
+    "bench-suite-throughput": (throughput_per_call, "trainer_throughput_suite_gpu.json"),
     "bench-training-10m": (training_10m, "training_10m_gpu.json"),
     "bench-phase-profile": (phase_profile, "phase_profile_gpu.json", "phase_profile_cpu.json"),
     "bench-collect-profile": (collect_profile, "collect_profile_gpu.json"),

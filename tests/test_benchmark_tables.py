@@ -63,6 +63,20 @@ def test_a_table_shows_the_last_run_and_leaves_code_that_was_not_kept():
     assert "1000.00 / 900.00" in table and "500.00" not in table
 
 
+def test_the_per_call_table_keeps_each_call_of_a_robot_apart():
+    recs = [
+        _throughput("a", "raw", 500.0),
+        _throughput("a", "shared+pallas", 450.0, ratio_to_raw=0.9, ratio_to_brax_ppo=None),
+        _throughput("b", "raw", 520.0, date="2026-12-23"),
+        _throughput("b", "model-1+pallas", 416.0, ratio_to_raw=0.8, ratio_to_brax_ppo=None),
+    ]
+    rows = tables.throughput_per_call(recs).splitlines()[2:]
+    assert len(rows) == 2
+    assert "| 500 |" in rows[0] and "450 (0.90 ×, n/a)" in rows[0] and "416" not in rows[0]
+    assert "2026-12-23" in rows[1] and "| 520 |" in rows[1] and "**416 (0.80 ×, n/a)**" in rows[1]
+    assert "450" not in rows[1]
+
+
 def test_a_target_holds_or_names_where_it_does_not():
     cells = {("ant", 1024): True, ("ant", 4096): False, ("halfcheetah", 4096): False}
     assert tables._holds(dict.fromkeys(cells, True)) == "**yes**"
