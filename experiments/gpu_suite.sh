@@ -69,6 +69,10 @@ SUFFIX=$(name "$TAG")
 LOGS=$(mktemp -d)
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-$(python3 -c "print(round(0.9 / $n, 3))")}
+# Each process takes GPU memory as it needs it, MEM_FRACTION its cap, so that a task needing more
+# than an equal share (a humanoid's model) still fits beside lighter ones
+# (XLA_PYTHON_CLIENT_PREALLOCATE=true: each takes its whole share at its start).
+export XLA_PYTHON_CLIENT_PREALLOCATE=${XLA_PYTHON_CLIENT_PREALLOCATE:-false}
 for task in $TASKS; do
     env=${task%%:*}
     part=${task#*:}

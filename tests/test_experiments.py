@@ -821,13 +821,17 @@ def _device_script(name: str, out, check: bool = True, **settings: str):
 
 def test_gpu_controls_script_runs_an_arm_on_the_cpu(tmp_path):
     """experiments/gpu_controls.sh, the device command of the controls, at a tiny size: the
-    arm's results file (its settings, label and base seed) and the call's one log; run_figure.py
-    refuses an --out folder that does not exist before it trains."""
+    arm's results file (its settings, label and base seed) and the call's one log, its
+    deadline from CALL_S passed on; a CALL_S within MARGIN_S is refused before anything runs;
+    run_figure.py refuses an --out folder that does not exist before it trains."""
     import subprocess
 
     _device_script("gpu_controls.sh", tmp_path, ENV="halfcheetah", ARMS="ctrl-cost", SEEDS="1",
                    NUM_ENVS="4", TOTAL_STEPS="256", CHUNK="1", MODEL_MB="64", TAG=" tiny 4/4",
-                   BASE_SEED="7")  # fmt: skip
+                   BASE_SEED="7", CALL_S="590")  # fmt: skip
+    short = _device_script("gpu_controls.sh", tmp_path, False, ARMS="mappo", CALL_S="50",
+                           MARGIN_S="60", TAG=" refused")  # fmt: skip
+    assert short.returncode == 2 and "leaves no training time" in short.stderr
     assert sorted(os.listdir(tmp_path)) == [
         "controls_halfcheetah_ctrl-cost_tiny_4-4.json",
         "controls_halfcheetah_tiny_4-4.log",
