@@ -55,7 +55,7 @@ CONTROLS = {  # the controls' result files per robot
 }
 CONTROL_ROWS = [
     ("MAPPO", {"halfcheetah": "MAPPO", "ant": "MAPPO"}),
-    ("MB-Shapley shared out on MAPPO's advantage (full value / reward part)",
+    ("MB-Shapley shared out on MAPPO's advantage (HalfCheetah its full value, Ant its reward part)",
      {"halfcheetah": "MB-Shapley full value on GAE", "ant": "MB-Shapley reward part on GAE"}),
     ("each agent's control cost shared out, no model", {"halfcheetah": "ctrl-cost shaping on GAE",
                                                         "ant": "ctrl-cost shaping on GAE"}),
