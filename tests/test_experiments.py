@@ -821,14 +821,15 @@ def _device_script(name: str, out, check: bool = True, **settings: str):
 
 def test_gpu_controls_script_runs_an_arm_on_the_cpu(tmp_path):
     """experiments/gpu_controls.sh, the device command of the controls, at a tiny size: the
-    arm's results file (its settings, label and base seed) and the call's one log, its
-    deadline from CALL_S passed on; a CALL_S within MARGIN_S is refused before anything runs;
-    run_figure.py refuses an --out folder that does not exist before it trains."""
+    arm's results file (its settings, label and base seed) and the call's one log; CALL_S's
+    deadline (here 1 s after the call's start) stops the arm after its first chunks and keeps
+    its file, and a CALL_S within MARGIN_S is refused before anything runs; run_figure.py
+    refuses an --out folder that does not exist before it trains."""
     import subprocess
 
     _device_script("gpu_controls.sh", tmp_path, ENV="halfcheetah", ARMS="ctrl-cost", SEEDS="1",
-                   NUM_ENVS="4", TOTAL_STEPS="256", CHUNK="1", MODEL_MB="64", TAG=" tiny 4/4",
-                   BASE_SEED="7", CALL_S="590")  # fmt: skip
+                   NUM_ENVS="4", TOTAL_STEPS="100000", CHUNK="1", MODEL_MB="64",
+                   TAG=" tiny 4/4", BASE_SEED="7", CALL_S="61", MARGIN_S="60")  # fmt: skip
     short = _device_script("gpu_controls.sh", tmp_path, False, ARMS="mappo", CALL_S="50",
                            MARGIN_S="60", TAG=" refused")  # fmt: skip
     assert short.returncode == 2 and "leaves no training time" in short.stderr
@@ -839,6 +840,7 @@ def test_gpu_controls_script_runs_an_arm_on_the_cpu(tmp_path):
     result = json.loads((tmp_path / "controls_halfcheetah_ctrl-cost_tiny_4-4.json").read_text())
     (run,) = result["runs"]
     assert run["label"] == "MB-Shapley ctrl-cost tiny 4/4 base seed 7"
+    assert run["status"] == "interrupted by signal 2" and 0 < run["env_steps"] < 100000
     cfg = run["config"]
     assert (cfg["credit_control"], cfg["credit_share_beta"], cfg["seed"]) == ("ctrl-cost", 1.0, 7)
     assert controls_table.arm_name(study_table.run_config(result, run)) == (
