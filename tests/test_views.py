@@ -412,12 +412,14 @@ def test_credit_fidelity_of_a_lambda_or_noise_share_out_run_is_its_one_step_semi
     """A --credit-lambda run is measured on its one-step semivalue, a share-out run of the
     noise control on its model's semivalue before the permutation: the same run's state
     labelled λ = 0.9 (shared trace), or β 1 with `--credit-control noise`, gives the same
-    numbers as the plain run."""
+    numbers as the plain run, from the same measurement (built once: both are measured on the
+    plain run's config)."""
     relabelled = {
         "lam": {"credit_lambda": 0.9, "credit_trace": "shared"},
         "noise": {"credit_share_beta": 1.0, "credit_control": "noise"},
     }
     base = credit_fidelity.credit_fidelity(run_dir)
+    built = credit_fidelity._measurement.cache_info().misses
     for name, fields in relabelled.items():
         copy = str(tmp_path / name)
         shutil.copytree(run_dir, copy)
@@ -430,6 +432,7 @@ def test_credit_fidelity_of_a_lambda_or_noise_share_out_run_is_its_one_step_semi
         for part in ("full", "reward_only"):
             for k in base[part]:
                 np.testing.assert_allclose(res[part][k], base[part][k], rtol=1e-5, atol=1e-6)
+    assert credit_fidelity._measurement.cache_info().misses == built
 
 
 def test_credit_fidelity_of_a_q_run(tmp_path):

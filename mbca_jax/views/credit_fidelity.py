@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import sys
 from collections.abc import Sequence
@@ -192,24 +193,21 @@ def _coalition_steps(env: Any, states: Any, actions: Any, masks: Any) -> tuple[A
     return jax.lax.map(coalitions, (states, actions), batch_size=per_step)
 
 
-def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[str, Any]:
-    """Learned vs simulator credit of one iteration of RUN_DIR's final TrainState (see module
-    docstring). Returns {env, partition, method, agents, states, gamma, full, reward_only,
-    recorded_reward_max_error}: `full` and `reward_only` are `agreement` dicts (`reward_only`
-    None for a Q run: Q has no reward part of its own)."""
+@functools.lru_cache(maxsize=4)
+def _measurement(exact: Any) -> tuple[Any, dict[str, tuple[float, str]], Any]:
+    """For the measured config `exact` (`_exact_config`): its trainer, the parts measured
+    (name -> (the simulator's bootstrap γ, the learned credit's --credit-bootstrap)) and the
+    jitted measure(ts, key) -> arrays of one iteration. Built once per config, so measuring
+    several seeds or runs of one config traces the simulator's coalition steps once."""
     import jax
     import jax.numpy as jnp
 
     from mbca_jax import algorithm
     from mbca_jax.credit import semivalues
     from mbca_jax.credit.semivalues import semivalue_p
-    from mbca_jax.views import loading as runs
 
-    cfg = runs.train_config(run_dir)
-    exact = _exact_config(run_dir, cfg, seed_index)
-    # name -> (the simulator's bootstrap γ, the learned credit's --credit-bootstrap)
-    parts = {"full": (cfg.gamma, "value")}
-    if cfg.credit_base.fits_model:
+    parts = {"full": (exact.gamma, "value")}
+    if exact.credit_base.fits_model:
         parts["reward_only"] = (0.0, "none")
     trainers = {
         name: algorithm.make_trainer(dataclasses.replace(exact, credit_bootstrap=boot))
@@ -217,8 +215,7 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
     }
     trainer = trainers["full"]
     env, n = trainer.env, trainer.env.n_agents
-    ts = runs.seed_slice(runs.restore_train_state(run_dir, trainer), seed_index)
-    p = jnp.asarray(semivalue_p(cfg.semivalue, n))
+    p = jnp.asarray(semivalue_p(exact.semivalue, n))
     masks = semivalues.all_coalitions(n)  # (K, N)
 
     @jax.jit
@@ -241,6 +238,22 @@ def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[st
             out[name] = (model, truth)
         return out
 
+    return trainer, parts, measure
+
+
+def credit_fidelity(run_dir: str, seed_index: int = 0, seed: int = 0) -> dict[str, Any]:
+    """Learned vs simulator credit of one iteration of RUN_DIR's final TrainState (see module
+    docstring). Returns {env, partition, method, agents, states, gamma, full, reward_only,
+    recorded_reward_max_error}: `full` and `reward_only` are `agreement` dicts (`reward_only`
+    None for a Q run: Q has no reward part of its own)."""
+    import jax
+
+    from mbca_jax.views import loading as runs
+
+    cfg = runs.train_config(run_dir)
+    trainer, parts, measure = _measurement(_exact_config(run_dir, cfg, seed_index))
+    env = trainer.env
+    ts = runs.seed_slice(runs.restore_train_state(run_dir, trainer), seed_index)
     res = jax.device_get(measure(ts, jax.random.PRNGKey(seed)))
     kept = np.asarray(res.pop("kept"))
     res["kept_fraction"] = float(kept.mean())
