@@ -172,20 +172,21 @@ THROUGHPUT_COLUMNS = [  # (header, method, ratios, bold)
 def trainer_throughput(recs: list[Record]) -> str:
     """compare.py's rows per robot and env count from the last run that measured them."""
     need(recs, "run env partition n_envs method steps_per_sec")
-    rows = []
-    for (_, n), rs in _grouped(last_run(recs, lambda r: (r["env"], r["n_envs"])), "env", "n_envs"):
-        by = {r["method"]: r for r in rs}
-        cells = [_times(by.get(m), ratios, bold) for _, m, ratios, bold in THROUGHPUT_COLUMNS]
-        rows.append([*stamp(rs), robot(rs[0]), f"{n:,}", *cells])
-    return md(["robot", "n_envs", *(c[0] for c in THROUGHPUT_COLUMNS)], rows)
+    last = last_run(recs, lambda r: (r["env"], r["n_envs"]))
+    return _throughput_table(rs for _, rs in _grouped(last, "env", "n_envs"))
 
 
 def throughput_per_call(recs: list[Record]) -> str:
     """compare.py's rows per robot, env count and call: one row for each device call, so a robot
     measured over two calls shows both (ratios only within a call), the latest call last."""
     need(recs, "run env partition n_envs method steps_per_sec")
+    return _throughput_table(rs for _, rs in _grouped(recs, "env", "n_envs", "run"))
+
+
+def _throughput_table(groups: Iterable[list[Record]]) -> str:
+    """A row of THROUGHPUT_COLUMNS per group of one robot's, one env count's records."""
     rows = []
-    for _, rs in _grouped(recs, "env", "n_envs", "run"):
+    for rs in groups:
         by = {r["method"]: r for r in rs}
         cells = [_times(by.get(m), ratios, bold) for _, m, ratios, bold in THROUGHPUT_COLUMNS]
         rows.append([*stamp(rs), robot(rs[0]), f"{rs[0]['n_envs']:,}", *cells])
