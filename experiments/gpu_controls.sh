@@ -12,8 +12,7 @@
 #              steps every sampled coalition, so give it TRAIN_S and compare at its env steps)
 # As the device command, from the repo root (carry .whl, after bash ../shared/device/wheels.sh):
 #   ENV=ant CALL_S=570 bash experiments/gpu_controls.sh
-# CALL_S keeps a call's files: a process the device stops at its limit writes nothing, and
-# TRAIN_S alone counts from the compile's end, which a heavy robot reaches late.
+# CALL_S, MARGIN_S and MEM_FRACTION: experiments/device_call.sh.
 # On a CPU, the 2 M-step proxy, one arm at a time (SCALE: run_figure.py's --scale, which sizes
 # what the variables below leave unset, e.g. the proxy's rollouts of 16):
 #   for a in mappo share ctrl-cost noise; do SCALE=proxy ARMS=$a NUM_ENVS=256 TOTAL_STEPS=2000000 \
@@ -35,25 +34,15 @@ TOTAL_STEPS=${TOTAL_STEPS:-10485760}
 CHUNK=${CHUNK:-10}  # iterations per log point
 MODEL_MB=${MODEL_MB:-8192}
 TRAIN_S=${TRAIN_S:-}  # a cap: seconds of training after the compile, per process
-CALL_S=${CALL_S:-}  # the seconds this call has left (the device's limit less what ran before):
-# every process stops training MARGIN_S before then, compiles included, and writes its file
-MARGIN_S=${MARGIN_S:-60}  # for the last chunk, the results files and the log
 SCALE=${SCALE:-}  # run_figure.py --scale (default: gpu on a GPU, else cpu)
 TAG=${TAG:-}
-if [ -n "$CALL_S" ] && [ "$CALL_S" -le "$MARGIN_S" ]; then
-    echo "CALL_S=$CALL_S leaves no training time after MARGIN_S=$MARGIN_S" >&2
-    exit 2
-fi
+. "$(dirname "$0")/device_call.sh"  # CALL_S, MARGIN_S, share_card, deadline_args
 mkdir -p "$OUT"
 NAME=$(echo "$TAG" | tr " /" "_-")  # a file name: no spaces or slashes
 LOGS=$(mktemp -d)
 command -v nvidia-smi > /dev/null && nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 n=$(echo $ARMS | wc -w)
-export XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-$(python3 -c "print(round(0.9 / $n, 3))")}  # MEM_FRACTION: per arm, when several calls share the card
-# Each process takes GPU memory as it needs it, MEM_FRACTION its cap, so that an arm needing more
-# than an equal share still fits beside lighter ones (XLA_PYTHON_CLIENT_PREALLOCATE=true: each
-# takes its whole share at its start).
-export XLA_PYTHON_CLIENT_PREALLOCATE=${XLA_PYTHON_CLIENT_PREALLOCATE:-false}
+share_card "$n"
 arm_fields() {
     case $1 in
         mappo) echo "MAPPO|" ;;
@@ -73,7 +62,7 @@ for arm in $ARMS; do
         --model-minibatch-size "$MODEL_MB" --iterations-per-chunk "$CHUNK" \
         $(for kv in $SET $fields seed=$BASE_SEED; do echo --set "$kv"; done) \
         ${TRAIN_S:+--time-budget-s "$TRAIN_S"} \
-        ${CALL_S:+--deadline-s "$((CALL_S - MARGIN_S - SECONDS))"} \
+        $(deadline_args) \
         --label-suffix " $arm$TAG base seed $BASE_SEED" \
         --out "$OUT/controls_${ENV}_${arm}$NAME.json" > "$LOGS/$arm.log" 2>&1 &
 done

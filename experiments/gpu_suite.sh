@@ -12,8 +12,7 @@
 # results file each) and writes one log; more are refused before anything runs.
 # As the device command, from the repo root (carry .whl, after the GPU wheels script):
 #   TASKS="hopper:3x1 walker2d:2x3" CALL_S=570 bash experiments/gpu_suite.sh
-# CALL_S keeps a call's files: a process the device stops at its limit writes nothing, and
-# TRAIN_S alone counts from the compile's end, which a heavy robot reaches late.
+# CALL_S, MARGIN_S and MEM_FRACTION: experiments/device_call.sh.
 # Results: $OUT/suite_<env>_<partition>_<arm><TAG>.json (run_figure.py files, figure "suite") and
 # one log naming the call's tasks, $OUT/suite_<env>_<partition>_<env>_<partition>...<TAG>.log (in
 # file names a space is '_', '|' and other characters '-': humanoid 9|8 is suite_humanoid_9-8_...).
@@ -33,9 +32,6 @@ TOTAL_STEPS=${TOTAL_STEPS:-}  # env steps per seed (default: the gpu scale's, 10
 CHUNK=${CHUNK:-10}  # iterations per log point
 MODEL_MB=${MODEL_MB:-8192}
 TRAIN_S=${TRAIN_S:-}  # a cap: seconds of training after the compile, per process
-CALL_S=${CALL_S:-}  # the seconds this call has left (the device's limit less what ran before):
-# every process stops training MARGIN_S before then, compiles included, and writes its file
-MARGIN_S=${MARGIN_S:-60}  # for the last chunk, the results files and the log
 TAG=${TAG:-}
 MAX_PROCS=7
 name() { echo "$1" | tr ' ' _ | tr -c 'A-Za-z0-9._\n-' -; }  # a file name: spaces _, '|' and the like -
@@ -60,19 +56,12 @@ if [ "$n" -gt "$MAX_PROCS" ]; then
         "results files and the log; split TASKS over several calls" >&2
     exit 2
 fi
-if [ -n "$CALL_S" ] && [ "$CALL_S" -le "$MARGIN_S" ]; then
-    echo "CALL_S=$CALL_S leaves no training time after MARGIN_S=$MARGIN_S" >&2
-    exit 2
-fi
+. "$(dirname "$0")/device_call.sh"  # CALL_S, MARGIN_S, share_card, deadline_args
 mkdir -p "$OUT"
 SUFFIX=$(name "$TAG")
 LOGS=$(mktemp -d)
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null
-export XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-$(python3 -c "print(round(0.9 / $n, 3))")}
-# Each process takes GPU memory as it needs it, MEM_FRACTION its cap, so that a task needing more
-# than an equal share (a humanoid's model) still fits beside lighter ones
-# (XLA_PYTHON_CLIENT_PREALLOCATE=true: each takes its whole share at its start).
-export XLA_PYTHON_CLIENT_PREALLOCATE=${XLA_PYTHON_CLIENT_PREALLOCATE:-false}
+share_card "$n"
 for task in $TASKS; do
     env=${task%%:*}
     part=${task#*:}
@@ -85,7 +74,7 @@ for task in $TASKS; do
             --model-minibatch-size "$MODEL_MB" --iterations-per-chunk "$CHUNK" \
             $(for kv in "partition=$part" $SET $fields "seed=$BASE_SEED"; do echo --set "$kv"; done) \
             ${TRAIN_S:+--time-budget-s "$TRAIN_S"} \
-            ${CALL_S:+--deadline-s "$((CALL_S - MARGIN_S - SECONDS))"} \
+            $(deadline_args) \
             --label-suffix " $arm $part$TAG base seed $BASE_SEED" \
             --out "$OUT/$file.json" > "$LOGS/$file.log" 2>&1 &
     done
