@@ -1,6 +1,7 @@
-"""Learning tests of the trainer on HalfCheetah (test_train.py's LEARN runs: one per credit mode
-and variant, 2 seeds, 8 chunks of 5 iterations; ~2-4 min each on a 2-core CPU). A file of their
-own, so pytest-xdist (one file per worker) trains them beside the rest of test_train.py."""
+"""Learning tests: the trainer on HalfCheetah (test_train.py's LEARN runs: one per credit mode
+and variant, 2 seeds, 8 chunks of 5 iterations; ~1-3 min each on a 2-core CPU) and MAPPO on
+every other robot (LEARN's shapes; the humanoids 4 of its chunks). A file of their own, so
+pytest-xdist (one file per worker) trains them beside the rest of test_train.py."""
 
 import dataclasses
 
@@ -120,34 +121,39 @@ def test_mappo_learns_to_reach():
     assert np.all(return_rise > REACH_MIN_RISE[1]), msg
 
 
-# MAPPO on Humanoid at LEARN's shapes (episodes of 100 steps), Gymnasium's 348-entry state and
-# each agent's body quantities, measured on a 2-core AMD EPYC, 3 base keys (seed 0, 1, 2) x 2
-# seeds (each run ~80 s with the compile): the mean episode return of the last two chunks rose
-# over the first chunk's (~110-128: the humanoid falls within ~25 steps) by 150.9 .. 218.9; the
-# mean reward per step barely moves (-0.09 .. 0.34: a standing step pays ~5 either way). With
-# no learning (actor_lr=1e-9) the return rose by -0.7 .. 1.7.
-# Every seed: half the smallest rise measured, ~40 x the largest no-learning one. Slow: with the
-# Humanoid env tests it would add over 2 minutes to the default run.
-HUMANOID_MIN_RETURN_RISE = 75.0
+# The humanoids train 4 of LEARN's 8 chunks (20 iterations; episodes of 100 steps), Gymnasium's
+# 348-entry state and each agent's body quantities: most of a run is its compile (~40 s), and 4
+# chunks already rise far above a fixed policy. Measured on a 2-core AMD EPYC, 3 base keys (seed
+# 0, 1, 2) x 2 seeds, each run ~55-85 s with the compile.
+HUMANOID_CHUNKS = 4
 
 
-@pytest.mark.slow
+def _humanoid_rises(env: str) -> tuple[np.ndarray, np.ndarray, str]:
+    steps = HUMANOID_CHUNKS * LEARN.iterations_per_chunk * LEARN.num_envs * LEARN.rollout_length
+    return _mappo_rises(env, total_steps=steps)
+
+
+# Humanoid: the mean episode return of the last two chunks rose over the first chunk's (~110-128:
+# the humanoid falls within ~25 steps) by 96.0 .. 133.3; the mean reward per step barely moves
+# (-0.04 .. 0.22: a standing step pays ~5 either way). With no learning (actor_lr=1e-9) the
+# return rose by 2.5 .. 5.3. Every seed: half the smallest rise measured, ~9 x the largest
+# no-learning one.
+HUMANOID_MIN_RETURN_RISE = 48.0
+
+
 def test_mappo_learns_to_stay_up_as_a_humanoid():
-    _, return_rise, msg = _mappo_rises("humanoid")
+    _, return_rise, msg = _humanoid_rises("humanoid")
     assert np.all(return_rise > HUMANOID_MIN_RETURN_RISE), msg
 
 
-# MAPPO on HumanoidStandup at LEARN's shapes (episodes of 100 steps), Gymnasium's observation
-# as Humanoid's, measured on a 2-core AMD EPYC, 3 base keys (seed 0, 1, 2) x 2 seeds (each run
-# ~190-225 s with the compile, beside another job): the mean reward per step of the last two
-# chunks rose over the first chunk's (~30.5: lying, z / 0.003) by 50.1 .. 78.4, the mean
-# episode return by 4883 .. 7817; with no learning (actor_lr=1e-9) by -0.38 .. -0.08 and
-# -3.5 .. 22.8. Every seed: under half the smallest rise measured. Slow, like Humanoid's.
-STANDUP_MIN_RISE = (23.0, 2200.0)  # per step, per episode
+# HumanoidStandup: the mean reward per step of the last two chunks rose over the first chunk's
+# (~30.5: lying, z / 0.003) by 5.9 .. 28.4, the mean episode return by 538.5 .. 2535.9; with no
+# learning (actor_lr=1e-9) by -0.48 .. -0.22 and -14.0 .. 14.7. Every seed: under half the
+# smallest rise measured, ~17 x the largest no-learning return rise.
+STANDUP_MIN_RISE = (2.5, 250.0)  # per step, per episode
 
 
-@pytest.mark.slow
 def test_mappo_learns_to_sit_up_as_a_humanoid():
-    rise, return_rise, msg = _mappo_rises("humanoidstandup")
+    rise, return_rise, msg = _humanoid_rises("humanoidstandup")
     assert np.all(rise > STANDUP_MIN_RISE[0]), msg
     assert np.all(return_rise > STANDUP_MIN_RISE[1]), msg
