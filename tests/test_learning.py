@@ -41,6 +41,12 @@ def test_seeds_give_distinct_results():
 #   target, the critic's step count; the raw-target Q with f_s/f_r's steps rose 0.16 .. 0.29 on
 #   the Xeon, 0.272 and 0.003 here); loo-observed-grand 0.689 and 0.563; model-team-adv-norm
 #   0.496 and 0.515; model and shared kept every seed above 0.05.
+# The ranges in this file were measured with the chunk at XLA's level 3; the tests compile it at
+# level 1 (compile_flags.LEARN_OPT), where on the EPYC every rise was at least twice its threshold
+# (each seed's and the pair's mean): key 0 gave
+# model 0.411 / 0.389, q 0.403 / 0.226, shared 0.301 / 0.388, loo-observed-grand 0.593 / 0.497,
+# model-team-adv-norm 0.266 / 0.341, ctrl-cost-control 0.361 / 0.589, key 1 q 0.866 / 0.430
+# (the other robots': beside their tests).
 MIN_RISE_MEAN = 0.12  # mean over the 2 seeds: ~4 sd of the no-learning pair mean above it
 MIN_RISE_EACH = 0.05  # and every seed improves by more than a fixed policy's scatter
 
@@ -75,6 +81,7 @@ def _mappo_rises(env: str, **fields) -> tuple[np.ndarray, np.ndarray, str]:
 # MAPPO on Swimmer at LEARN's shapes, measured on a 2-core AMD EPYC, 3 base keys x 2 seeds: the
 # mean reward per step of the last two chunks rose 0.164 .. 0.185 over the first chunk's; with
 # no learning (actor_lr=1e-9) 0.005 and -0.001.
+# At level 1, key 0: 0.180 and 0.171.
 SWIM_MIN_RISE = 0.08  # every seed: half the smallest rise measured, 16 x the no-learning one
 
 
@@ -96,6 +103,8 @@ def test_mappo_learns_to_swim():
 # and with no learning (actor_lr=1e-9) by -0.036 .. 0.047 / -1.9 .. 2.0 (hopper) and
 # -0.023 .. 0.006 / -0.4 .. 0.5 (walker2d).
 # Every seed: about half the smallest rise measured, over 10 x the largest no-learning one.
+# At level 1: hopper key 0 1.252 / 1.231 (returns 186.2 / 188.9); walker2d key 0 1.330 / 1.063
+# (153.6 / 129.9), key 1 1.151 / 1.154 (139.0 / 140.2).
 PLANAR_MIN_RISE = {"hopper": (0.6, 80.0), "walker2d": (0.5, 65.0)}  # per step, per episode
 
 
@@ -112,6 +121,7 @@ def test_mappo_learns_to_hop_and_walk(env):
 # of the last two chunks rose over the first chunk's (~-0.80) by 0.109 .. 0.333, the mean
 # episode return by 5.0 .. 16.4 (from ~-40); with no learning (actor_lr=1e-9) by -0.005 .. 0.022
 # and -0.6 .. 0.9. Every seed: about half the smallest rise measured.
+# At level 1: key 0 0.118 / 0.334 (5.4 / 16.4), key 1 0.272 / 0.131 (13.3 / 6.0).
 REACH_MIN_RISE = (0.05, 2.5)  # per step, per episode
 
 
@@ -138,6 +148,7 @@ def _humanoid_rises(env: str) -> tuple[np.ndarray, np.ndarray, str]:
 # (-0.04 .. 0.22: a standing step pays ~5 either way). With no learning (actor_lr=1e-9) the
 # return rose by 2.5 .. 5.3. Every seed: half the smallest rise measured, ~9 x the largest
 # no-learning one.
+# At level 1, key 0: 132.4 and 118.0.
 HUMANOID_MIN_RETURN_RISE = 48.0
 
 
@@ -150,6 +161,7 @@ def test_mappo_learns_to_stay_up_as_a_humanoid():
 # (~30.5: lying, z / 0.003) by 5.9 .. 28.4, the mean episode return by 538.5 .. 2535.9; with no
 # learning (actor_lr=1e-9) by -0.48 .. -0.22 and -14.0 .. 14.7. Every seed: under half the
 # smallest rise measured, ~17 x the largest no-learning return rise.
+# At level 1: key 0 14.8 / 6.3 (1252.6 / 599.6), key 1 27.7 / 5.9 (2412.3 / 542.7).
 STANDUP_MIN_RISE = (2.5, 250.0)  # per step, per episode
 
 

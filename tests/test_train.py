@@ -26,7 +26,7 @@ import jax
 import numpy as np
 import optax
 import pytest
-from compile_flags import FULL_OPT
+from compile_flags import LEARN_OPT
 
 from mbca_jax import train
 from mbca_jax.config import ConfigError, TrainConfig
@@ -109,13 +109,12 @@ def _trained(env: str, credit: str):
 
 def train_chunks(cfg: TrainConfig, full_opt: bool):
     """`cfg` trained chunk by chunk: (trainer, final TrainState, metrics (chunks, seeds, K)).
-    `full_opt`: at XLA's default level, the programs the learning margins were measured on
-    outside the tests (the other tests' programs compile at level 0, compile_flags.py)."""
+    `full_opt`: the chunk at XLA's optimisation level 1, the programs the learning margins
+    were measured on (the other tests' programs compile at level 0, compile_flags.py)."""
     trainer = train.make_trainer(cfg)
     init_seeds, chunk = trainer.init_seeds, trainer.chunk
     if full_opt:
-        init_seeds = jax.jit(trainer.init_seeds_fn, compiler_options=FULL_OPT)
-        chunk = jax.jit(trainer.chunk_fn, compiler_options=FULL_OPT)
+        chunk = jax.jit(trainer.chunk_fn, compiler_options=LEARN_OPT)
     ts = init_seeds(jax.random.PRNGKey(cfg.seed))
     chunks = []
     for _ in range(cfg.num_chunks):
