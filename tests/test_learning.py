@@ -66,7 +66,7 @@ def _mappo_rises(env: str, **fields) -> tuple[np.ndarray, np.ndarray, str]:
     the mean episode return of the last two chunks over the first chunk's, and a message with
     both per chunk and seed."""
     cfg = dataclasses.replace(LEARN, env=env, credit="shared", **fields)
-    _, _, m = train_chunks(cfg, full_opt=True)
+    _, _, m = train_chunks(cfg, learn_opt=True)
     per_chunk = m["mean_reward"].mean(axis=2)  # (chunks, seeds)
     returns = m["episode_return_sum"].sum(axis=2) / m["episodes"].sum(axis=2)
     rise = per_chunk[-2:].mean(axis=0) - per_chunk[0]
@@ -86,13 +86,8 @@ SWIM_MIN_RISE = 0.08  # every seed: half the smallest rise measured, 16 x the no
 
 
 def test_mappo_learns_to_swim():
-    cfg = dataclasses.replace(LEARN, env="swimmer", credit="shared")
-    _, _, m = train_chunks(cfg, full_opt=True)
-    per_chunk = m["mean_reward"].mean(axis=2)  # (chunks, seeds)
-    rise = per_chunk[-2:].mean(axis=0) - per_chunk[0]
-    assert np.all(rise > SWIM_MIN_RISE), (
-        f"swimmer MAPPO, per chunk and seed:\n{np.round(per_chunk, 3)}"
-    )
+    rise, _, msg = _mappo_rises("swimmer")
+    assert np.all(rise > SWIM_MIN_RISE), msg
 
 
 # MAPPO on Hopper and Walker2d at LEARN's shapes (episodes of 100 steps), measured on a 2-core

@@ -104,18 +104,16 @@ def _trained(env: str, credit: str):
     """(trainer, final TrainState, metrics of every chunk stacked to (chunks, seeds, K))."""
     base = LEARN if env == "halfcheetah" else TINY
     cfg = dataclasses.replace(base, **VARIANTS.get(credit, dict(credit=credit)))
-    return train_chunks(cfg, full_opt=base is LEARN)
+    return train_chunks(cfg, learn_opt=base is LEARN)
 
 
-def train_chunks(cfg: TrainConfig, full_opt: bool):
+def train_chunks(cfg: TrainConfig, learn_opt: bool):
     """`cfg` trained chunk by chunk: (trainer, final TrainState, metrics (chunks, seeds, K)).
-    `full_opt`: the chunk at XLA's optimisation level 1, the programs the learning margins
+    `learn_opt`: the chunk at XLA's optimisation level 1, the programs the learning margins
     were measured on (the other tests' programs compile at level 0, compile_flags.py)."""
     trainer = train.make_trainer(cfg)
-    init_seeds, chunk = trainer.init_seeds, trainer.chunk
-    if full_opt:
-        chunk = jax.jit(trainer.chunk_fn, compiler_options=LEARN_OPT)
-    ts = init_seeds(jax.random.PRNGKey(cfg.seed))
+    chunk = jax.jit(trainer.chunk_fn, compiler_options=LEARN_OPT) if learn_opt else trainer.chunk
+    ts = trainer.init_seeds(jax.random.PRNGKey(cfg.seed))
     chunks = []
     for _ in range(cfg.num_chunks):
         ts, m = chunk(ts)
