@@ -7,9 +7,11 @@ reaches a target, for Brax PPO, MAPPO and the best credit of a robot, one proces
 
 Methods (`--methods`): `brax-ppo` (benchmarks/brax_ppo.py, Brax's published hyperparameters on
 mbca_jax's physics; its own deterministic evaluation after each epoch, one process per seed,
-each seed's clock from its own launch), `mappo` (`--credit shared`) and `best` (the shipped
-`best-<env>` config), both the trainer with the figure 1 scale of `figure1-<env>` (its env
-count unless `--n-envs`) and seeds vmapped in one program, evaluated every `--eval-every`
+each seed's clock from its own launch), `mappo` (`--credit shared`), `model` (the robot's best
+model-based credit measured, `MODEL_CREDIT`: MB-Shapley's semivalue shared out on MAPPO's
+advantage) and `best` (the shipped `best-<env>` config, which may be model-free), each trainer
+method with the figure 1 scale of `figure1-<env>` (its env count unless `--n-envs`) and seeds
+vmapped in one program, evaluated every `--eval-every`
 chunks: the actors' deterministic mean return over `--eval-envs` envs per seed
 (`rollout.episode_returns`), the evaluation's own seconds counted, as Brax's are. Launch is
 the call that builds and compiles, so `seconds` includes compilation; `compile_s` says how
@@ -20,6 +22,10 @@ Targets: `brax-final`, Brax PPO's mean final evaluation return in this call, and
 them instead, e.g. to time one method alone). A method that never reaches a target has
 `seconds` null. Rows: env, method, credit, card, target, target_return, seconds, compile_s,
 n_envs (and the curve: [seconds, env steps per seed, mean evaluation return]).
+
+A robot's methods may run in several calls of one warm machine (a call has 600 s; one robot's
+three methods take longer): `--merge A.json,B.json` puts their curves together and reads every
+target again from them, as if one call had run them all.
 """
 
 from __future__ import annotations
@@ -43,6 +49,12 @@ from mbca_jax.run import records as results  # noqa: E402
 from mbca_jax.run.hardware import card_name  # noqa: E402
 
 TARGETS = ("brax-final", "mappo-90")
+# The best model-based credit measured per robot (experiments/RESULTS.md, "Is it the model?" and
+# the suite): the full value v(C) shared out on HalfCheetah, the reward part on Ant.
+MODEL_CREDIT = {
+    "halfcheetah": dict(credit="model", credit_share_beta=1.0),
+    "ant": dict(credit="model", credit_share_beta=1.0, credit_bootstrap="none"),
+}
 # The CI smoke: tiny sizes on a CPU (the numbers mean nothing; the path is what runs).
 SMOKE = dict(num_seeds=1, num_envs=4, rollout_length=8, total_steps=64, iterations_per_chunk=1,
              episode_length=16, model_minibatch_size=16, num_minibatches=2, ppo_epochs=1,
@@ -56,11 +68,21 @@ def first_reach(curve: list[list[float]], target: float) -> float | None:
     return next((t for t, _, r in curve if r >= target), None)
 
 
-def trainer_config(env: str, method: str, n_envs: int | None, smoke: bool) -> TrainConfig:
-    """`method`'s config: figure 1's scale on `env`, MAPPO or the robot's best credit."""
+def trainer_config(
+    env: str, method: str, n_envs: int | None, smoke: bool, physics_impl: str = "jax"
+) -> TrainConfig:
+    """`method`'s config: figure 1's scale on `env`, MAPPO, the robot's best model-based credit
+    or its best credit (ValueError for another method or a robot `model` has no credit for)."""
+    if method not in ("mappo", "model", "best"):
+        raise ValueError(f"unknown method {method!r}: brax-ppo, mappo, model or best")
+    if method == "model" and env not in MODEL_CREDIT:
+        raise ValueError(f"no model-based credit measured for {env!r}: {', '.join(MODEL_CREDIT)}")
     fields = config_file.load_fields(f"{'best' if method == 'best' else 'figure1'}-{env}")
     if method == "mappo":
         fields = {**fields, "credit": "shared"}
+    if method == "model":
+        fields = {**fields, **MODEL_CREDIT[env]}
+    fields["physics_impl"] = physics_impl
     if smoke:
         fields = {**fields, **SMOKE}
     if n_envs:
@@ -134,14 +156,16 @@ def targets_of(args: argparse.Namespace, timed: dict[str, dict]) -> dict[str, fl
     return {k: v for k, v in pairs if v is not None}
 
 
-def rows_of(env: str, timed: dict[str, dict], targets: dict[str, float], card: str) -> list[dict]:
-    """One row per method and target."""
+def rows_of(
+    env: str, timed: dict[str, dict], targets: dict[str, float], stamp: dict[str, str]
+) -> list[dict]:
+    """One row per method and target; `stamp`: card, jax, date (records.stamp)."""
     out = []
     for method, t in timed.items():
         for name, target in targets.items():
             out.append({
                 "env": env, "method": method,
-                "credit": t.get("config", {}).get("credit", "brax-ppo"), **results.stamp(card),
+                "credit": t.get("config", {}).get("credit", "brax-ppo"), **stamp,
                 "target": name, "target_return": target,
                 "seconds": first_reach(t["curve"], target), "compile_s": t["compile_s"],
                 "n_envs": t["n_envs"], "curve": t["curve"],
@@ -177,15 +201,49 @@ def plot(rows: list[dict], path: str) -> None:
     plt.close(fig)
 
 
-def main() -> None:
-    xla_flags.for_this_process()  # before the first JAX computation
+def merged(paths: list[str]) -> dict[str, dict[str, dict]]:
+    """{env: {method: timed}} from the rows of several files (each method's curve once, the
+    latest file's where several have it): the input of rows_of."""
+    out: dict[str, dict[str, dict]] = {}
+    for path in paths:
+        for r in results.load(path):
+            t = {"curve": r["curve"], "compile_s": r["compile_s"], "n_envs": r["n_envs"],
+                 "config": {"credit": r["credit"]},
+                 "stamp": {k: r[k] for k in ("card", "jax", "date")}}  # fmt: skip
+            out.setdefault(r["env"], {})[r["method"]] = t
+    return out
+
+
+def time_method(args: argparse.Namespace, env: str, method: str, count: int | None) -> dict:
+    """One method's timed record on `env` (Brax PPO's per seed, the trainer's seeds vmapped)."""
+    if method == "brax-ppo":
+        seeds = list(range(args.seeds or (1 if args.cpu_smoke else 5)))
+        return time_brax(env, seeds, count, args.cpu_smoke, args.brax_evals)
+    cfg = trainer_config(env, method, count, args.cpu_smoke, args.physics_impl)
+    if args.seeds:
+        cfg = dataclasses.replace(cfg, num_seeds=args.seeds).validate()
+    return time_trainer(cfg, args.eval_envs, args.eval_every, args.eval_steps)
+
+
+def print_table(rows: list[dict]) -> None:
+    print("| env | method | target | target return | seconds | compile s | envs |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        s = "never" if r["seconds"] is None else f"{r['seconds']:.0f}"
+        print(
+            f"| {r['env']} | {r['method']} | {r['target']} | {r['target_return']:.0f} | {s} "
+            f"| {r['compile_s']:.0f} | {r['n_envs']} |"
+        )
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--envs", default="halfcheetah,ant")
     ap.add_argument(
         "--methods",
-        default="mappo,best,brax-ppo",
+        default="mappo,model,best,brax-ppo",
         help="in this order (the trainer's first: a call cut short keeps them)",
     )
     ap.add_argument(
@@ -199,40 +257,44 @@ def main() -> None:
     ap.add_argument("--eval-every", type=int, default=4, help="chunks between evaluations")
     ap.add_argument("--eval-envs", type=int, default=16, help="evaluation envs per seed")
     ap.add_argument("--eval-steps", type=int, default=0, help="default: the episode length")
+    ap.add_argument("--physics-impl", default="jax", choices=("jax", "warp"))
     ap.add_argument("--brax-final", type=float, default=None)
     ap.add_argument("--mappo-final", type=float, default=None)
+    ap.add_argument("--merge", default="", help="A.json,B.json: no runs, their curves joined")
     ap.add_argument("--cpu-smoke", action="store_true", help="tiny sizes (CI's CPU path)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--plot", default=None)
-    args = ap.parse_args()
+    return ap.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    rows: list[dict] = []
+    if args.merge:
+        for env, timed in merged(args.merge.split(",")).items():
+            stamp = next(iter(timed.values()))["stamp"]  # the files' machine (one warm one)
+            rows += rows_of(env, timed, targets_of(args, timed), stamp)
+        return finish(args, rows)
+    xla_flags.for_this_process()  # before the first JAX computation
     n_envs = dict(kv.split("=") for kv in args.n_envs.split(",") if kv)
-    card, rows = card_name(), []
+    stamp = results.stamp(card_name())
     for env in args.envs.split(","):
         timed: dict[str, dict] = {}
         for method in args.methods.split(","):
             count = int(n_envs[method]) if method in n_envs else None
-            if method == "brax-ppo":
-                seeds = list(range(args.seeds or (1 if args.cpu_smoke else 5)))
-                timed[method] = time_brax(env, seeds, count, args.cpu_smoke, args.brax_evals)
-            else:
-                cfg = trainer_config(env, method, count, args.cpu_smoke)
-                if args.seeds:
-                    cfg = dataclasses.replace(cfg, num_seeds=args.seeds).validate()
-                timed[method] = time_trainer(cfg, args.eval_envs, args.eval_every, args.eval_steps)
+            timed[method] = time_method(args, env, method, count)
             curve = timed[method]["curve"]
             print(f"{env} {method}: {len(curve)} evaluations, last {curve[-1] if curve else None}",
                   flush=True)  # fmt: skip
             # saved after every method, with the targets known so far (a cut call keeps them)
-            results.save(args.out, rows + rows_of(env, timed, targets_of(args, timed), card))
-        rows += rows_of(env, timed, targets_of(args, timed), card)
-    print("| env | method | target | target return | seconds | compile s | envs |")
-    print("|---|---|---|---|---|---|---|")
-    for r in rows:
-        s = "never" if r["seconds"] is None else f"{r['seconds']:.0f}"
-        print(
-            f"| {r['env']} | {r['method']} | {r['target']} | {r['target_return']:.0f} | {s} "
-            f"| {r['compile_s']:.0f} | {r['n_envs']} |"
-        )
+            results.save(args.out, rows + rows_of(env, timed, targets_of(args, timed), stamp))
+        rows += rows_of(env, timed, targets_of(args, timed), stamp)
+    finish(args, rows)
+
+
+def finish(args: argparse.Namespace, rows: list[dict]) -> None:
+    """The table printed, the rows saved, the plot drawn."""
+    print_table(rows)
     results.save(args.out, rows)
     if args.plot:
         plot(rows, args.plot)

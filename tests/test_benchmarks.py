@@ -451,14 +451,49 @@ def test_time_to_score_reads_the_first_point_at_each_target():
     timed = {
         "mappo": {"curve": curve, "compile_s": 5.0, "n_envs": 4, "config": {"credit": "shared"}}
     }
-    rows = tts.rows_of("ant", timed, {"mappo-90": 0.9 * tts.final_return(timed, "mappo")}, "c")
+    target = {"mappo-90": 0.9 * tts.final_return(timed, "mappo")}
+    rows = tts.rows_of("ant", timed, target, {"card": "c", "jax": "0", "date": "d"})
     assert [(r["target"], r["seconds"], r["credit"]) for r in rows] == [
         ("mappo-90", 40.0, "shared")
     ]
     assert tts.final_return(timed, "brax-ppo") is None
 
 
-def test_time_to_score_cpu_path(tmp_path, monkeypatch):
+def test_time_to_score_merges_calls_and_reads_every_target_again(tmp_path):
+    """--merge: the curves of two calls' files joined per robot; brax-final is Brax PPO's
+    final from one file, mappo-90 MAPPO's from the other, each method's seconds read again;
+    the files' card, jax and date kept, not this machine's."""
+    tts = importlib.import_module("time_to_score")
+    stamp = {"card": "H", "jax": "0.11.2", "date": "2026-12-25"}
+
+    def row(method, credit, curve):
+        return {"env": "ant", "method": method, "credit": credit, **stamp, "target": "x",
+                "target_return": 0.0, "seconds": None, "compile_s": 1.0, "n_envs": 8,
+                "curve": curve}  # fmt: skip
+
+    mappo = [[10.0, 1, 100.0], [20.0, 2, 500.0], [30.0, 3, 1000.0]]
+    brax = [[5.0, 1, 50.0], [40.0, 2, 300.0]]
+    model = [[15.0, 1, 320.0], [25.0, 2, 950.0]]
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps([row("mappo", "shared", mappo), row("model", "model", model)]))
+    b.write_text(json.dumps([row("brax-ppo", "brax-ppo", brax)]))
+    out = tmp_path / "m.json"
+    tts.main(["--merge", f"{a},{b}", "--out", str(out)])
+    got = {(r["method"], r["target"]): (r["target_return"], r["seconds"]) for r in
+           json.loads(out.read_text())}  # fmt: skip
+    assert got == {
+        ("mappo", "brax-final"): (300.0, 20.0), ("mappo", "mappo-90"): (900.0, 30.0),
+        ("model", "brax-final"): (300.0, 15.0), ("model", "mappo-90"): (900.0, 25.0),
+        ("brax-ppo", "brax-final"): (300.0, 40.0), ("brax-ppo", "mappo-90"): (900.0, None),
+    }  # fmt: skip
+    assert {(r["card"], r["jax"], r["date"]) for r in json.loads(out.read_text())} == {
+        tuple(stamp.values())
+    }
+    with pytest.raises(ValueError, match="no model-based credit"):
+        tts.trainer_config("swimmer", "model", None, True)
+
+
+def test_time_to_score_cpu_path(tmp_path):
     """time_to_score.py CI-sized (MAPPO alone, a given Brax target): rows with every field
     the results file names, the seconds those of the evaluations' own clock, a plot."""
     tts = importlib.import_module("time_to_score")
@@ -466,8 +501,7 @@ def test_time_to_score_cpu_path(tmp_path, monkeypatch):
     argv = ["--envs", "halfcheetah", "--methods", "mappo", "--cpu-smoke", "--eval-every", "1",
             "--eval-envs", "2", "--eval-steps", "8", "--brax-final=-1e9", "--out", str(out),
             "--plot", str(png)]  # fmt: skip
-    monkeypatch.setattr(sys, "argv", ["time_to_score.py", *argv])
-    tts.main()
+    tts.main(argv)
     rows = json.loads(out.read_text())
     assert [r["target"] for r in rows] == ["brax-final", "mappo-90"]
     fields = {"env", "method", "credit", "card", "jax", "target", "target_return", "seconds",
