@@ -425,7 +425,10 @@ def scaling(recs: list[Record]) -> str:
     )
 
 
-METHOD_NAMES = {"mappo": "MAPPO", "brax-ppo": "Brax PPO", "best": "best credit"}
+METHOD_NAMES = {
+    "mappo": "MAPPO", "brax-ppo": "Brax PPO", "best": "best credit",
+    "model": "MB-Shapley share-out",
+}  # fmt: skip
 
 
 def time_to_score(recs: list[Record]) -> str:
@@ -448,6 +451,42 @@ def time_to_score(recs: list[Record]) -> str:
     return md(
         ["env", "method", "envs / seed", "target", "target return", "seconds (compile)"], rows
     )
+
+
+TRAINER_METHODS = {"shared+pallas": "MAPPO", "model-1+pallas": "MB-Shapley M = 1"}
+
+
+def trainer_physics_impl(recs: list[Record]) -> str:
+    """trainer_throughput.py --physics-impl: the trainer and raw stepping on MJX-JAX and
+    MJX-Warp, per device call (`call`), robot, env count and method (pallas fit kernels)."""
+    need(recs, "call env n_envs method physics_impl steps_per_sec raw_steps_per_sec xla_flags")
+    cells = latest(
+        recs,
+        lambda r: (
+            r["call"],
+            r["env"],
+            r["n_envs"],
+            r["method"],
+            r["physics_impl"],
+            r["xla_flags"],
+        ),  # fmt: skip
+    )
+    rows = []
+    for (call, env, n, method, impl, flags), wp in cells.items():
+        jx = cells.get((call, env, n, method, "jax", ""))
+        if impl != "warp" or jx is None:
+            continue
+        rate = lambda r, k: f"{r[k]:,.0f}"  # noqa: E731
+        rows.append([
+            *stamp([jx, wp]), ROBOTS.get(env, env), f"{n:,}",
+            TRAINER_METHODS.get(method, method) + (f" (`{flags}`)" if flags else ""),
+            rate(jx, "raw_steps_per_sec"), rate(wp, "raw_steps_per_sec"),
+            rate(jx, "steps_per_sec"), rate(wp, "steps_per_sec"),
+            f"{wp['steps_per_sec'] / jx['steps_per_sec']:.2f}",
+        ])  # fmt: skip
+    head = ["robot", "envs", "method", "raw, JAX", "raw, Warp", "trainer, JAX", "trainer, Warp",
+            "trainer Warp / JAX"]  # fmt: skip
+    return md(head, rows)
 
 
 def physics_impl(recs: list[Record]) -> str:
@@ -615,6 +654,10 @@ SPECS = {  # marker name -> (writer, its results files)
     "bench-scaling": (scaling, "scaling_cpu.json"),
     "bench-time-to-score": (time_to_score, "time_to_score.json"),
     "bench-physics-impl": (physics_impl, "physics_impl_gpu.json"),
+    "bench-trainer-physics-impl": (
+        trainer_physics_impl,
+        "trainer_throughput_physics_impl_gpu.json",
+    ),
     "bench-brax-ppo-cpu": (brax_ppo, "brax_ppo_cpu.json"),
     "bench-targets": (
         targets,

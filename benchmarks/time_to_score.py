@@ -32,11 +32,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import os
 import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 
 import jax
 import numpy as np
@@ -115,14 +117,34 @@ def time_trainer(cfg: TrainConfig, eval_envs: int, eval_every: int, eval_steps: 
     with tempfile.TemporaryDirectory() as out:
         res = runner.run(cfg, os.path.join(out, "run"), quiet=True, env=env, on_chunk=on_chunk)
     return {"curve": curve, "compile_s": res["compile_s"], "n_envs": cfg.num_envs,
+            "seeds": cfg.num_seeds,
             "config": res["config"].resolved().to_json()}  # fmt: skip
 
 
+def brax_timed(recs: list[dict]) -> dict:
+    """The timed record of Brax PPO's runs so far: the curve at each evaluation all reached,
+    the seeds' mean seconds since their launch, env steps, the seeds' mean evaluation return."""
+    points = min(len(r["eval_curve"]) for r in recs)
+    curve = [
+        [statistics.mean(r["eval_wall_s"][i] for r in recs), recs[0]["eval_curve"][i][0],
+         statistics.mean(r["eval_curve"][i][1] for r in recs)]
+        for i in range(points)
+    ]  # fmt: skip
+    compile_s = statistics.mean(r["compile_s"] for r in recs)
+    return {"curve": curve, "compile_s": compile_s, "n_envs": recs[0]["n_envs"],
+            "seeds": len(recs)}  # fmt: skip
+
+
 def time_brax(
-    env: str, seeds: list[int], n_envs: int | None, smoke: bool, num_evals: int | None = None
+    env: str,
+    seeds: list[int],
+    n_envs: int | None,
+    smoke: bool,
+    num_evals: int | None = None,
+    on_seed: Callable[[dict], None] | None = None,
 ) -> dict:
-    """Brax PPO per seed (brax_ppo.run); the curve at each evaluation: the seeds' mean
-    seconds since their launch, env steps, the seeds' mean evaluation return."""
+    """Brax PPO per seed (brax_ppo.run), `brax_timed` of all; `on_seed` gets the timed record
+    of the seeds done after each (a call cut short keeps them)."""
     import brax_ppo
 
     kw = dict(num_envs=4, batch_size=4, num_minibatches=2, num_timesteps=2048, num_evals=3,
@@ -132,14 +154,9 @@ def time_brax(
     for s in seeds:
         recs.append(brax_ppo.run(env, physics="mbca", seed=s, **kw))
         print(f"{env} brax-ppo seed {s}: {recs[-1]['total_s']:.0f} s", flush=True)
-    points = min(len(r["eval_curve"]) for r in recs)
-    curve = [
-        [statistics.mean(r["eval_wall_s"][i] for r in recs), recs[0]["eval_curve"][i][0],
-         statistics.mean(r["eval_curve"][i][1] for r in recs)]
-        for i in range(points)
-    ]  # fmt: skip
-    compile_s = statistics.mean(r["compile_s"] for r in recs)
-    return {"curve": curve, "compile_s": compile_s, "n_envs": recs[0]["n_envs"]}
+        if on_seed is not None:
+            on_seed(brax_timed(recs))
+    return brax_timed(recs)
 
 
 def final_return(timed: dict[str, dict], method: str) -> float | None:
@@ -168,7 +185,7 @@ def rows_of(
                 "credit": t.get("config", {}).get("credit", "brax-ppo"), **stamp,
                 "target": name, "target_return": target,
                 "seconds": first_reach(t["curve"], target), "compile_s": t["compile_s"],
-                "n_envs": t["n_envs"], "curve": t["curve"],
+                "n_envs": t["n_envs"], "seeds": t.get("seeds"), "curve": t["curve"],
             })  # fmt: skip
     return out
 
@@ -208,17 +225,40 @@ def merged(paths: list[str]) -> dict[str, dict[str, dict]]:
     for path in paths:
         for r in results.load(path):
             t = {"curve": r["curve"], "compile_s": r["compile_s"], "n_envs": r["n_envs"],
+                 "seeds": r.get("seeds"),
                  "config": {"credit": r["credit"]},
                  "stamp": {k: r[k] for k in ("card", "jax", "date")}}  # fmt: skip
             out.setdefault(r["env"], {})[r["method"]] = t
     return out
 
 
-def time_method(args: argparse.Namespace, env: str, method: str, count: int | None) -> dict:
-    """One method's timed record on `env` (Brax PPO's per seed, the trainer's seeds vmapped)."""
+def save_rows(
+    args: argparse.Namespace,
+    rows: list[dict],
+    env: str,
+    timed: dict[str, dict],
+    stamp: dict[str, str],
+    method: str,
+    partial: dict | None = None,
+) -> None:
+    """`rows` and env's rows so far saved, with the targets known so far; `partial`: `method`'s
+    record so far (Brax PPO's seeds done), in place of its entry of `timed`."""
+    done = timed if partial is None else {**timed, method: partial}
+    results.save(args.out, rows + rows_of(env, done, targets_of(args, done), stamp))
+
+
+def time_method(
+    args: argparse.Namespace,
+    env: str,
+    method: str,
+    count: int | None,
+    on_seed: Callable[[dict], None] | None = None,
+) -> dict:
+    """One method's timed record on `env` (Brax PPO's per seed, each seed's partial record to
+    `on_seed`; the trainer's seeds vmapped)."""
     if method == "brax-ppo":
         seeds = list(range(args.seeds or (1 if args.cpu_smoke else 5)))
-        return time_brax(env, seeds, count, args.cpu_smoke, args.brax_evals)
+        return time_brax(env, seeds, count, args.cpu_smoke, args.brax_evals, on_seed)
     cfg = trainer_config(env, method, count, args.cpu_smoke, args.physics_impl)
     if args.seeds:
         cfg = dataclasses.replace(cfg, num_seeds=args.seeds).validate()
@@ -282,12 +322,12 @@ def main(argv: list[str] | None = None) -> None:
         timed: dict[str, dict] = {}
         for method in args.methods.split(","):
             count = int(n_envs[method]) if method in n_envs else None
-            timed[method] = time_method(args, env, method, count)
+            save = functools.partial(save_rows, args, rows, env, timed, stamp, method)
+            timed[method] = time_method(args, env, method, count, save)
             curve = timed[method]["curve"]
             print(f"{env} {method}: {len(curve)} evaluations, last {curve[-1] if curve else None}",
                   flush=True)  # fmt: skip
-            # saved after every method, with the targets known so far (a cut call keeps them)
-            results.save(args.out, rows + rows_of(env, timed, targets_of(args, timed), stamp))
+            save_rows(args, rows, env, timed, stamp, method)  # a cut call keeps them
         rows += rows_of(env, timed, targets_of(args, timed), stamp)
     finish(args, rows)
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import time
 from typing import Any
 
@@ -208,6 +209,10 @@ def record(cfg: TrainConfig, method: str, r: dict[str, Any]) -> dict[str, Any]:
         "solver_iterations": cfg.resolved().solver_iterations,
         "ls_iterations": cfg.ls_iterations,
         "physics_impl": cfg.physics_impl,
+        # the user's XLA flags (those beside the package's own, which every process sets)
+        "xla_flags": os.environ.get("XLA_FLAGS", "")
+        .replace(f"{xla_flags.CPU_SCHEDULER_FLAG}=false", "")
+        .strip(),
         **r,
     }
 

@@ -263,6 +263,7 @@ TABLES = {  # marker name -> (file, writer)
     "demo-expectation": ("README.md", demo_expectation),
     "controls-table": (RESULTS_MD, controls_tables),
     "suite-table": (RESULTS_MD, suite_table.table),  # gpu_suite.sh's runs, suite_references.json
+    "suite-physics-impl": (os.path.join("benchmarks", "README.md"), suite_table.impl_table),
     # RESULTS.md's other results tables: results_tables.py's specs
     **{
         name: (RESULTS_MD, functools.partial(results_tables.render, spec))

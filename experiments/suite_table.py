@@ -149,7 +149,10 @@ def table(paths: list[str] | None = None, folder: str = RESULTS) -> str:
                 cites.append(f"{value}, {r['steps'] / 1e6:g} M steps [{n}]")
             task = f"{NAMES[env]} {part}".replace("|", "\\|")
             tail = "; ".join(cites)
-            found = [v for (e, p, _), v in groups.items() if (e, p) == (env, part)]
+            found = [
+                v for (e, p, st), v in groups.items()
+                if (e, p) == (env, part) and _impl(st) == "jax"  # the suite's physics
+            ]  # fmt: skip
             if not found:
                 lines.append(f"| {task} |  |  |  |  |  |  |  | {tail} |")
             for group in found:
@@ -168,6 +171,42 @@ def table(paths: list[str] | None = None, folder: str = RESULTS) -> str:
                     )
     notes = [f"- [{i}] {s}" for i, s in enumerate(sources, 1)]
     return HEAD + "\n".join(lines) + "\n" + ("\n" + "\n".join(notes) + "\n" if notes else "")
+
+
+def _impl(settings_key: tuple) -> str:
+    return dict(settings_key).get("physics_impl", "jax")
+
+
+IMPL_HEAD = (
+    "| task | arm | MJX-JAX | MJX-Warp | p Warp above JAX | p JAX above Warp | seeds | env steps "
+    "| card |\n|---|---|---|---|---|---|---|---|---|\n"
+)
+
+
+def impl_table(paths: list[str] | None = None, folder: str = RESULTS) -> str:
+    """MJX-Warp against MJX-JAX in learning: each task and arm run on both with otherwise the
+    same settings and base seeds, each side's final return (mean ± std over the seeds) and the
+    one-sided Mann–Whitney p of each side above the other."""
+    groups = arms(suite_files(folder) if paths is None else paths)
+    lines = []
+    for (env, part, st), warp in groups.items():
+        if _impl(st) != "warp":
+            continue
+        twin = tuple((k, "jax" if k == "physics_impl" else v) for k, v in st)
+        jax_arms = {a["method"]: a for a in groups.get((env, part, twin), [])}
+        for arm in warp:
+            other = jax_arms.get(arm["method"])
+            if other is None:
+                continue
+            seeds = f"{len(finals(other))} / {len(finals(arm))}"
+            steps = min(a["env_steps"] for a in (arm, other))
+            cards = ", ".join(sorted({_card(c) for a in (arm, other) for c in a["cards"]}))
+            lines.append(
+                f"| {NAMES[env]} {part} | {arm['method']} | {_cell(other)} | {_cell(arm)} "
+                f"| {_pval(p_above(arm, other))} | {_pval(p_above(other, arm))} | {seeds} "
+                f"| {steps / 1e6:.2f} M | {cards} |"
+            )
+    return IMPL_HEAD + "\n".join(lines) + "\n"
 
 
 def main() -> None:

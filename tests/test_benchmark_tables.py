@@ -99,3 +99,24 @@ def test_brax_ppo_rows_show_the_latest_run_per_robot_and_size():
     table = tables.brax_ppo([rec, newer])
     assert table.count("\n") == 3 and "1,500 | 400 | 30.2 s |" in table, table
     assert "HalfCheetah, brax physics (4 / 50), 16 envs, batch 16 × 4, 4 evals" in table
+
+
+def test_the_physics_impl_trainer_table_pairs_warp_with_jax_of_its_own_call():
+    """A Warp row's ratio is over the JAX row of the same call, robot, env count and method;
+    a Warp row with XLA flags names them and is read against the flagless JAX row; a Warp row
+    without a JAX row in its call has no row."""
+
+    def rec(call, impl, rate, raw, flags="", env="ant"):
+        return {**STAMP, "call": call, "env": env, "n_envs": 4096, "method": "shared+pallas",
+                "physics_impl": impl, "steps_per_sec": rate, "raw_steps_per_sec": raw,
+                "xla_flags": flags}  # fmt: skip
+
+    recs = [rec(1, "jax", 100.0, 200.0), rec(1, "warp", 150.0, 400.0),
+            rec(1, "warp", 160.0, 410.0, flags="--f=1"), rec(2, "warp", 999.0, 999.0),
+            rec(2, "jax", 50.0, 60.0, env="hopper")]  # fmt: skip
+    rows = tables.trainer_physics_impl(recs).splitlines()[2:]
+    base = "| NVIDIA H100 80GB HBM3 | 0.11.2 | 2026-12-22 | Ant | 4,096 | MAPPO"
+    assert rows == [
+        f"{base} | 200 | 400 | 100 | 150 | 1.50 |",
+        f"{base} (`--f=1`) | 200 | 410 | 100 | 160 | 1.60 |",
+    ]

@@ -493,6 +493,28 @@ def test_time_to_score_merges_calls_and_reads_every_target_again(tmp_path):
         tts.trainer_config("swimmer", "model", None, True)
 
 
+def test_time_to_score_saves_brax_ppo_after_every_seed(tmp_path, monkeypatch):
+    """A call cut during Brax PPO's third seed keeps the first two: the file holds their
+    rows (seeds 2, the mean curve of the two) as soon as the second ends."""
+    tts = importlib.import_module("time_to_score")
+    brax_ppo = importlib.import_module("brax_ppo")
+    out = tmp_path / "tts.json"
+
+    def fake_run(env, physics, seed, **kw):
+        if seed == 2:
+            raise KeyboardInterrupt  # the call's limit
+        return {"eval_curve": [[100, 10.0 + seed], [200, 20.0 + seed]], "eval_wall_s": [1.0, 3.0],
+                "compile_s": 0.5, "n_envs": 4, "total_s": 3.0}  # fmt: skip
+
+    monkeypatch.setattr(brax_ppo, "run", fake_run)
+    with pytest.raises(KeyboardInterrupt):
+        tts.main(["--envs", "ant", "--methods", "brax-ppo", "--seeds", "3", "--out", str(out)])
+    rows = json.loads(out.read_text())
+    assert [(r["method"], r["target"], r["seeds"]) for r in rows] == [("brax-ppo", "brax-final", 2)]
+    assert rows[0]["curve"] == [[1.0, 100, 10.5], [3.0, 200, 20.5]]
+    assert rows[0]["target_return"] == 20.5 and rows[0]["seconds"] == 3.0
+
+
 def test_time_to_score_cpu_path(tmp_path):
     """time_to_score.py CI-sized (MAPPO alone, a given Brax target): rows with every field
     the results file names, the seconds those of the evaluations' own clock, a plot."""

@@ -928,6 +928,36 @@ def test_suite_table_has_a_row_per_task_with_results_or_references(tmp_path):
         folder=str(empty)).splitlines()[2:])  # fmt: skip
 
 
+def test_suite_table_keeps_warp_runs_for_the_physics_table(tmp_path):
+    """Runs on MJX-Warp stay out of the suite's table (its physics is MJX-JAX's) and make the
+    physics table's rows: each arm against its MJX-JAX twin of the same settings, p each way;
+    an arm without a twin, none."""
+    spec = importlib.util.spec_from_file_location(
+        "suite_table", os.path.join(_ROOT, "experiments", "suite_table.py")
+    )
+    suite_table = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(suite_table)
+
+    def write(name, credit, finals, impl, **cfg):
+        r = _run("x", credit, [finals] * 10)
+        r["config"].update(partition="3x1", seed=2000, num_envs=16, rollout_length=8,
+                           physics_impl=impl, **cfg)  # fmt: skip
+        doc = {"figure": "suite", "env": "hopper", "card": "NVIDIA H100", "runs": [r]}
+        (tmp_path / name).write_text(json.dumps(doc))
+
+    write("suite_hopper_3x1_mappo.json", "shared", [10.0, 11.0, 12.0], "jax")
+    write("suite_hopper_3x1_mappo_warp.json", "shared", [30.0, 31.0, 32.0], "warp")
+    write("suite_hopper_3x1_share_warp.json", "model", [5.0, 6.0], "warp", credit_share_beta=1.0)
+    hopper = [ln for ln in suite_table.table(folder=str(tmp_path)).splitlines()
+              if ln.startswith("| Hopper 3x1 |")]  # fmt: skip
+    assert hopper == ["| Hopper 3x1 | 11 ± 1 |  |  |  | 3 | 0.01 M | H100 |  |"]  # 3 seeds
+    rows = suite_table.impl_table(folder=str(tmp_path)).splitlines()[2:]
+    up = study_table.mann_whitney_greater([30, 31, 32], [10, 11, 12])
+    assert rows == [
+        f"| Hopper 3x1 | MAPPO | 11 ± 1 | 31 ± 1 | {up:.2g} | 1.00 | 3 / 3 | 0.01 M | H100 |"
+    ]  # the share-out ran on Warp alone: no row
+
+
 def test_controls_table_gives_each_settings_of_a_robot_its_own_table(tmp_path):
     """A robot's arms at two solver settings make two tables, each arm tested against the MAPPO
     of its own settings, each title naming the settings in which it differs."""
