@@ -559,7 +559,13 @@ def test_no_weak_types(robot):
     _assert_strong(robot.step(_dev(_tile(s, B)), _dev(zeros)))
 
 
-def test_rollout_fed_its_own_output_compiles_once(robot):
+# HalfCheetah's in the default run; every robot's scan of its own step is also compiled by its
+# learning test (test_learning.py), and every robot's step fed its own output below.
+@pytest.mark.parametrize(
+    "name", [pytest.param(n, marks=() if n == "halfcheetah" else pytest.mark.slow) for n in ROBOTS]
+)
+def test_rollout_fed_its_own_output_compiles_once(name):
+    robot = _robot(name)
     state = _dev(_tile(robot.reset(jax.random.PRNGKey(4)), 4))
     key = jax.random.PRNGKey(5)
     for _ in range(3):

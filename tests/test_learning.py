@@ -51,7 +51,16 @@ MIN_RISE_MEAN = 0.12  # mean over the 2 seeds: ~4 sd of the no-learning pair mea
 MIN_RISE_EACH = 0.05  # and every seed improves by more than a fixed policy's scatter
 
 
-@pytest.mark.parametrize("credit", [*CREDITS, *VARIANTS])
+# The default run trains the paper's credits and the shipped best-halfcheetah credit (the
+# control-cost share-out); the two research variants, ~1 min of compiling each, under -m slow.
+DEFAULT_VARIANTS = ("ctrl-cost-control",)
+
+
+@pytest.mark.parametrize(
+    "credit",
+    [*CREDITS]
+    + [pytest.param(v, marks=() if v in DEFAULT_VARIANTS else pytest.mark.slow) for v in VARIANTS],
+)
 def test_every_credit_mode_raises_the_return(credit):
     _, _, m = _trained("halfcheetah", credit)
     per_chunk = m["mean_reward"].mean(axis=2)  # (chunks, seeds)
