@@ -84,7 +84,7 @@ def trainer_config(
         fields = {**fields, "credit": "shared"}
     if method == "model":
         fields = {**fields, **MODEL_CREDIT[env]}
-    fields["physics_impl"] = physics_impl
+    fields = {**fields, "physics_impl": physics_impl}
     if smoke:
         fields = {**fields, **SMOKE}
     if n_envs:
