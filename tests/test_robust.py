@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 import pytest
-from test_train import RUN_CFG, TIMING_FIELDS, _cli, _records, _wait
+from test_train import RUN_CFG, TIMING_FIELDS, _cli, _records, _wait, check_bad_values
 
 from mbca_jax import train
 from mbca_jax.run.checkpoint import Checkpointer
@@ -68,14 +68,8 @@ BAD = [
 ]
 
 
-def test_bad_sizes_and_p_vectors_exit_2_with_one_line(tmp_path):
-    procs = [(flag, _cli(*args, cwd=tmp_path)) for args, flag in BAD]
-    for flag, proc in procs:
-        rc, _, err = _wait(proc)
-        lines = err.strip().splitlines()
-        assert rc == 2 and len(lines) == 1, (flag, err)
-        assert flag in lines[0] and "Traceback" not in err, (flag, err)
-    assert os.listdir(tmp_path) == []
+def test_bad_sizes_and_p_vectors_exit_2_with_one_line(tmp_path, monkeypatch, capsys):
+    check_bad_values(BAD, tmp_path, monkeypatch, capsys)
 
 
 def test_unwritable_out_exits_2(tmp_path):

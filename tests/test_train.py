@@ -348,15 +348,39 @@ BAD_VALUES = [
 ]
 
 
-def test_cli_bad_values_exit_2_with_one_line(tmp_path):
-    procs = [(flag, _cli(*args, cwd=tmp_path)) for args, flag in BAD_VALUES]  # in parallel
-    for flag, proc in procs:
-        rc, _, err = _wait(proc)
+def cli_in_process(args, monkeypatch, capsys) -> tuple[int, str]:
+    """`python -m mbca_jax.train ARGS` as `train.main(ARGS)` in this process (no imports to
+    pay; the test process's own compilation cache kept): its exit code and stderr."""
+    from mbca_jax.run import cache
+
+    monkeypatch.setattr(cache, "enable_compile_cache", lambda *a, **k: None)
+    capsys.readouterr()
+    try:
+        code = train.main(list(args))
+    except SystemExit as e:
+        code = e.code
+    return code, capsys.readouterr().err
+
+
+def check_bad_values(cases, tmp_path, monkeypatch, capsys) -> None:
+    """Each (args, flag): exit 2 with one stderr line naming flag, nothing written. The first
+    in a process of its own, as a user runs it (whatever importing prints counts); the rest
+    through `cli_in_process`."""
+    (first, first_flag), *rest = cases
+    rc, _, err = _wait(_cli(*first, cwd=tmp_path))
+    results = [(first_flag, rc, err)]
+    monkeypatch.chdir(tmp_path)
+    results += [(flag, *cli_in_process(args, monkeypatch, capsys)) for args, flag in rest]
+    for flag, rc, err in results:
         lines = err.strip().splitlines()
         assert rc == 2, (flag, err)
         assert len(lines) == 1, (flag, err)
         assert flag in lines[0] and "Traceback" not in err, (flag, err)
     assert os.listdir(tmp_path) == []  # nothing was written (no runs/ directory)
+
+
+def test_cli_bad_values_exit_2_with_one_line(tmp_path, monkeypatch, capsys):
+    check_bad_values(BAD_VALUES, tmp_path, monkeypatch, capsys)
 
 
 def test_cli_refuses_an_out_holding_a_run(full_run, tmp_path):
