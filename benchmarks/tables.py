@@ -453,33 +453,22 @@ def time_to_score(recs: list[Record]) -> str:
     )
 
 
-TRAINER_METHODS = {"shared+pallas": "MAPPO", "model-1+pallas": "MB-Shapley M = 1"}
-
-
 def trainer_physics_impl(recs: list[Record]) -> str:
     """trainer_throughput.py --physics-impl: the trainer and raw stepping on MJX-JAX and
-    MJX-Warp, per device call (`call`), robot, env count and method (pallas fit kernels)."""
+    MJX-Warp, per device call (`call`), robot, env count and method (THROUGHPUT_COLUMNS' names)."""
     need(recs, "call env n_envs method physics_impl steps_per_sec raw_steps_per_sec xla_flags")
-    cells = latest(
-        recs,
-        lambda r: (
-            r["call"],
-            r["env"],
-            r["n_envs"],
-            r["method"],
-            r["physics_impl"],
-            r["xla_flags"],
-        ),  # fmt: skip
-    )
+    fields = ("call", "env", "n_envs", "method", "physics_impl", "xla_flags")
+    cells = latest(recs, lambda r: tuple(r[k] for k in fields))
+    names = {method: header for header, method, *_ in THROUGHPUT_COLUMNS}
+    rate = lambda r, k: f"{r[k]:,.0f}"  # noqa: E731
     rows = []
     for (call, env, n, method, impl, flags), wp in cells.items():
         jx = cells.get((call, env, n, method, "jax", ""))
         if impl != "warp" or jx is None:
             continue
-        rate = lambda r, k: f"{r[k]:,.0f}"  # noqa: E731
         rows.append([
             *stamp([jx, wp]), ROBOTS.get(env, env), f"{n:,}",
-            TRAINER_METHODS.get(method, method) + (f" (`{flags}`)" if flags else ""),
+            names.get(method, method) + (f" (`{flags}`)" if flags else ""),
             rate(jx, "raw_steps_per_sec"), rate(wp, "raw_steps_per_sec"),
             rate(jx, "steps_per_sec"), rate(wp, "steps_per_sec"),
             f"{wp['steps_per_sec'] / jx['steps_per_sec']:.2f}",

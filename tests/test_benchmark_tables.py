@@ -115,7 +115,7 @@ def test_the_physics_impl_trainer_table_pairs_warp_with_jax_of_its_own_call():
             rec(1, "warp", 160.0, 410.0, flags="--f=1"), rec(2, "warp", 999.0, 999.0),
             rec(2, "jax", 50.0, 60.0, env="hopper")]  # fmt: skip
     rows = tables.trainer_physics_impl(recs).splitlines()[2:]
-    base = "| NVIDIA H100 80GB HBM3 | 0.11.2 | 2026-12-22 | Ant | 4,096 | MAPPO"
+    base = "| NVIDIA H100 80GB HBM3 | 0.11.2 | 2026-12-22 | Ant | 4,096 | MAPPO, pallas"
     assert rows == [
         f"{base} | 200 | 400 | 100 | 150 | 1.50 |",
         f"{base} (`--f=1`) | 200 | 410 | 100 | 160 | 1.60 |",
