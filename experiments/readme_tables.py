@@ -307,13 +307,22 @@ def main() -> None:
             )
         print("every table matches its results")
         return
-    for name, (path, write) in TABLES.items():
-        full = os.path.join(ROOT, path)
-        with open(full) as f:
-            text = f.read()
-        with open(full, "w") as f:
-            f.write(_replace(text, name, write()))
-        print(f"wrote {path}: {name}")
+    write_tables()
+
+
+def write_tables(root: str = ROOT, tables: dict | None = None) -> None:
+    """Every table of `tables` (default TABLES) written between its markers; every file's new
+    text is made before any is written, so a missing marker (SystemExit) changes no file."""
+    texts: dict[str, str] = {}
+    for name, (path, write) in (TABLES if tables is None else tables).items():
+        if path not in texts:
+            with open(os.path.join(root, path)) as f:
+                texts[path] = f.read()
+        texts[path] = _replace(texts[path], name, write())
+    for path, text in texts.items():
+        with open(os.path.join(root, path), "w") as f:
+            f.write(text)
+        print(f"wrote {path}")
 
 
 if __name__ == "__main__":

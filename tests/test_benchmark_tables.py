@@ -120,3 +120,18 @@ def test_the_physics_impl_trainer_table_pairs_warp_with_jax_of_its_own_call():
         f"{base} | 200 | 400 | 100 | 150 | 1.50 |",
         f"{base} (`--f=1`) | 200 | 410 | 100 | 160 | 1.60 |",
     ]
+
+
+def test_readme_tables_writes_nothing_when_a_marker_is_missing(tmp_path):
+    """A table whose markers a file lacks stops readme_tables.py before any file is written:
+    the files keep their text (the other table is not written either)."""
+    readme_tables = _load("readme_tables", "experiments", "readme_tables.py")
+    doc = tmp_path / "doc.md"
+    text = "a\n<!-- one:begin -->\nold\n<!-- one:end -->\nb\n"
+    doc.write_text(text)
+    specs = {"one": ("doc.md", lambda: "new\n"), "two": ("doc.md", lambda: "x\n")}
+    with pytest.raises(SystemExit, match="no <!-- two:begin/end --> markers"):
+        readme_tables.write_tables(str(tmp_path), specs)
+    assert doc.read_text() == text
+    readme_tables.write_tables(str(tmp_path), {"one": specs["one"]})
+    assert doc.read_text() == text.replace("old", "new")
