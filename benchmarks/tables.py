@@ -431,26 +431,32 @@ METHOD_NAMES = {
 }  # fmt: skip
 
 
+PHYSICS_NAMES = {"jax": "MJX-JAX", "warp": "MJX-Warp"}
+TIME_TO_SCORE_HEAD = ["env", "method", "physics", "envs / seed", "seeds", "target",
+                      "target return", "seconds (compile)"]  # fmt: skip
+
+
 def time_to_score(recs: list[Record]) -> str:
-    """time_to_score.py: seconds to each target per robot and method."""
-    need(recs, "env method n_envs target target_return seconds compile_s")
+    """time_to_score.py: seconds to each target per robot, method and physics implementation."""
+    need(recs, "env method n_envs seeds target target_return seconds compile_s")
     rows = []
-    for r in latest(recs, lambda r: (r["env"], r["method"], r["target"])).values():
+    impl = lambda r: r.get("physics_impl", "jax")  # noqa: E731
+    for r in latest(recs, lambda r: (r["env"], r["method"], impl(r), r["target"])).values():
         s = "not reached" if r["seconds"] is None else f"{r['seconds']:.0f}"
         rows.append(
             [
                 *stamp([r]),
                 r["env"],
                 METHOD_NAMES.get(r["method"], r["method"]),
+                PHYSICS_NAMES[impl(r)],
                 str(r["n_envs"]),
+                str(r["seeds"]),
                 r["target"],
                 f"{r['target_return']:.0f}",
                 f"{s} ({r['compile_s']:.0f})",
             ]
         )
-    return md(
-        ["env", "method", "envs / seed", "target", "target return", "seconds (compile)"], rows
-    )
+    return md(TIME_TO_SCORE_HEAD, rows)
 
 
 def trainer_physics_impl(recs: list[Record]) -> str:
@@ -642,6 +648,7 @@ SPECS = {  # marker name -> (writer, its results files)
     "bench-env-counts": (env_counts, "trainer_throughput_envcounts_gpu.json"),
     "bench-scaling": (scaling, "scaling_cpu.json"),
     "bench-time-to-score": (time_to_score, "time_to_score.json"),
+    "bench-time-to-score-warp": (time_to_score, "time_to_score_warp.json"),
     "bench-physics-impl": (physics_impl, "physics_impl_gpu.json"),
     "bench-trainer-physics-impl": (
         trainer_physics_impl,

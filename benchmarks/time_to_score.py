@@ -17,15 +17,18 @@ chunks: the actors' deterministic mean return over `--eval-envs` envs per seed
 the call that builds and compiles, so `seconds` includes compilation; `compile_s` says how
 much of it that was.
 
-Targets: `brax-final`, Brax PPO's mean final evaluation return in this call, and `mappo-90`,
-0.9 x MAPPO's mean final evaluation return in this call (`--brax-final`, `--mappo-final` give
-them instead, e.g. to time one method alone). A method that never reaches a target has
-`seconds` null. Rows: env, method, credit, card, target, target_return, seconds, compile_s,
-n_envs (and the curve: [seconds, env steps per seed, mean evaluation return]).
+Targets: `brax-final`, Brax PPO's mean evaluation return at its 10.5 M-step budget
+(`BRAX_STEPS`) in this call, and `mappo-90`, 0.9 x MAPPO's mean final evaluation return in this
+call. `--brax-final`, `--mappo-final` (one value, or env=value pairs) give them instead, e.g. to
+time one method alone; `--targets-from FILE` takes a results file's, e.g. to time MJX-Warp runs
+against MJX-JAX's targets. A method that never reaches a target has `seconds` null. Rows: env,
+method, credit, physics_impl, card, jax, date, target, target_return, seconds, compile_s,
+n_envs, seeds (and the curve: [seconds, env steps per seed, mean evaluation return]).
 
 A robot's methods may run in several calls of one warm machine (a call has 600 s; one robot's
 three methods take longer): `--merge A.json,B.json` puts their curves together and reads every
-target again from them, as if one call had run them all.
+target again from them, as if one call had run them all; each row keeps its file's card, jax
+and date.
 """
 
 from __future__ import annotations
@@ -51,6 +54,7 @@ from mbca_jax.run import records as results  # noqa: E402
 from mbca_jax.run.hardware import card_name  # noqa: E402
 
 TARGETS = ("brax-final", "mappo-90")
+BRAX_STEPS = 10_485_760  # Brax PPO's budget per seed: brax-final is its return at this many steps
 # The best model-based credit measured per robot (experiments/RESULTS.md, "Is it the model?" and
 # the suite): the full value v(C) shared out on HalfCheetah, the reward part on Ant.
 MODEL_CREDIT = {
@@ -148,7 +152,7 @@ def time_brax(
     import brax_ppo
 
     kw = dict(num_envs=4, batch_size=4, num_minibatches=2, num_timesteps=2048, num_evals=3,
-              num_eval_envs=2) if smoke else dict(num_envs=n_envs, num_timesteps=10_485_760,
+              num_eval_envs=2) if smoke else dict(num_envs=n_envs, num_timesteps=BRAX_STEPS,
                                                   num_evals=num_evals)  # fmt: skip
     recs = []
     for s in seeds:
@@ -160,29 +164,58 @@ def time_brax(
 
 
 def final_return(timed: dict[str, dict], method: str) -> float | None:
-    """`method`'s last evaluation return in this call, None if it did not run."""
-    curve = timed.get(method, {}).get("curve")
+    """`method`'s last evaluation return in this call, None if it did not run. Brax PPO's is
+    its last within BRAX_STEPS: Brax trains whole epochs, so its last evaluation can pass the
+    budget (10 evaluations of 2048 envs end at 11.8 M steps)."""
+    curve = timed.get(method, {}).get("curve") or []
+    if method == "brax-ppo":
+        curve = [p for p in curve if p[1] <= BRAX_STEPS] or curve
     return curve[-1][2] if curve else None
 
 
-def targets_of(args: argparse.Namespace, timed: dict[str, dict]) -> dict[str, float]:
-    """brax-final and mappo-90 of this call's curves (or the flags'), those known."""
-    brax = args.brax_final if args.brax_final is not None else final_return(timed, "brax-ppo")
-    mappo = args.mappo_final if args.mappo_final is not None else final_return(timed, "mappo")
-    pairs = (("brax-final", brax), ("mappo-90", None if mappo is None else 0.9 * mappo))
-    return {k: v for k, v in pairs if v is not None}
+def target_values(text: str) -> dict[str, float]:
+    """A target flag's values: "2536" (every robot: key "") or "ant=672,halfcheetah=2536"."""
+    try:
+        if "=" not in text:
+            return {"": float(text)}
+        return {k: float(v) for k, v in (kv.split("=", 1) for kv in text.split(","))}
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected a return (2536) or env=return pairs (ant=672,halfcheetah=2536)"
+        ) from None
+
+
+def per_env(values: dict[str, float] | None, env: str) -> float | None:
+    """`env`'s value of a target flag (target_values), None if it gives none."""
+    return None if not values else values.get(env, values.get(""))
+
+
+def targets_of(args: argparse.Namespace, env: str, timed: dict[str, dict]) -> dict[str, float]:
+    """brax-final and mappo-90 on `env`, those known: --targets-from's rows, else the flags'
+    (--brax-final, --mappo-final), else this call's curves'."""
+    brax = per_env(args.brax_final, env)
+    mappo = per_env(args.mappo_final, env)
+    brax = final_return(timed, "brax-ppo") if brax is None else brax
+    mappo = final_return(timed, "mappo") if mappo is None else mappo
+    out = {"brax-final": brax, "mappo-90": None if mappo is None else 0.9 * mappo}
+    if args.targets_from:
+        rows = results.load(args.targets_from)
+        out.update({r["target"]: r["target_return"] for r in rows if r["env"] == env})
+    return {k: v for k, v in out.items() if v is not None}
 
 
 def rows_of(
     env: str, timed: dict[str, dict], targets: dict[str, float], stamp: dict[str, str]
 ) -> list[dict]:
-    """One row per method and target; `stamp`: card, jax, date (records.stamp)."""
+    """One row per method and target; `stamp`: card, jax, date (records.stamp), a method's own
+    (`timed[m]["stamp"]`, a merged file's) where it has one."""
     out = []
     for method, t in timed.items():
+        config = t.get("config", {})
         for name, target in targets.items():
             out.append({
-                "env": env, "method": method,
-                "credit": t.get("config", {}).get("credit", "brax-ppo"), **stamp,
+                "env": env, "method": method, "credit": config.get("credit", "brax-ppo"),
+                "physics_impl": config.get("physics_impl", "jax"), **t.get("stamp", stamp),
                 "target": name, "target_return": target,
                 "seconds": first_reach(t["curve"], target), "compile_s": t["compile_s"],
                 "n_envs": t["n_envs"], "seeds": t.get("seeds"), "curve": t["curve"],
@@ -226,7 +259,7 @@ def merged(paths: list[str]) -> dict[str, dict[str, dict]]:
         for r in results.load(path):
             t = {"curve": r["curve"], "compile_s": r["compile_s"], "n_envs": r["n_envs"],
                  "seeds": r.get("seeds"),
-                 "config": {"credit": r["credit"]},
+                 "config": {"credit": r["credit"], "physics_impl": r.get("physics_impl", "jax")},
                  "stamp": {k: r[k] for k in ("card", "jax", "date")}}  # fmt: skip
             out.setdefault(r["env"], {})[r["method"]] = t
     return out
@@ -244,7 +277,7 @@ def save_rows(
     """`rows` and env's rows so far saved, with the targets known so far; `partial`: `method`'s
     record so far (Brax PPO's seeds done), in place of its entry of `timed`."""
     done = timed if partial is None else {**timed, method: partial}
-    results.save(args.out, rows + rows_of(env, done, targets_of(args, done), stamp))
+    results.save(args.out, rows + rows_of(env, done, targets_of(args, env, done), stamp))
 
 
 def time_method(
@@ -298,8 +331,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--eval-envs", type=int, default=16, help="evaluation envs per seed")
     ap.add_argument("--eval-steps", type=int, default=0, help="default: the episode length")
     ap.add_argument("--physics-impl", default="jax", choices=("jax", "warp"))
-    ap.add_argument("--brax-final", type=float, default=None)
-    ap.add_argument("--mappo-final", type=float, default=None)
+    ap.add_argument(
+        "--brax-final", type=target_values, help='e.g. 2536, or "ant=672,halfcheetah=2536"'
+    )
+    ap.add_argument(
+        "--mappo-final", type=target_values, help="MAPPO's final return (as --brax-final)"
+    )
+    ap.add_argument(
+        "--targets-from", default=None, help="a results file whose rows' targets are used"
+    )
     ap.add_argument("--merge", default="", help="A.json,B.json: no runs, their curves joined")
     ap.add_argument("--cpu-smoke", action="store_true", help="tiny sizes (CI's CPU path)")
     ap.add_argument("--out", required=True)
@@ -312,8 +352,7 @@ def main(argv: list[str] | None = None) -> None:
     rows: list[dict] = []
     if args.merge:
         for env, timed in merged(args.merge.split(",")).items():
-            stamp = next(iter(timed.values()))["stamp"]  # the files' machine (one warm one)
-            rows += rows_of(env, timed, targets_of(args, timed), stamp)
+            rows += rows_of(env, timed, targets_of(args, env, timed), {})  # the files' stamps
         return finish(args, rows)
     xla_flags.for_this_process()  # before the first JAX computation
     n_envs = dict(kv.split("=") for kv in args.n_envs.split(",") if kv)
@@ -328,7 +367,7 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{env} {method}: {len(curve)} evaluations, last {curve[-1] if curve else None}",
                   flush=True)  # fmt: skip
             save_rows(args, rows, env, timed, stamp, method)  # a cut call keeps them
-        rows += rows_of(env, timed, targets_of(args, timed), stamp)
+        rows += rows_of(env, timed, targets_of(args, env, timed), stamp)
     finish(args, rows)
 
 

@@ -493,6 +493,44 @@ def test_time_to_score_merges_calls_and_reads_every_target_again(tmp_path):
         tts.trainer_config("swimmer", "model", None, True)
 
 
+def test_time_to_score_targets_per_robot_from_flags_or_a_file(tmp_path, capsys):
+    """brax-final is Brax PPO's return at BRAX_STEPS, not an evaluation past it; --brax-final
+    ant=V sets Ant's alone; --targets-from times other runs (Warp's) against a file's targets;
+    each row keeps its file's physics_impl and stamp; a bad target value is one usage line."""
+    tts = importlib.import_module("time_to_score")
+    over = tts.BRAX_STEPS + 1
+
+    def row(env, method, curve, date, impl="jax"):
+        return {"env": env, "method": method, "credit": method, "physics_impl": impl,
+                "card": "H", "jax": "0.11.2", "date": date, "target": "x", "target_return": 0.0,
+                "seconds": None, "compile_s": 1.0, "n_envs": 8, "seeds": 3, "curve": curve}  # fmt: skip
+
+    brax = [[50.0, 0, 10.0], [90.0, tts.BRAX_STEPS, 200.0], [99.0, over, 260.0]]
+    mappo = [[20.0, 1, 150.0], [30.0, 2, 250.0], [40.0, 3, 400.0]]
+    a, b, out = tmp_path / "a.json", tmp_path / "b.json", tmp_path / "m.json"
+    a.write_text(json.dumps([row("halfcheetah", "brax-ppo", brax, "d1"),
+                             row("halfcheetah", "mappo", mappo, "d2"),
+                             row("ant", "mappo", mappo, "d2")]))  # fmt: skip
+    tts.main(["--merge", str(a), "--brax-final", "ant=120", "--out", str(out)])
+    got = {(r["env"], r["method"], r["target"]): (r["target_return"], r["seconds"], r["date"])
+           for r in json.loads(out.read_text())}  # fmt: skip
+    assert got[("halfcheetah", "mappo", "brax-final")] == (200.0, 30.0, "d2")
+    assert got[("halfcheetah", "brax-ppo", "brax-final")] == (200.0, 90.0, "d1")
+    assert got[("ant", "mappo", "brax-final")] == (120.0, 20.0, "d2")
+    assert got[("ant", "mappo", "mappo-90")] == (pytest.approx(360.0), 40.0, "d2")
+    warp = [[10.0, 1, 210.0], [15.0, 2, 380.0]]
+    b.write_text(json.dumps([row("ant", "mappo", warp, "d3", impl="warp")]))
+    w = tmp_path / "w.json"
+    tts.main(["--merge", str(b), "--targets-from", str(out), "--out", str(w)])
+    rows = json.loads(w.read_text())
+    assert [(r["target"], r["target_return"], r["seconds"], r["physics_impl"]) for r in rows] == [
+        ("brax-final", 120.0, 10.0, "warp"), ("mappo-90", pytest.approx(360.0), 15.0, "warp")
+    ]  # fmt: skip
+    with pytest.raises(SystemExit) as stop:
+        tts.parse_args(["--brax-final", "ant:672", "--out", str(w)])
+    assert stop.value.code == 2 and "env=return pairs" in capsys.readouterr().err
+
+
 def test_time_to_score_saves_brax_ppo_after_every_seed(tmp_path, monkeypatch):
     """A call cut during Brax PPO's third seed keeps the first two: the file holds their
     rows (seeds 2, the mean curve of the two) as soon as the second ends."""
