@@ -223,6 +223,18 @@ def rows_of(
     return out
 
 
+def method_names() -> dict[str, str]:
+    """The tables' names of the methods (benchmarks/tables.py's METHOD_NAMES), that module
+    loaded by its path: a plain `import tables` may find PyTables."""
+    import importlib.util
+
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "tables.py")
+    spec = importlib.util.spec_from_file_location("benchmark_tables", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.METHOD_NAMES
+
+
 def plot(rows: list[dict], path: str) -> None:
     """Evaluation return against wall-clock seconds, one panel per robot, targets dashed."""
     import matplotlib
@@ -230,6 +242,7 @@ def plot(rows: list[dict], path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    names = method_names()
     envs = sorted({r["env"] for r in rows})
     fig, axes = plt.subplots(1, len(envs), figsize=(6 * len(envs), 4), squeeze=False)
     for ax, env in zip(axes[0], envs, strict=True):
@@ -240,7 +253,7 @@ def plot(rows: list[dict], path: str) -> None:
             if r["method"] not in seen:
                 seen.add(r["method"])
                 t, _, ret = zip(*r["curve"], strict=True) if r["curve"] else ((), (), ())
-                ax.plot(t, ret, marker=".", label=r["method"])
+                ax.plot(t, ret, marker=".", label=names.get(r["method"], r["method"]))
             ax.axhline(r["target_return"], ls="--", lw=0.8, color="k")
         ax.set(xlabel="seconds since launch", ylabel="mean evaluation return", title=env)
         ax.legend(fontsize=8)
