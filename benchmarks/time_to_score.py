@@ -266,10 +266,20 @@ def plot(rows: list[dict], path: str) -> None:
 
 def merged(paths: list[str]) -> dict[str, dict[str, dict]]:
     """{env: {method: timed}} from the rows of several files (each method's curve once, the
-    latest file's where several have it): the input of rows_of."""
+    latest file's where several have it): the input of rows_of. ValueError where one robot's
+    rows mix physics implementations (their targets would cross)."""
     out: dict[str, dict[str, dict]] = {}
     for path in paths:
         for r in results.load(path):
+            impls = {r.get("physics_impl", "jax")} | {
+                t["config"]["physics_impl"] for t in out.get(r["env"], {}).values()
+            }
+            if len(impls) > 1:
+                raise ValueError(
+                    f"{r['env']}'s rows mix physics implementations ({', '.join(sorted(impls))}):"
+                    " merge each one's files apart, --targets-from to time one against the"
+                    " other's targets"
+                )
             t = {"curve": r["curve"], "compile_s": r["compile_s"], "n_envs": r["n_envs"],
                  "seeds": r.get("seeds"),
                  "config": {"credit": r["credit"], "physics_impl": r.get("physics_impl", "jax")},
@@ -357,7 +367,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--cpu-smoke", action="store_true", help="tiny sizes (CI's CPU path)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--plot", default=None)
-    return ap.parse_args(argv)
+    args = ap.parse_args(argv)
+    named = [p for p in [*args.merge.split(","), args.targets_from] if p]
+    missing = [p for p in named if not os.path.isfile(p)]
+    if missing:
+        ap.error(f"no such results file: {', '.join(missing)}")
+    return args
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -496,7 +496,8 @@ def test_time_to_score_merges_calls_and_reads_every_target_again(tmp_path):
 def test_time_to_score_targets_per_robot_from_flags_or_a_file(tmp_path, capsys):
     """brax-final is Brax PPO's return at BRAX_STEPS, not an evaluation past it; --brax-final
     ant=V sets Ant's alone; --targets-from times other runs (Warp's) against a file's targets;
-    each row keeps its file's physics_impl and stamp; a bad target value is one usage line."""
+    each row keeps its file's physics_impl and stamp; a bad target value, a missing file and a
+    merge of one robot's rows from both implementations are refused."""
     tts = importlib.import_module("time_to_score")
     over = tts.BRAX_STEPS + 1
 
@@ -529,6 +530,11 @@ def test_time_to_score_targets_per_robot_from_flags_or_a_file(tmp_path, capsys):
     with pytest.raises(SystemExit) as stop:
         tts.parse_args(["--brax-final", "ant:672", "--out", str(w)])
     assert stop.value.code == 2 and "env=return pairs" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="ant's rows mix physics implementations"):
+        tts.main(["--merge", f"{a},{b}", "--out", str(tmp_path / "x.json")])
+    with pytest.raises(SystemExit):
+        tts.main(["--merge", f"{a},{tmp_path / 'none.json'}", "--out", str(w)])
+    assert "no such results file" in capsys.readouterr().err
 
 
 def test_time_to_score_saves_brax_ppo_after_every_seed(tmp_path, monkeypatch):
