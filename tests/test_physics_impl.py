@@ -182,6 +182,20 @@ def test_warp_without_warp_lang_is_one_config_error(monkeypatch, capsys, tmp_pat
     assert not out.exists()
 
 
+def test_warp_on_several_devices_is_refused_naming_the_fix():
+    """`--devices 2` with warp is one ConfigError naming the fix (GSPMD would not partition
+    its FFI step), raised before the visible devices are counted; one device plans as before.
+    (`--devices` unset: the runner takes the most devices `plan` accepts, so one for warp.)"""
+    from mbca_jax.run import parallel
+
+    warp = dataclasses.replace(TINY, physics_impl="warp")  # plan reads the field alone
+    assert parallel.plan(warp, 1) == (1, 1)
+    with pytest.raises(ConfigError, match="warp runs on one device") as e:
+        parallel.plan(warp, 2)
+    assert e.value.flag == "--physics-impl" and "--devices 1" in str(e.value)
+    assert parallel.plan(dataclasses.replace(warp, physics_impl="jax"), 1) == (1, 1)
+
+
 # test_train.py's TINY (2 seeds x 4 envs x 8 steps, episodes of 10 steps, so envs auto-reset
 # inside the chunk; the smallest networks) on HalfCheetah's own 2 / 4 solver, one chunk.
 TINY_WARP = dataclasses.replace(

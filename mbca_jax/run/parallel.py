@@ -58,12 +58,20 @@ def split_devices(seeds: int, num_envs: int, num_devices: int) -> tuple[int, int
 
 def plan(cfg: TrainConfig, num_devices: int) -> tuple[int, int]:
     """`split_devices` for `cfg`, also checking that `num_devices` devices are visible and that
-    `cfg` may be split over them (`--fit-kernels pallas` runs on one device)."""
+    `cfg` may be split over them (`--fit-kernels pallas` and `--physics-impl warp` run on one
+    device)."""
     if cfg.fit_kernels == "pallas" and num_devices > 1:
         raise ConfigError(
             "--fit-kernels",
             "pallas runs on one device: GSPMD does not partition its kernels (custom calls), "
             "so each device would run every seed's fits; use --devices 1 or --fit-kernels xla",
+        )
+    if cfg.physics_impl == "warp" and num_devices > 1:
+        raise ConfigError(
+            "--physics-impl",
+            "warp runs on one device: its step is an XLA FFI call that GSPMD does not "
+            "partition, and its contacts are one list for the whole batch, with no seed or env "
+            "axis to shard; use --devices 1 or --physics-impl jax",
         )
     available = jax.device_count()
     if num_devices > available:
