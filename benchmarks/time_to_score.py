@@ -96,9 +96,12 @@ def trainer_config(
     return TrainConfig(**fields).validate()
 
 
-def time_trainer(cfg: TrainConfig, eval_envs: int, eval_every: int, eval_steps: int) -> dict:
+def time_trainer(
+    cfg: TrainConfig, eval_envs: int, eval_every: int, eval_steps: int, label: str = ""
+) -> dict:
     """Trains `cfg` from launch, evaluating every `eval_every` chunks; the record with the
-    curve [seconds since launch, env steps per seed, seeds' mean evaluation return]."""
+    curve [seconds since launch, env steps per seed, seeds' mean evaluation return]. With a
+    `label`, each evaluation prints one progress line."""
     from mbca_jax.run import runner
 
     env = cfg.checked_env()
@@ -117,6 +120,9 @@ def time_trainer(cfg: TrainConfig, eval_envs: int, eval_every: int, eval_steps: 
             return
         ret, _ = evaluate(ts.actor, ts.obs_stats, keys)
         curve.append([time.perf_counter() - t0, rec["env_steps"], float(np.mean(ret))])
+        if label:
+            t, n, r = curve[-1]
+            print(f"{label}: {t:6.1f} s  {n:>12,} steps  return {r:8.1f}", flush=True)
 
     with tempfile.TemporaryDirectory() as out:
         res = runner.run(cfg, os.path.join(out, "run"), quiet=True, env=env, on_chunk=on_chunk)
@@ -318,7 +324,7 @@ def time_method(
     cfg = trainer_config(env, method, count, args.cpu_smoke, args.physics_impl)
     if args.seeds:
         cfg = dataclasses.replace(cfg, num_seeds=args.seeds).validate()
-    return time_trainer(cfg, args.eval_envs, args.eval_every, args.eval_steps)
+    return time_trainer(cfg, args.eval_envs, args.eval_every, args.eval_steps, f"{env} {method}")
 
 
 def print_table(rows: list[dict]) -> None:

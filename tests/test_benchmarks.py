@@ -559,9 +559,10 @@ def test_time_to_score_saves_brax_ppo_after_every_seed(tmp_path, monkeypatch):
     assert rows[0]["target_return"] == 20.5 and rows[0]["seconds"] == 3.0
 
 
-def test_time_to_score_cpu_path(tmp_path):
+def test_time_to_score_cpu_path(tmp_path, capsys):
     """time_to_score.py CI-sized (MAPPO alone, a given Brax target): rows with every field
-    the results file names, the seconds those of the evaluations' own clock, a plot."""
+    the results file names, the seconds those of the evaluations' own clock, a plot, and a
+    progress line per evaluation."""
     tts = importlib.import_module("time_to_score")
     out, png = tmp_path / "tts.json", tmp_path / "tts.png"
     argv = ["--envs", "halfcheetah", "--methods", "mappo", "--cpu-smoke", "--eval-every", "1",
@@ -583,6 +584,8 @@ def test_time_to_score_cpu_path(tmp_path):
     assert brax["seconds"] == brax["curve"][0][0]  # any return reaches -1e9 at the first point
     assert rows[1]["target_return"] == pytest.approx(0.9 * rows[1]["curve"][-1][2])
     assert png.stat().st_size > 1000
+    progress = [ln for ln in capsys.readouterr().out.splitlines() if "steps  return" in ln]
+    assert [ln.split(":")[0] for ln in progress] == ["halfcheetah mappo"] * 2
 
 
 def test_physics_impl_cpu_rows_and_a_warp_row_that_says_why(tmp_path):
