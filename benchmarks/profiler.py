@@ -87,6 +87,7 @@ def config(args: argparse.Namespace) -> TrainConfig:
     """One seed of the configuration the flags of `add_config_args` give."""
     return TrainConfig(
         env=args.env,
+        physics_impl="jax",  # the phases beside raw MJX-JAX stepping (env_throughput.py)
         num_envs=args.n_envs,
         rollout_length=args.rollout_length,
         credit=args.credit,

@@ -49,6 +49,7 @@ def main() -> None:
     counts = [d for d in map(int, args.devices.split(",")) if d <= jax.device_count()]
     base = TrainConfig(
         env=args.env,
+        physics_impl="jax",  # Warp runs on one device (run.parallel.plan)
         credit=args.credit,
         num_samples=args.samples,
         num_seeds=args.seeds,

@@ -210,7 +210,8 @@ def main() -> None:
         for k, v in scale_sizes(scale, args.env).items()
     }
     print(f"scale {scale}: " + ", ".join(f"{k}={v}" for k, v in sizes.items()), flush=True)
-    base = TrainConfig(env=args.env, **sizes)
+    # MJX-JAX unless --set physics_impl=...: the results' tables compare runs on one physics
+    base = TrainConfig(env=args.env, physics_impl="jax", **sizes)
     extra = parse_sets(args.set)
     methods = figure_methods(args.figure, from_config(base).n_agents)
     if args.methods:

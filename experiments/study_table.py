@@ -81,7 +81,9 @@ SCALES = {
     "proxy": (_batch(*_RUN_SCALE["proxy"]), 500_000, False),
     "cpu": (_batch(*_RUN_SCALE["cpu"]), 100_000, False),
 }
-DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+# TrainConfig's defaults as a stored run reads them: records store the config as it ran
+# (`TrainConfig.resolved`), so a record that names no physics implementation ran on MJX-JAX.
+DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)} | {"physics_impl": "jax"}
 
 
 def _hashable(v: object) -> object:

@@ -105,10 +105,11 @@ class TrainConfig:
     )
     ls_iterations: int = _field(4, "MJX line-search iterations")
     physics_impl: str = _field(
-        "jax",
-        "the MJX implementation the robots step on: jax (MJX's JAX, any device) or warp "
+        "auto",
+        "the MJX implementation the robots step on: jax (MJX's JAX, any device), warp "
         "(MJX-Warp, MuJoCo Warp's kernels on an NVIDIA GPU or the CPU; needs pip install -e "
-        '".[warp]"; docs/GUIDE.md, Physics implementations)',
+        '".[warp]") or auto (warp for HalfCheetah and Ant on a single GPU with warp-lang '
+        "installed, else jax; docs/GUIDE.md, Physics implementations)",
     )
     ctrl_cost_scale: float = _field(
         1.0,
@@ -365,18 +366,26 @@ class TrainConfig:
     def resolved(self) -> TrainConfig:
         """The config as it runs, its automatic fields (0) replaced by what they stand for:
         `solver_iterations` by the robot's own (`envs.SOLVER_DEFAULTS`), `episode_length` by
-        the task's, `num_minibatches` by `ppo_minibatches`; so a saved config (the runner's
-        config.json, run_figure.py's records) names its physics, episodes and PPO batch whatever
-        the defaults become."""
-        from mbca_jax.envs import solver_defaults, task_spec
+        the task's, `num_minibatches` by `ppo_minibatches`, `physics_impl="auto"` by what it
+        runs on here (`envs.physics_auto`: JAX's backend and devices); so a saved config (the
+        runner's config.json, run_figure.py's records) names its physics, episodes and PPO
+        batch whatever the defaults become."""
+        from mbca_jax.envs import canonical_name, physics_auto, solver_defaults, task_spec
 
-        if self.solver_iterations and self.num_minibatches and self.episode_length:
+        auto = self.physics_impl == "auto"
+        if self.solver_iterations and self.num_minibatches and self.episode_length and not auto:
             return self
         its = self.solver_iterations or solver_defaults(self.env)["solver_iterations"]
         steps = self.episode_length or task_spec(self.env).episode_length
+        impl = self.physics_impl
+        if auto:
+            import jax
+
+            impl = physics_auto(canonical_name(self.env), jax.default_backend(), jax.device_count())
         return dataclasses.replace(
-            self, solver_iterations=its, episode_length=steps, num_minibatches=self.ppo_minibatches
-        )
+            self, solver_iterations=its, episode_length=steps,
+            num_minibatches=self.ppo_minibatches, physics_impl=impl,
+        )  # fmt: skip
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -474,13 +483,13 @@ def _hidden_sizes(values: dict[str, Any]) -> None:
 
 
 def _check_environment(c: TrainConfig) -> None:
-    from mbca_jax.envs import ENVS, PHYSICS_IMPLS, canonical_name, physics_missing
+    from mbca_jax.envs import ENVS, PHYSICS_CHOICES, canonical_name, physics_missing
 
     try:
         canonical_name(c.env)
     except ValueError:
         raise ConfigError("--env", f"unknown env {c.env!r}; allowed: {', '.join(ENVS)}") from None
-    _one_of("--physics-impl", c.physics_impl, PHYSICS_IMPLS, "physics implementation ")
+    _one_of("--physics-impl", c.physics_impl, PHYSICS_CHOICES, "physics implementation ")
     _one_of("--body-obs", c.body_obs, BODY_OBS)
     missing = physics_missing(c.physics_impl)  # e.g. warp without warp-lang: the install line
     if missing is not None:

@@ -62,8 +62,9 @@ def test_each_group_checks_its_own_fields(group):
 def test_automatic_fields_are_resolved_in_saved_configs(tmp_path):
     """solver_iterations 0 (the default) runs each robot's solver (Ant 4, HalfCheetah 2),
     episode_length 0 the task's episodes (1000; Reacher 50) and num_minibatches 0 the
-    automatic PPO minibatch count; `resolved()` writes those numbers, which is what a run's
-    config.json holds; given counts are kept."""
+    automatic PPO minibatch count, physics_impl auto the implementation chosen here (jax on
+    this CPU); `resolved()` writes those, which is what a run's config.json holds; given
+    values are kept."""
     for env, its, steps in (("ant", 4, 1000), ("halfcheetah", 2, 1000), ("reacher", 2, 50)):
         cfg = TrainConfig(env=env)  # 1,024 transitions an iteration: 16 minibatches
         assert cfg.solver_iterations == 0 and cfg.resolved().solver_iterations == its
@@ -74,10 +75,13 @@ def test_automatic_fields_are_resolved_in_saved_configs(tmp_path):
         assert envs.solver_defaults(env)["solver_iterations"] == its
         runner._prepare_out(cfg, str(tmp_path / env), resume=False)
         saved = TrainConfig.from_json(json.loads((tmp_path / env / "config.json").read_text()))
-        want = dict(solver_iterations=its, episode_length=steps, num_minibatches=16)
+        want = dict(solver_iterations=its, episode_length=steps, num_minibatches=16,
+                    physics_impl="jax")  # fmt: skip
         assert saved == dataclasses.replace(cfg, **want)
         assert saved.resolved() is saved
-    three = TrainConfig(env="ant", solver_iterations=3, num_minibatches=8, episode_length=7)
+    three = TrainConfig(
+        env="ant", solver_iterations=3, num_minibatches=8, episode_length=7, physics_impl="jax"
+    )
     assert three.resolved() is three and env_options(three)["solver_iterations"] == 3
     assert env_options(three)["episode_length"] == 7
     assert TrainConfig(env="ant", solver_iterations=3).resolved().solver_iterations == 3

@@ -182,6 +182,34 @@ def test_warp_without_warp_lang_is_one_config_error(monkeypatch, capsys, tmp_pat
     assert not out.exists()
 
 
+def test_auto_runs_the_measured_robots_on_warp_on_a_single_gpu_with_warp_lang(monkeypatch):
+    """physics_impl "auto" (the default) is warp for HalfCheetah and Ant on one GPU where
+    warp-lang imports, jax otherwise (a CPU, several devices, no warp-lang, another robot);
+    `resolved` names the choice (config.json's), the robot is built on it, and an explicit
+    implementation stays as given."""
+    from mbca_jax.envs import build
+
+    monkeypatch.setattr(physics, "warp_importable", lambda: True)
+    assert physics.auto_impl("halfcheetah", "gpu", 1) == "warp"
+    assert physics.auto_impl("ant", "gpu", 1) == "warp"
+    assert physics.auto_impl("hopper", "gpu", 1) == "jax"
+    assert physics.auto_impl("ant", "gpu", 2) == "jax"
+    assert physics.auto_impl("ant", "cpu", 1) == "jax"
+    monkeypatch.setattr(physics, "warp_importable", lambda: False)
+    assert physics.auto_impl("ant", "gpu", 1) == "jax"
+    cfg = TrainConfig(env="ant")
+    assert cfg.physics_impl == "auto" and cfg.resolved().physics_impl == "jax"  # this CPU
+    assert build.env_options(cfg)["physics_impl"] == "jax"
+    import mbca_jax.envs
+
+    monkeypatch.setattr(
+        mbca_jax.envs, "physics_auto", lambda robot, backend, n: (robot, backend, n)
+    )
+    here = ("ant", jax.default_backend(), jax.device_count())
+    assert TrainConfig(env="Ant").resolved().physics_impl == here  # the canonical name, here
+    assert TrainConfig(env="ant", physics_impl="jax").resolved().physics_impl == "jax"
+
+
 def test_warp_on_several_devices_is_refused_naming_the_fix():
     """`--devices 2` with warp is one ConfigError naming the fix (GSPMD would not partition
     its FFI step), raised before the visible devices are counted; one device plans as before.

@@ -207,9 +207,11 @@ def test_run_writes_config_metrics_checkpoints_and_actors(full_run):
     assert result["status"] == "completed"
     with open(os.path.join(out, "config.json")) as f:
         saved = TrainConfig.from_json(json.load(f))
-    # --fit-kernels auto (the default) is saved as what ran: XLA's steps on a CPU
-    assert RUN_CFG.fit_kernels == "auto"
-    assert saved == dataclasses.replace(RUN_CFG, fit_kernels="xla") == result["config"]
+    # --fit-kernels and --physics-impl auto (the defaults) are saved as what ran: XLA's steps
+    # and MJX-JAX on a CPU
+    assert RUN_CFG.fit_kernels == RUN_CFG.physics_impl == "auto"
+    ran = dataclasses.replace(RUN_CFG, fit_kernels="xla", physics_impl="jax")
+    assert saved == ran == result["config"]
     recs = _records(out)
     assert [r["iteration"] for r in recs] == [2, 4]
     assert [r["env_steps"] for r in recs] == [64, 128]

@@ -22,7 +22,9 @@ import mujoco
 
 from mbca_jax.envs.locomotion import EnvState, MultiAgentEnv, TaskSpec
 from mbca_jax.envs.partition import Layout, derive_layout, preset_partition
+from mbca_jax.envs.physics import CHOICES as PHYSICS_CHOICES
 from mbca_jax.envs.physics import IMPLS as PHYSICS_IMPLS
+from mbca_jax.envs.physics import auto_impl as physics_auto
 from mbca_jax.envs.physics import missing as physics_missing
 
 __all__ = [
@@ -37,6 +39,8 @@ __all__ = [
     "solver_defaults",
     "PHYSICS_IMPLS",
     "physics_missing",
+    "physics_auto",
+    "PHYSICS_CHOICES",
 ]
 
 # Brax's MuJoCo models (brax/envs/assets/*.xml) with their tasks' rewards, termination and reset

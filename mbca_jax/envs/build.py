@@ -13,8 +13,9 @@ __all__ = ["env_options", "from_config", "agent_labels"]
 
 def env_options(cfg: Any) -> dict[str, Any]:
     """`envs.make`'s options from a config's environment fields, its automatic (0)
-    `solver_iterations` and `episode_length` as `TrainConfig.resolved` gives them (the robot's
-    own solver, the task's episodes)."""
+    `solver_iterations` and `episode_length` and its `physics_impl="auto"` as
+    `TrainConfig.resolved` gives them (the robot's own solver, the task's episodes, the
+    implementation chosen here)."""
     run = cfg.resolved()  # the automatic fields as they run
     return {
         "obs_depth": cfg.obs_depth,
@@ -24,7 +25,7 @@ def env_options(cfg: Any) -> dict[str, Any]:
         "episode_length": run.episode_length,
         "solver_iterations": run.solver_iterations,
         "ls_iterations": cfg.ls_iterations,
-        "physics_impl": cfg.physics_impl,
+        "physics_impl": run.physics_impl,
         "ctrl_cost_weight": envs.task_spec(cfg.env).ctrl_cost_weight * cfg.ctrl_cost_scale,
     }
 

@@ -42,15 +42,30 @@ for _line in _mjx_stdout.getvalue().splitlines():
     if not _line.startswith(("Failed to import warp", "Failed to import mujoco_warp")):
         print(_line)
 
-__all__ = ["IMPLS", "INSTALL", "Physics", "WarpPhysics", "make", "missing", "world_sizes"]
+__all__ = [
+    "AUTO_WARP", "CHOICES", "IMPLS", "INSTALL", "Physics", "WarpPhysics", "auto_impl", "make",
+    "missing", "world_sizes",
+]  # fmt: skip
 
 IMPLS = ("jax", "warp")
+CHOICES = (*IMPLS, "auto")  # a config's physics_impl: an implementation, or auto_impl's choice
+# The robots on which MJX-Warp is measured faster than MJX-JAX on a GPU and learning no worse
+# (benchmarks/README.md, "MJX-JAX against MJX-Warp"): "auto" runs them on warp where it can.
+AUTO_WARP = ("halfcheetah", "ant")
 INSTALL = {"warp": 'pip install "mujoco-mjx[warp]" (or this package\'s pip install -e ".[warp]")'}
 
 
 def warp_importable() -> bool:
     """Whether warp-lang and MJX's copy of MuJoCo Warp imported (MJX tries at its import)."""
     return bool(_mjx_warp.WARP_INSTALLED) and _mjx_warp.mujoco_warp is not None
+
+
+def auto_impl(robot: str, backend: str, device_count: int) -> str:
+    """What physics_impl "auto" runs `robot` (a canonical name) on where JAX's default backend
+    is `backend` with `device_count` devices visible: "warp" for a robot of AUTO_WARP on a single
+    GPU where warp-lang imports (Warp runs on one device, `run.parallel.plan`), else "jax"."""
+    fast = backend == "gpu" and device_count == 1 and warp_importable()
+    return "warp" if fast and robot in AUTO_WARP else "jax"
 
 
 def missing(impl: str) -> str | None:

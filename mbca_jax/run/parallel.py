@@ -66,7 +66,7 @@ def plan(cfg: TrainConfig, num_devices: int) -> tuple[int, int]:
             "pallas runs on one device: GSPMD does not partition its kernels (custom calls), "
             "so each device would run every seed's fits; use --devices 1 or --fit-kernels xla",
         )
-    if cfg.physics_impl == "warp" and num_devices > 1:
+    if cfg.resolved().physics_impl == "warp" and num_devices > 1:
         raise ConfigError(
             "--physics-impl",
             "warp runs on one device: its step is an XLA FFI call that GSPMD does not "

@@ -7,6 +7,7 @@ signals, TensorBoard and resume (the algorithm itself is `mbca_jax.algorithm`).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -263,6 +264,7 @@ def _header(cfg: TrainConfig, env, out: str, num_devices: int) -> str:
         f"; out={out}"
         + (f"; {num_devices} devices" if num_devices > 1 else "")
         + ("; fit kernels: pallas" if cfg.fit_kernels == "pallas" else "")
+        + ("; physics: MJX-Warp" if cfg.resolved().physics_impl == "warp" else "")
     )
 
 
@@ -378,7 +380,8 @@ def run(
     `wandb` under OUT/wandb with `wandb`).
 
     Returns a summary dict (out, final record, status, compile_s, and the config as it ran:
-    `fit_kernels="auto"` decided, `kernels.resolve`). With `resume`, continues
+    `fit_kernels="auto"` decided, `kernels.resolve`, and `physics_impl="auto"`,
+    `envs.physics_auto`). With `resume`, continues
     from OUT's last checkpoint and rewrites metrics.jsonl from there (same numbers as an
     uninterrupted run). Progress goes to `log` (default: stdout, with a progress bar when
     stdout is a terminal, plain lines otherwise). `devices` > 1 shards the seeds and envs over
@@ -394,6 +397,7 @@ def run(
     out = out or default_out(cfg)
     env, num_devices = _checked(cfg, env, devices, wandb)
     cfg = kernels.resolve(cfg, jax.default_backend(), jax.device_count())  # as config.json says
+    cfg = dataclasses.replace(cfg, physics_impl=cfg.resolved().physics_impl)  # and "auto"'s
     _prepare_out(cfg, out, resume)
     trainer = make_trainer(cfg, env)
     if num_devices > 1:
