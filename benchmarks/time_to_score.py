@@ -385,7 +385,11 @@ def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     rows: list[dict] = []
     if args.merge:
-        for env, timed in merged(args.merge.split(",")).items():
+        try:
+            groups = merged(args.merge.split(","))
+        except ValueError as e:
+            raise SystemExit(f"time_to_score.py: error: {e}") from None
+        for env, timed in groups.items():
             rows += rows_of(env, timed, targets_of(args, env, timed), {})  # the files' stamps
         return finish(args, rows)
     xla_flags.for_this_process()  # before the first JAX computation

@@ -530,7 +530,7 @@ def test_time_to_score_targets_per_robot_from_flags_or_a_file(tmp_path, capsys):
     with pytest.raises(SystemExit) as stop:
         tts.parse_args(["--brax-final", "ant:672", "--out", str(w)])
     assert stop.value.code == 2 and "env=return pairs" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="ant's rows mix physics implementations"):
+    with pytest.raises(SystemExit, match="ant's rows mix physics implementations"):
         tts.main(["--merge", f"{a},{b}", "--out", str(tmp_path / "x.json")])
     with pytest.raises(SystemExit):
         tts.main(["--merge", f"{a},{tmp_path / 'none.json'}", "--out", str(w)])
