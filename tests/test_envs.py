@@ -319,17 +319,25 @@ def test_free_run_matches_mujoco_c(robot):
 
 MAPPING_CASES = [(n, p) for n in ROBOTS for p in PARTITIONS[n]] + [("halfcheetah", PAD_PARTITION)]
 MAPPING_IDS = [f"{n}-{p if isinstance(p, str) else 'uneven'}" for n, p in MAPPING_CASES]
-# Stepped (one compile each) in the default suite: all but Ant's 2x4d, the same 8 actuators as
-# its 2x4 regrouped, whose slots test_partition_covers_every_actuator_once maps without stepping;
-# it steps under -m slow. (Humanoid's 9|8 shares its compile with
-# test_humanoid_observation_is_gymnasiums.)
-UNSTEPPED = (("ant", "2x4d"),)
-STEPPED = [i for i, c in enumerate(MAPPING_CASES) if c not in UNSTEPPED]
+# Stepped by their own step where that step is compiled anyway (each robot's default, the uneven
+# one, Humanoid's 9|8 shared with test_humanoid_observation_is_gymnasiums); the other presets
+# (the same physics, other maps) are driven through their robot's default step with the same
+# ctrl and observed by `env.observe` (test_observe_is_what_step_observes ties it to `step`),
+# and step themselves under -m slow.
+OWN_STEP = {(n, DEFAULT_PARTITION[n]) for n in ROBOTS} | {("halfcheetah", PAD_PARTITION)}
+OWN_STEP |= {("humanoid", "9|8")}
 STEPPED_CASES = [
-    pytest.param(*MAPPING_CASES[i], id=MAPPING_IDS[i]) for i in STEPPED
-] + [  # the regrouped presets stepped too under -m slow
-    pytest.param(*c, id=f"{c[0]}-{c[1]}", marks=pytest.mark.slow) for c in UNSTEPPED
+    pytest.param(n, p, True, id=i)
+    for (n, p), i in zip(MAPPING_CASES, MAPPING_IDS, strict=True)
+    if (n, p) in OWN_STEP
+] + [
+    pytest.param(n, p, own, id=f"{i}-{'own-step' if own else 'default-step'}", marks=marks)
+    for (n, p), i in zip(MAPPING_CASES, MAPPING_IDS, strict=True)
+    if (n, p) not in OWN_STEP
+    for own, marks in ((False, ()), (True, pytest.mark.slow))
 ]
+# Robots with presets observed through their default step.
+OBSERVED_ROBOTS = sorted({n for n, p in MAPPING_CASES if (n, p) not in OWN_STEP})
 
 
 def _mapping_env(name, partition):
@@ -339,6 +347,55 @@ def _mapping_env(name, partition):
     if partition == default:
         return _robot(name).env, _robot(name).step
     return _stepper(name, partition)
+
+
+def _default_actions(env, default, acts):
+    """acts (n, N, A) of `env` as actions of `default` (the same robot's default env): every
+    actuator's action moved from env's slot for it to default's."""
+    slot = {u: (i, k) for i, us in enumerate(env.agent_actuators) for k, u in enumerate(us)}
+    out = np.zeros((len(acts), default.n_agents, default.act_dim), np.float32)
+    for i, us in enumerate(default.agent_actuators):
+        for k, u in enumerate(us):
+            out[:, i, k] = acts[(slice(None), *slot[u])]
+    return out
+
+
+def _ctrl(env, acts):
+    return np.asarray(jax.vmap(env.actions_to_ctrl)(jnp.asarray(acts)))
+
+
+def _mapping_step(name, env, step, acts):
+    """acts (n, N, A) of `env` stepped from the robot's settled state: (done, qpos, qvel, obs)
+    by `step` (env's own), or, without it, by the robot's default step on the same ctrl
+    (exactly) with env's observation of the stepped state."""
+    robot = _robot(name)
+    if step is not None:
+        out = _run(step, _tile(_adapt(env, robot.settled), len(acts)), acts)
+        return out.done, out.data.qpos, out.data.qvel, out.obs
+    physics = lambda e: (type(e.physics), e.n_frames, e.mj_model.opt.iterations, e.mj_model.nv)
+    assert physics(env) == physics(robot.env)
+    default_acts = _default_actions(env, robot.env, acts)
+    np.testing.assert_array_equal(_ctrl(env, acts), _ctrl(robot.env, default_acts))
+    out = _run(robot.step, _tile(robot.settled, len(acts)), default_acts)
+    obs, _ = jax.jit(jax.vmap(env.observe))(_dev(out.data))
+    return out.done, out.data.qpos, out.data.qvel, obs
+
+
+@pytest.mark.parametrize("name", OBSERVED_ROBOTS)
+def test_observe_is_what_step_observes(name):
+    """`env.observe` of a stepped state is the obs and global state `step` gave it (episodes
+    that go on), on the robot's default env and the uneven HalfCheetah one."""
+    cases = [_mapping_env(name, DEFAULT_PARTITION[name])]
+    if name == "halfcheetah":
+        cases.append(_mapping_env(name, PAD_PARTITION))
+    rng = np.random.default_rng(7)
+    for env, step in cases:
+        acts = rng.uniform(-1, 1, (4, env.n_agents, env.act_dim)).astype(np.float32)
+        out = _run(step, _tile(_adapt(env, _robot(name).settled), len(acts)), acts)
+        assert not bool(out.done.any())
+        obs, gobs = jax.jit(jax.vmap(env.observe))(_dev(out.data))
+        np.testing.assert_array_equal(np.asarray(obs), out.obs)
+        np.testing.assert_array_equal(np.asarray(gobs), out.global_obs)
 
 
 def test_hand_checked_mappings():
@@ -361,20 +418,20 @@ def test_hand_checked_mappings():
     np.testing.assert_array_equal(np.asarray(ant.actions_to_ctrl(a)), np.eye(8)[2])
 
 
-@pytest.mark.parametrize("name,partition", STEPPED_CASES)
-def test_agent_drives_and_observes_its_own_joints(name, partition):
+@pytest.mark.parametrize("name,partition,own_step", STEPPED_CASES)
+def test_agent_drives_and_observes_its_own_joints(name, partition, own_step):
     """+1 on one action slot for one step (all others 0) from a settled state moves that slot's
     own joint most; every agent observes its own joints' qpos and qvel; obs padding is 0."""
-    env, step = _mapping_env(name, partition)
+    env, step = (
+        _mapping_env(name, partition) if own_step else (make(name, partition=partition), None)
+    )
     m = env.mj_model
-    start = _adapt(env, _robot(name).settled)
     slots = [(i, k) for i in range(env.n_agents) for k in range(len(env.agent_actuators[i]))]
     acts = np.zeros((1 + len(slots), env.n_agents, env.act_dim), np.float32)
     for r, (i, k) in enumerate(slots, start=1):
         acts[r, i, k] = 1.0
-    out = _run(step, _tile(start, len(acts)), acts)
-    assert not bool(out.done.any())
-    qpos, qvel, obs = (np.asarray(x) for x in (out.data.qpos, out.data.qvel, out.obs))
+    done, qpos, qvel, obs = (np.asarray(x) for x in _mapping_step(name, env, step, acts))
+    assert not bool(done.any())
 
     actuated = sorted({int(m.actuator_trnid[u, 0]) for u in range(m.nu)})
     adr = np.array([m.jnt_qposadr[j] for j in actuated])

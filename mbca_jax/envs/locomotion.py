@@ -284,6 +284,16 @@ class MultiAgentEnv:
         obs = jnp.where(self._obs_mask, src[self._obs_index], 0.0)
         return obs, src[self.layout.state_index]
 
+    def observe(self, data: mjx.Data) -> tuple[jax.Array, jax.Array]:
+        """(obs (N, obs_dim), global state (S,)) of `data` after a step, as `step` observes
+        the state of an episode that goes on: `data` of any env of the same robot, read
+        through this env's layout (one compiled physics step serves every partition)."""
+        cfrc = self._contact(data)
+        tip_to_target = self._tip_to_target(data.xpos)
+        return self._observe(
+            self._source(data.qpos, data.qvel, cfrc, tip_to_target, self._body(data))
+        )
+
     def _external_forces(self, data: mjx.Data) -> jax.Array:
         """cfrc_ext (nbody, 6) of data after a step, unclipped (`Physics.external_forces`, as
         Gymnasium's do_simulation calls mj_rnePostConstraint after its physics steps)."""
