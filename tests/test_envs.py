@@ -902,13 +902,17 @@ def test_swimmer_never_terminates_truncates_and_names_its_partitions():
     """Swimmer (Gymnasium v5's task on Brax's model): no health rule, so it never terminates,
     even under actions far beyond the limits; it is truncated at its episode length; 4 physics
     steps per control step; velocities reset uniformly in ±0.1; an unknown preset is refused
-    naming the one it has."""
-    env, step = _stepper("swimmer", "2x1", episode_length=3)
+    naming the one it has. (Its default env's step, from a fresh episode's state 3 steps
+    before the episode length.)"""
+    robot = _robot("swimmer")
+    env, step = robot.env, robot.step
+    assert env.layout.agent_joints == make("swimmer", partition="2x1").layout.agent_joints
     assert not env.terminates and env.n_frames == 4 and env.dt == pytest.approx(0.04)
-    state = _tile(jax.jit(env.reset)(jax.random.PRNGKey(1)), 1)
+    last = np.int32(env.episode_length - 3)
+    state = _tile(robot.reset(jax.random.PRNGKey(1)).replace(step_count=last), 1)
     ends = []
     for _ in range(3):
-        state = step(state, jnp.full((1, env.n_agents, env.act_dim), 50.0))
+        state = _run(step, state, np.full((1, env.n_agents, env.act_dim), 50.0))
         ends.append((bool(state.terminated[0]), bool(state.truncated[0])))
     assert ends == [(False, False), (False, False), (False, True)]
     qvel = np.stack(
@@ -926,15 +930,16 @@ def test_hopper_terminates_when_unhealthy_apart_from_truncation():
     """Hopper-v5's health rule (gymnasium/envs/mujoco/hopper_v5.py): the torso's height above
     the floor in (0.7, inf), its angle in (-0.2, 0.2) and every other state entry (qpos
     without x and z, qvel) in (-100, 100), open ranges; an unhealthy step terminates (not
-    truncated, auto-resets) and pays no healthy reward (v5), a healthy one pays 1. With
-    episode_length 11 the settled state's next step also truncates the healthy rows: both
-    ends in one batch, kept apart."""
+    truncated, auto-resets) and pays no healthy reward (v5), a healthy one pays 1. The settled
+    state moved to one step before the episode length: its next step also truncates the
+    healthy rows, both ends in one batch, kept apart."""
     robot = _robot("hopper")
-    env, step = _stepper("hopper", episode_length=11)
+    env, step = robot.env, robot.step
     m = env.mj_model
     x, z, angle = (_qadr(m, j) for j in ("rootx", "rootz", "rooty"))
-    start = robot.settled
-    assert int(start.step_count) == 10 and env.terminates
+    assert int(robot.settled.step_count) == 10 and env.terminates
+    last = np.int32(env.episode_length - 1)
+    start = robot.settled.replace(step_count=last, episode_length=last)
     assert env.layout.z_offset == pytest.approx(1.25)  # Brax's rootz has no ref: z = qpos + 1.25
     rows = []
     # tilted forward / back beyond 0.2; airborne at 150 m/s (only the state range breaks);
@@ -989,10 +994,10 @@ def test_hopper_terminates_when_unhealthy_apart_from_truncation():
     below, above = (np.asarray(b) for b in env.height_outside(probe))
     np.testing.assert_array_equal(below, [k == (gz, 0.7 - 1.25) for k in probes])
     assert not above.any()
-    # Every row auto-reset: qpos0 + U(±5e-3); the ended episodes were 11 steps long.
+    # Every row auto-reset: qpos0 + U(±5e-3); the ended episodes were episode_length long.
     assert np.abs(np.asarray(out.data.qpos) - m.qpos0).max() <= 5e-3 + 1e-6
     np.testing.assert_array_equal(np.asarray(out.step_count), [0] * 5)
-    np.testing.assert_array_equal(np.asarray(out.episode_length), [11] * 5)
+    np.testing.assert_array_equal(np.asarray(out.episode_length), [env.episode_length] * 5)
 
 
 def test_walker2d_health_rule():
