@@ -283,9 +283,21 @@ def test_one_solver_iteration_is_not_enough():
     assert np.median(err_v1) > 1000 * np.median(err_v2)
 
 
-def test_free_run_matches_mujoco_c(robot):
+# The free run checks what env.step carries from step to step (warm start, time), the same code
+# for every robot: HalfCheetah and Ant in the default run, the others (one compile each at their
+# XML's solver settings) under -m slow; every robot's physics against C, one step at a time, is
+# test_one_step_matches_mujoco_c's.
+FREE_RUN_DEFAULT = ("halfcheetah", "ant")
+
+
+@pytest.mark.parametrize(
+    "name",
+    [n if n in FREE_RUN_DEFAULT else pytest.param(n, marks=pytest.mark.slow) for n in ROBOTS],
+)
+def test_free_run_matches_mujoco_c(name):
     """10 control steps of env.step (carrying its own state: warm start, time) against MuJoCo
     C with the same solver settings as the XML (4 iterations, 50 line-search steps)."""
+    robot = _robot(name)
     m_c = load_model(robot.name)
     env, step = _stepper(
         robot.name, solver_iterations=m_c.opt.iterations, ls_iterations=m_c.opt.ls_iterations
