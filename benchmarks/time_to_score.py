@@ -229,45 +229,57 @@ def rows_of(
     return out
 
 
-def method_names() -> dict[str, str]:
-    """The tables' names of the methods (benchmarks/tables.py's METHOD_NAMES), that module
-    loaded by its path: a plain `import tables` may find PyTables."""
+def table_names() -> tuple[dict[str, str], dict[str, str]]:
+    """The tables' names of the methods and physics implementations (benchmarks/tables.py's
+    METHOD_NAMES, PHYSICS_NAMES), that module loaded by its path: a plain `import tables` may
+    find PyTables."""
     import importlib.util
 
     path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "tables.py")
     spec = importlib.util.spec_from_file_location("benchmark_tables", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    return module.METHOD_NAMES
+    return module.METHOD_NAMES, module.PHYSICS_NAMES
 
 
-def plot(rows: list[dict], path: str) -> None:
-    """Evaluation return against wall-clock seconds, one panel per robot, targets dashed."""
+def plot(rows: list[dict], path: str, also: list[dict] = ()) -> dict[str, list[str]]:
+    """Evaluation return against wall-clock seconds, one panel per robot, `rows`' targets
+    dashed; `also`'s curves (e.g. another physics implementation's file) drawn dotted beside
+    them. Where the curves are of several implementations, each label names its own. Returns
+    each panel's labels."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = method_names()
+    names, impl_names = table_names()
+    impls = {r.get("physics_impl", "jax") for r in [*rows, *also]}
     envs = sorted({r["env"] for r in rows})
     fig, axes = plt.subplots(1, len(envs), figsize=(6 * len(envs), 4), squeeze=False)
+    labels: dict[str, list[str]] = {env: [] for env in envs}
     for ax, env in zip(axes[0], envs, strict=True):
-        seen = set()
-        for r in rows:
-            if r["env"] != env:
-                continue
-            if r["method"] not in seen:
+        for style, group in (("-", rows), (":", also)):
+            seen = set()
+            for r in group:
+                if r["env"] != env or r["method"] in seen:
+                    continue
                 seen.add(r["method"])
+                label = names.get(r["method"], r["method"])
+                if len(impls) > 1:
+                    label += f", {impl_names[r.get('physics_impl', 'jax')]}"
                 t, _, ret = zip(*r["curve"], strict=True) if r["curve"] else ((), (), ())
-                ax.plot(t, ret, marker=".", label=names.get(r["method"], r["method"]))
-            ax.axhline(r["target_return"], ls="--", lw=0.8, color="k")
+                ax.plot(t, ret, ls=style, marker=".", label=label)
+                labels[env].append(label)
+        for target in sorted({r["target_return"] for r in rows if r["env"] == env}):
+            ax.axhline(target, ls="--", lw=0.8, color="k")
         ax.set(xlabel="seconds since launch", ylabel="mean evaluation return", title=env)
         ax.legend(fontsize=8)
-    fig.suptitle(rows[0]["card"] if rows else "", fontsize=9)
+    fig.suptitle(", ".join(sorted({r["card"] for r in [*rows, *also]})), fontsize=9)
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return labels
 
 
 def merged(paths: list[str]) -> dict[str, dict[str, dict]]:
@@ -373,8 +385,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--cpu-smoke", action="store_true", help="tiny sizes (CI's CPU path)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--plot", default=None)
+    ap.add_argument(
+        "--plot-also", default="", help="A.json,...: their curves drawn dotted in --plot"
+    )
     args = ap.parse_args(argv)
-    named = [p for p in [*args.merge.split(","), args.targets_from] if p]
+    named = [
+        p for p in [*args.merge.split(","), *args.plot_also.split(","), args.targets_from] if p
+    ]
     missing = [p for p in named if not os.path.isfile(p)]
     if missing:
         ap.error(f"no such results file: {', '.join(missing)}")
@@ -414,7 +431,8 @@ def finish(args: argparse.Namespace, rows: list[dict]) -> None:
     print_table(rows)
     results.save(args.out, rows)
     if args.plot:
-        plot(rows, args.plot)
+        also = [r for p in args.plot_also.split(",") if p for r in results.load(p)]
+        plot(rows, args.plot, also)
 
 
 if __name__ == "__main__":

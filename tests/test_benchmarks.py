@@ -527,6 +527,13 @@ def test_time_to_score_targets_per_robot_from_flags_or_a_file(tmp_path, capsys):
     assert [(r["target"], r["target_return"], r["seconds"], r["physics_impl"]) for r in rows] == [
         ("brax-final", 120.0, 10.0, "warp"), ("mappo-90", pytest.approx(360.0), 15.0, "warp")
     ]  # fmt: skip
+    png = tmp_path / "w.png"
+    tts.main(["--merge", str(a), "--brax-final", "ant=120", "--out", str(out), "--plot", str(png),
+              "--plot-also", str(w)])  # fmt: skip
+    assert png.stat().st_size > 1000
+    labels = tts.plot(json.loads(out.read_text()), str(png), also=rows)
+    assert labels["ant"] == ["MAPPO, MJX-JAX", "MAPPO, MJX-Warp"]
+    assert tts.plot(json.loads(out.read_text()), str(png))["ant"] == ["MAPPO"]  # one physics
     with pytest.raises(SystemExit) as stop:
         tts.parse_args(["--brax-final", "ant:672", "--out", str(w)])
     assert stop.value.code == 2 and "env=return pairs" in capsys.readouterr().err
