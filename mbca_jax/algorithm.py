@@ -25,7 +25,6 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mbca_jax import kernels
 from mbca_jax.config import TrainConfig
 from mbca_jax.credit import games as credit_lib
 from mbca_jax.credit import modes as credit_modes
@@ -429,11 +428,11 @@ def make_trainer(cfg: TrainConfig, env: MultiAgentEnv | None = None) -> Trainer:
     """The algorithm's functions bound to `cfg`. Without `env`, `cfg` is validated and its
     robot built here; `env` is the robot of a `cfg` already validated with it
     (`env = cfg.checked_env()`, as `runner.run` does), used as it is. `fit_kernels="auto"` is
-    decided here for this machine (`TrainConfig.on_backend`); `Trainer.config` says what
+    decided here for this machine (`TrainConfig.on_this_machine`); `Trainer.config` says what
     runs."""
     if env is None:
         env = cfg.checked_env()
-    cfg = kernels.resolve(cfg, jax.default_backend(), jax.device_count())  # --fit-kernels auto
+    cfg = cfg.on_this_machine()  # --fit-kernels auto (physics "auto" as the env was built)
     setup = make_setup(cfg, env)
     bind = lambda f: functools.partial(f, setup)
     init_seeds = lambda key: jax.vmap(bind(init))(jax.random.split(key, cfg.num_seeds))

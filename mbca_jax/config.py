@@ -4,7 +4,7 @@ checks of each group.
 
 Validation happens before anything is compiled; a bad value raises `ConfigError` naming the
 flag and what is allowed (the CLI, `mbca_jax.cli`, turns it into one line and exit status 2).
-Building the robot is `envs.build.from_config`, the fit kernels' choice `kernels.resolve`,
+Building the robot is `envs.build.from_config`, the machine's automatic choices `on_this_machine`,
 advice on slow settings `run.sizes.advice`.
 """
 
@@ -363,29 +363,42 @@ class TrainConfig:
         """The widest hidden layer of the credit's learned functions (0 for none)."""
         return max(self.credit_base.learned_hidden(self), default=0)
 
-    def resolved(self) -> TrainConfig:
-        """The config as it runs, its automatic fields (0) replaced by what they stand for:
-        `solver_iterations` by the robot's own (`envs.SOLVER_DEFAULTS`), `episode_length` by
-        the task's, `num_minibatches` by `ppo_minibatches`, `physics_impl="auto"` by what it
-        runs on here (`envs.physics_auto`: JAX's backend and devices); so a saved config (the
-        runner's config.json, run_figure.py's records) names its physics, episodes and PPO
-        batch whatever the defaults become."""
-        from mbca_jax.envs import canonical_name, physics_auto, solver_defaults, task_spec
-
-        auto = self.physics_impl == "auto"
-        if self.solver_iterations and self.num_minibatches and self.episode_length and not auto:
+    def on_this_machine(self) -> TrainConfig:
+        """The config with its machine-dependent automatic fields decided for JAX's default
+        backend and visible devices: `fit_kernels="auto"` (`kernels.resolve`: pallas on a single
+        GPU) and `physics_impl="auto"` (`envs.physics_auto`: warp for the robots measured on it,
+        on a single GPU with warp-lang); self where neither is "auto"."""
+        if self.fit_kernels != "auto" and self.physics_impl != "auto":
             return self
-        its = self.solver_iterations or solver_defaults(self.env)["solver_iterations"]
-        steps = self.episode_length or task_spec(self.env).episode_length
-        impl = self.physics_impl
-        if auto:
-            import jax
+        import jax
 
-            impl = physics_auto(canonical_name(self.env), jax.default_backend(), jax.device_count())
+        from mbca_jax import kernels
+        from mbca_jax.envs import canonical_name, physics_auto
+
+        backend, count = jax.default_backend(), jax.device_count()
+        cfg = kernels.resolve(self, backend, count)
+        if cfg.physics_impl == "auto":
+            impl = physics_auto(canonical_name(cfg.env), backend, count)
+            cfg = dataclasses.replace(cfg, physics_impl=impl)
+        return cfg
+
+    def resolved(self) -> TrainConfig:
+        """The config as it runs, every automatic field (0 or "auto") replaced by what it stands
+        for: `on_this_machine`'s (fit kernels, physics), `solver_iterations` by the robot's own
+        (`envs.SOLVER_DEFAULTS`), `episode_length` by the task's, `num_minibatches` by
+        `ppo_minibatches`; so a saved config (the runner's config.json, run_figure.py's
+        records) names its kernels, physics, episodes and PPO batch whatever the defaults
+        become."""
+        from mbca_jax.envs import solver_defaults, task_spec
+
+        cfg = self.on_this_machine()
+        if cfg.solver_iterations and cfg.num_minibatches and cfg.episode_length:
+            return cfg
+        its = cfg.solver_iterations or solver_defaults(cfg.env)["solver_iterations"]
+        steps = cfg.episode_length or task_spec(cfg.env).episode_length
         return dataclasses.replace(
-            self, solver_iterations=its, episode_length=steps,
-            num_minibatches=self.ppo_minibatches, physics_impl=impl,
-        )  # fmt: skip
+            cfg, solver_iterations=its, episode_length=steps, num_minibatches=cfg.ppo_minibatches
+        )
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -4,6 +4,7 @@ the robot built once per run."""
 import dataclasses
 import json
 
+import jax
 import pytest
 
 from mbca_jax import algorithm, config, envs, kernels, train
@@ -62,8 +63,8 @@ def test_each_group_checks_its_own_fields(group):
 def test_automatic_fields_are_resolved_in_saved_configs(tmp_path):
     """solver_iterations 0 (the default) runs each robot's solver (Ant 4, HalfCheetah 2),
     episode_length 0 the task's episodes (1000; Reacher 50) and num_minibatches 0 the
-    automatic PPO minibatch count, physics_impl auto the implementation chosen here (jax on
-    this CPU); `resolved()` writes those, which is what a run's config.json holds; given
+    automatic PPO minibatch count, physics_impl and fit_kernels auto what is chosen here (jax
+    and xla on this CPU); `resolved()` writes those, which is what a run's config.json holds; given
     values are kept."""
     for env, its, steps in (("ant", 4, 1000), ("halfcheetah", 2, 1000), ("reacher", 2, 50)):
         cfg = TrainConfig(env=env)  # 1,024 transitions an iteration: 16 minibatches
@@ -76,12 +77,11 @@ def test_automatic_fields_are_resolved_in_saved_configs(tmp_path):
         runner._prepare_out(cfg, str(tmp_path / env), resume=False)
         saved = TrainConfig.from_json(json.loads((tmp_path / env / "config.json").read_text()))
         want = dict(solver_iterations=its, episode_length=steps, num_minibatches=16,
-                    physics_impl="jax")  # fmt: skip
+                    physics_impl="jax", fit_kernels="xla")  # fmt: skip
         assert saved == dataclasses.replace(cfg, **want)
         assert saved.resolved() is saved
-    three = TrainConfig(
-        env="ant", solver_iterations=3, num_minibatches=8, episode_length=7, physics_impl="jax"
-    )
+    three = TrainConfig(env="ant", solver_iterations=3, num_minibatches=8, episode_length=7,
+                        physics_impl="jax", fit_kernels="xla")  # fmt: skip
     assert three.resolved() is three and env_options(three)["solver_iterations"] == 3
     assert env_options(three)["episode_length"] == 7
     assert TrainConfig(env="ant", solver_iterations=3).resolved().solver_iterations == 3
@@ -107,6 +107,10 @@ def test_auto_fit_kernels_are_pallas_on_one_gpu_only():
         )
     with pytest.raises(config.ConfigError, match="--fit-kernels"):
         dataclasses.replace(cfg, fit_kernels="triton").validate_fields()
+    here = kernels.resolve(cfg, jax.default_backend(), jax.device_count()).fit_kernels
+    assert cfg.on_this_machine().fit_kernels == cfg.resolved().fit_kernels == here
+    pinned = dataclasses.replace(cfg, fit_kernels="pallas", physics_impl="jax")
+    assert pinned.on_this_machine() is pinned
 
 
 def test_model_minibatches_are_checked_only_where_f_s_and_f_r_are_fit():

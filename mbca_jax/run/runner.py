@@ -7,7 +7,6 @@ signals, TensorBoard and resume (the algorithm itself is `mbca_jax.algorithm`).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import signal
@@ -19,7 +18,6 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from mbca_jax import kernels
 from mbca_jax.algorithm import PHASES, Trainer, make_trainer
 from mbca_jax.config import ConfigError, TrainConfig
 from mbca_jax.credit.semivalues import parse_semivalue
@@ -380,8 +378,8 @@ def run(
     `wandb` under OUT/wandb with `wandb`).
 
     Returns a summary dict (out, final record, status, compile_s, and the config as it ran:
-    `fit_kernels="auto"` decided, `kernels.resolve`, and `physics_impl="auto"`,
-    `envs.physics_auto`). With `resume`, continues
+    `fit_kernels` and `physics_impl` "auto" decided, `TrainConfig.on_this_machine`). With
+    `resume`, continues
     from OUT's last checkpoint and rewrites metrics.jsonl from there (same numbers as an
     uninterrupted run). Progress goes to `log` (default: stdout, with a progress bar when
     stdout is a terminal, plain lines otherwise). `devices` > 1 shards the seeds and envs over
@@ -396,8 +394,7 @@ def run(
     say = (lambda s: None) if quiet else log
     out = out or default_out(cfg)
     env, num_devices = _checked(cfg, env, devices, wandb)
-    cfg = kernels.resolve(cfg, jax.default_backend(), jax.device_count())  # as config.json says
-    cfg = dataclasses.replace(cfg, physics_impl=cfg.resolved().physics_impl)  # and "auto"'s
+    cfg = cfg.on_this_machine()  # fit kernels and physics as config.json says
     _prepare_out(cfg, out, resume)
     trainer = make_trainer(cfg, env)
     if num_devices > 1:
