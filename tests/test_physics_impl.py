@@ -1,6 +1,6 @@
 """MJX-Warp (`physics_impl="warp"`, `--physics-impl warp`) on the CPU against MJX's JAX
-implementation (HalfCheetah; Ant with its contact forces; Humanoid 17x1 with its body
-quantities, read from either implementation's data): the same reset, the same trajectories
+implementation (HalfCheetah; Walker2d; Ant with its contact forces; Humanoid 17x1 with its
+body quantities, read from either implementation's data): the same reset, the same trajectories
 from the same key and actions (also under vmap and nested vmap, whose worlds share MJX-Warp's
 contact list), one trainer chunk; and the one-line refusal where warp-lang is missing, the one
 test here that runs without it.
@@ -35,7 +35,7 @@ needs_warp = pytest.mark.skipif(
 # (experiments/physics_fidelity.py --physics-impl warp).
 ITERATIONS = 8
 ENVS, STEPS = 6, 20
-ROBOTS = {"halfcheetah": {}, "ant": {"contact_forces": True}, "humanoid": {}}
+ROBOTS = {"halfcheetah": {}, "ant": {"contact_forces": True}, "humanoid": {}, "walker2d": {}}
 # Tolerances (float32 on both; different kernels sum in different orders, and MuJoCo Warp's
 # solver is its own code): one step from the same state agrees to 2e-4 in the observations
 # (joint velocities, Ant's clipped contact forces) and 7e-6 in the rewards, measured on these
