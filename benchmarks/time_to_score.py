@@ -245,7 +245,7 @@ def table_names() -> tuple[dict[str, str], dict[str, str]]:
 def plot(rows: list[dict], path: str, also: list[dict] = ()) -> dict[str, list[str]]:
     """Evaluation return against wall-clock seconds, one panel per robot, `rows`' targets
     dashed; `also`'s curves (e.g. another physics implementation's file) drawn dotted beside
-    them. Where the curves are of several implementations, each label names its own. Returns
+    them, a method's curves in one colour. Where the curves are of several implementations, each label names its own. Returns
     each panel's labels."""
     import matplotlib
 
@@ -255,6 +255,7 @@ def plot(rows: list[dict], path: str, also: list[dict] = ()) -> dict[str, list[s
     names, impl_names = table_names()
     impls = {r.get("physics_impl", "jax") for r in [*rows, *also]}
     envs = sorted({r["env"] for r in rows})
+    colour = {m: f"C{i}" for i, m in enumerate(dict.fromkeys(r["method"] for r in [*rows, *also]))}
     fig, axes = plt.subplots(1, len(envs), figsize=(6 * len(envs), 4), squeeze=False)
     labels: dict[str, list[str]] = {env: [] for env in envs}
     for ax, env in zip(axes[0], envs, strict=True):
@@ -268,7 +269,7 @@ def plot(rows: list[dict], path: str, also: list[dict] = ()) -> dict[str, list[s
                 if len(impls) > 1:
                     label += f", {impl_names[r.get('physics_impl', 'jax')]}"
                 t, _, ret = zip(*r["curve"], strict=True) if r["curve"] else ((), (), ())
-                ax.plot(t, ret, ls=style, marker=".", label=label)
+                ax.plot(t, ret, ls=style, marker=".", color=colour[r["method"]], label=label)
                 labels[env].append(label)
         for target in sorted({r["target_return"] for r in rows if r["env"] == env}):
             ax.axhline(target, ls="--", lw=0.8, color="k")
