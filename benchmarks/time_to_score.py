@@ -245,8 +245,8 @@ def table_names() -> tuple[dict[str, str], dict[str, str]]:
 def plot(rows: list[dict], path: str, also: list[dict] = ()) -> dict[str, list[str]]:
     """Evaluation return against wall-clock seconds, one panel per robot, `rows`' targets
     dashed; `also`'s curves (e.g. another physics implementation's file) drawn dotted beside
-    them, a method's curves in one colour. Where the curves are of several implementations, each label names its own. Returns
-    each panel's labels."""
+    them, a method's curves in one colour. Where the curves are of several implementations,
+    each label names its own. Returns each panel's labels."""
     import matplotlib
 
     matplotlib.use("Agg")

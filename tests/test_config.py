@@ -64,8 +64,8 @@ def test_automatic_fields_are_resolved_in_saved_configs(tmp_path):
     """solver_iterations 0 (the default) runs each robot's solver (Ant 4, HalfCheetah 2),
     episode_length 0 the task's episodes (1000; Reacher 50) and num_minibatches 0 the
     automatic PPO minibatch count, physics_impl and fit_kernels auto what is chosen here (jax
-    and xla on this CPU); `resolved()` writes those, which is what a run's config.json holds; given
-    values are kept."""
+    and xla on this CPU); `resolved()` writes those, which is what a run's config.json holds;
+    given values are kept."""
     for env, its, steps in (("ant", 4, 1000), ("halfcheetah", 2, 1000), ("reacher", 2, 50)):
         cfg = TrainConfig(env=env)  # 1,024 transitions an iteration: 16 minibatches
         assert cfg.solver_iterations == 0 and cfg.resolved().solver_iterations == its
