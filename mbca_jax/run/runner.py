@@ -380,9 +380,10 @@ def run(
     Returns a summary dict (out, final record, status, compile_s, and the config as it ran:
     `fit_kernels` and `physics_impl` "auto" decided, `TrainConfig.on_this_machine`). With
     `resume`, continues from OUT's last checkpoint and rewrites metrics.jsonl from there (same
-    numbers as an uninterrupted run). Progress goes to `log` (default: stdout, with a progress bar when
-    stdout is a terminal, plain lines otherwise). `devices` > 1 shards the seeds and envs over
-    that many devices (mbca_jax.run.parallel); None uses as many of them as the batch divides into.
+    numbers as an uninterrupted run). Progress goes to `log` (default: stdout, with a progress
+    bar when stdout is a terminal, plain lines otherwise). `devices` > 1 shards the seeds and
+    envs over that many devices (mbca_jax.run.parallel); None uses as many of them as the batch
+    divides into.
     `on_chunk(ts, record)` is called after each chunk is logged, with its TrainState (seed axis
     leading), e.g. to evaluate the actors as training goes.
     `env` is the robot of a `cfg` validated with it (`cfg.checked_env()`); without it, `cfg`
